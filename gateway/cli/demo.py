@@ -1,0 +1,106 @@
+"""``can-gateway demo``: simulated ECUs and the gateway on python-can's virtual bus, in one process.
+
+Three bus handles share one virtual channel: the simulated sensor ECUs send,
+the gateway daemon (the very ``serve`` loop of ``run``) receives and sends, and
+a monitor - standing in for the ABS controller and the logger - decodes the
+gateway's frames with cantools by their ICD names and prints them beside the
+simulator's truth. Everything the monitor saw is written to a log at the end.
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import sys
+import time
+
+import click
+
+from .common import make_config, wheel_option
+
+
+@click.command("demo")
+@click.option("--scenario", default="lock", show_default=True, help="Simulator scenario (see 'simulate --help').")
+@click.option("--duration", type=float, help="Seconds (default: the scenario's length).")
+@click.option("--out", default="demo.log", show_default=True, type=click.Path(dir_okay=False),
+              help="Log of every frame on the bus (inputs and outputs); format by suffix.")
+@wheel_option
+@click.option("--seed", type=int, default=1, show_default=True)
+def command(scenario, duration, out, wheels, seed):
+    """A braking manoeuvre of a few seconds, live, with the truth beside the gateway's outputs."""
+    cfg = make_config(None, wheels)
+    ok = asyncio.run(_demo(cfg, scenario, duration, out, seed))
+    sys.exit(0 if ok else 1)
+
+
+async def _demo(cfg, scenario, duration, out, seed) -> bool:
+    import can
+
+    from ..core import GatewayCore
+    from ..daemon import acceptance_filters, serve
+    from ..sim import generate_frames, make_scenario
+    from ..sim.ecu import send_frames_async, sensors_for
+
+    radius = next(iter(cfg.wheels.values())).radius
+    sc = make_scenario(scenario, duration, radius=radius)
+    frames = generate_frames(sc, sensors_for(cfg), seed=seed)
+    channel = f"demo-{os.getpid()}"
+    core = GatewayCore(cfg)
+    db = core.db
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    gw_bus = can.Bus(interface="virtual", channel=channel, can_filters=acceptance_filters(db))
+    mon_bus = can.Bus(interface="virtual", channel=channel)
+    seen: list[can.Message] = []
+    latest: dict[str, dict] = {}
+    out_ids = {m.frame_id: m for m in db.messages if m.senders == ["GATEWAY"]}
+
+    def monitor(msg):
+        seen.append(msg)
+        m = out_ids.get(msg.arbitration_id)
+        if m is not None:
+            latest[m.name] = m.decode(msg.data, decode_choices=False)
+
+    loop = asyncio.get_running_loop()
+    mon = can.Notifier(mon_bus, [monitor], loop=loop)
+    stop = asyncio.Event()
+    gw = asyncio.create_task(serve(core, gw_bus, stop))
+    tty = sys.stdout.isatty()
+    click.echo(f"demo: scenario '{scenario}', {sc.duration:g} s, {len(frames)} sensor frames on virtual channel {channel}")
+    start = time.monotonic()
+    ecus = asyncio.create_task(send_frames_async(ecu_bus, frames))
+    while not ecus.done():
+        await asyncio.sleep(0.25 if tty else 0.5)
+        _table(sc, latest, time.monotonic() - start, cfg, tty)
+    await asyncio.sleep(0.05)
+    stop.set()
+    code = await gw
+    mon.stop()
+    for b in (ecu_bus, gw_bus, mon_bus):
+        b.shutdown()
+    _table(sc, latest, sc.duration, cfg, False)
+    with can.Logger(out) as writer:
+        for m in seen:
+            m.channel = "vcan0"
+            writer.on_message_received(m)
+    c = core.counters()
+    click.echo(f"gateway: {c['received']} frames in, {sum(c['sent'].values())} out, rejected "
+               f"{sum(c['rejected'].values())}, lost {c['lost_input_frames']}; bus log -> {out}")
+    return code == 0
+
+
+def _table(sc, latest, t, cfg, redraw):
+    t = min(t, sc.duration)
+    lines = [f"t = {t:5.2f} s   vehicle {float(sc.vehicle_speed_at(t)):5.1f} m/s",
+             "wheel  speed rad/s (truth)   accel rad/s^2 (truth)   Q  locked  slip %"]
+    for w in cfg.wheels:
+        s = latest.get(f"WHEEL_SPEED_{w}", {})
+        a = latest.get(f"WHEEL_ACCEL_{w}", {})
+        lk = latest.get(f"WHEEL_LOCK_{w}", {})
+        _, wt, at = sc.wheels[w].at(t)
+        sp = s.get("Speed", math.nan)
+        slip = lk.get("Slip", -128)
+        lines.append(f"{w:5}  {sp:8.2f} ({float(wt):8.2f})   {a.get('Accel', math.nan):9.1f} ({float(at):9.1f})"
+                     f"   {s.get('Quality', '-')}  {'LOCK' if lk.get('Locked') else '  - '}   "
+                     f"{'n/a' if slip == -128 else slip}")
+    text = "\n".join(lines)
+    click.echo(("\x1b[H\x1b[2J" + text) if redraw else text + "\n")

@@ -1,0 +1,262 @@
+"""The gateway as a pure state machine: CAN frames in, CAN frames out, no I/O.
+
+Like can-isotp's protocol layer, ``GatewayCore`` never touches a bus or a
+clock. The asyncio daemon (``gateway.daemon``) and the offline replay
+(``gateway.replay``) both drive it with the same two calls:
+
+``on_message(msg)``
+    decode and process one received frame (its ``timestamp`` is the arrival
+    time), then return every output frame that has fallen due by that time;
+``on_time(now)``
+    return the outputs whose tick passed more than ``GRACE`` ago without any
+    frame arriving (the bus went quiet) - so outputs never stop, and a quiet
+    bus is reported as stale rather than by silence.
+
+Output ticks sit on a fixed grid (multiples of the period on the bus clock), so
+live and replayed runs on the same frames give the same outputs.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+
+from .codec import (WHEELS, EncoderFrame, InputDecoder, OutputEncoder, RefSpeedFrame, Rejected, SinCosFrame,
+                    load_dbc)
+from .config import GatewayConfig
+from .faults import Fault
+from .pipeline import WheelPipeline
+
+log = logging.getLogger("gateway")
+
+GRACE = 0.02          # s: a tick is emitted by the timer only after this long without frames
+LOCK_PERIOD = 0.1     # s, WHEEL_LOCK periodic repeat
+DIAG_PERIOD = 0.1     # s, WHEEL_DIAG
+STATUS_PERIOD = 1.0   # s, GATEWAY_STATUS
+REF_TIMEOUT = 0.1     # s: VEHICLE_REF older than this is not used
+MAX_CATCH_UP = 10.0   # s: longer silences (a pause in a log) skip ticks instead of filling them
+
+
+def frame_bits(dlc: int) -> int:
+    """Worst-case bits of a classic 11-bit frame incl. stuffing and interframe space."""
+    return 8 * dlc + 44 + (34 + 8 * dlc - 1) // 4 + 3
+
+
+@dataclass
+class Stats:
+    received: int = 0
+    accepted: int = 0
+    ignored: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    sent: Counter = field(default_factory=Counter)
+    skipped_ticks: int = 0
+
+
+class GatewayCore:
+    def __init__(self, config: GatewayConfig, db=None, calibration=None):
+        self.config = config
+        self.db = db or load_dbc(config.bus.dbc)
+        self.decoder = InputDecoder(self.db)
+        self.encoder = OutputEncoder(self.db)
+        cal = calibration or {}
+        self.wheels = {pos: WheelPipeline(spec, calibration=cal.get(pos)) for pos, spec in config.wheels.items()}
+        self.stats = Stats()
+        self.start: float | None = None
+        self._next_tick: dict[str, float] = {}
+        self._next_lock: dict[str, float] = {}
+        self._next_diag = self._next_status = None
+        self._ref: tuple[float, float | None] | None = None
+        self._period_bits = 0
+        self._period = Counter()
+        self._last_faults: dict[str, Fault] = {w: Fault.NONE for w in self.wheels}
+        self.last_outputs: dict[str, object] = {}
+        self._last_time = 0.0
+
+    # ------------------------------------------------------------ inputs
+    def on_message(self, msg: can.Message) -> list[can.Message]:
+        t = msg.timestamp
+        if self.start is None:
+            self._begin(t)
+        self._last_time = t
+        self.stats.received += 1
+        self._period["received"] += 1
+        self._period_bits += frame_bits(min(msg.dlc, 8))
+        r = self.decoder.decode(msg)
+        out: list[can.Message] = []
+        if r is None:
+            self.stats.ignored += 1
+        elif isinstance(r, Rejected):
+            self._reject(r.reason)
+        elif isinstance(r, RefSpeedFrame):
+            self.stats.accepted += 1
+            self._ref = (t, r.speed)
+        else:
+            pipe = self.wheels.get(r.wheel)
+            if pipe is None:
+                self._reject("unconfigured_wheel")
+            elif isinstance(r, SinCosFrame):
+                if not pipe.spec.has_sincos:
+                    self._reject("unconfigured_sensor")
+                else:
+                    self.stats.accepted += 1
+                    pipe.on_sincos(r)
+                    out += self._lock_event(pipe, t)
+            elif isinstance(r, EncoderFrame):
+                if not pipe.spec.has_encoder:
+                    self._reject("unconfigured_sensor")
+                else:
+                    self.stats.accepted += 1
+                    pipe.on_encoder(r)
+                    out += self._lock_event(pipe, t)
+        out += self._due(t, None)
+        return out
+
+    def on_time(self, now: float) -> list[can.Message]:
+        if self.start is None:
+            return []
+        return self._due(now - GRACE, GRACE)
+
+    def _reject(self, reason: str) -> None:
+        self.stats.rejected[reason] += 1
+        self._period["rejected"] += 1
+
+    def _begin(self, t: float) -> None:
+        self.start = t
+        for pos, pipe in self.wheels.items():
+            pipe.start_time = t
+            period = 1.0 / pipe.spec.output_rate
+            self._next_tick[pos] = (math.floor(t / period) + 1) * period
+            self._next_lock[pos] = (math.floor(t / LOCK_PERIOD) + 1) * LOCK_PERIOD
+        self._next_diag = (math.floor(t / DIAG_PERIOD) + 1) * DIAG_PERIOD
+        self._next_status = (math.floor(t / STATUS_PERIOD) + 1) * STATUS_PERIOD
+
+    # ------------------------------------------------------------ reference and lock
+    def reference_speed(self, now: float, exclude: str | None = None) -> float | None:
+        """VEHICLE_REF when fresh, else the fastest other wheel (the usual ABS reference while braking)."""
+        if self._ref is not None and now - self._ref[0] <= REF_TIMEOUT and self._ref[1] is not None:
+            return self._ref[1]
+        others = [p.linear_speed(now) for w, p in self.wheels.items() if w != exclude]
+        others = [v for v in others if v is not None]
+        return max(others) if others else None
+
+    def _lock_event(self, pipe: WheelPipeline, t: float) -> list[can.Message]:
+        if pipe.update_lock(t, self.reference_speed(t, exclude=pipe.position)):
+            log.info("%s %s at t=%.3f", pipe.position, "LOCKED" if pipe.lock.locked else "lock released", t)
+            return [self._lock_frame(pipe, t, t)]
+        return []
+
+    def _lock_frame(self, pipe, t_state, stamp):
+        self.stats.sent["WHEEL_LOCK"] += 1
+        return self.encoder.lock(pipe.position, stamp, pipe.lock.locked, pipe.lock.slip,
+                                 pipe.lock.locked_time_ms(t_state))
+
+    # ------------------------------------------------------------ periodic outputs
+    def _due(self, limit: float, stamp_delay: float | None) -> list[can.Message]:
+        """Every output with its tick <= limit, stamped at the tick + stamp_delay (timer) or at limit (frame)."""
+        events: list[tuple[float, int, object]] = []
+        for pos, pipe in self.wheels.items():
+            period = 1.0 / pipe.spec.output_rate
+            T = self._next_tick[pos]
+            if limit - T > MAX_CATCH_UP:
+                skipped = int((limit - T) / period)
+                self.stats.skipped_ticks += skipped
+                T += skipped * period
+            while T <= limit:
+                events.append((T, 0, pos))
+                T += period
+            self._next_tick[pos] = T
+            L = self._next_lock[pos]
+            if limit - L > MAX_CATCH_UP:
+                L += int((limit - L) / LOCK_PERIOD) * LOCK_PERIOD
+            while L <= limit:
+                events.append((L, 1, pos))
+                L += LOCK_PERIOD
+            self._next_lock[pos] = L
+        if limit - self._next_diag > MAX_CATCH_UP:
+            self._next_diag += int((limit - self._next_diag) / DIAG_PERIOD) * DIAG_PERIOD
+        while self._next_diag <= limit:
+            events.append((self._next_diag, 2, None))
+            self._next_diag += DIAG_PERIOD
+        if limit - self._next_status > MAX_CATCH_UP:
+            self._next_status += int((limit - self._next_status) / STATUS_PERIOD) * STATUS_PERIOD
+        while self._next_status <= limit:
+            events.append((self._next_status, 3, None))
+            self._next_status += STATUS_PERIOD
+        if not events:
+            return []
+        events.sort(key=lambda e: (e[0], e[1], str(e[2])))
+        out = []
+        for T, kind, pos in events:
+            stamp = T + stamp_delay if stamp_delay is not None else limit
+            if kind == 0:
+                out += self._speed_frames(self.wheels[pos], T, stamp)
+            elif kind == 1:
+                out.append(self._lock_frame(self.wheels[pos], T, stamp))
+            elif kind == 2:
+                out += self._diag_frames(T, stamp)
+            else:
+                out.append(self._status_frame(T, stamp))
+        return out
+
+    def _speed_frames(self, pipe: WheelPipeline, T: float, stamp: float) -> list[can.Message]:
+        o = pipe.output(T)
+        self.last_outputs[pipe.position] = o
+        ms, q = self.encoder.speed(pipe.position, stamp, o.speed, pipe.spec.radius, o.quality)
+        ma, _ = self.encoder.accel(pipe.position, stamp, o.accel, q)
+        self.stats.sent["WHEEL_SPEED"] += 1
+        self.stats.sent["WHEEL_ACCEL"] += 1
+        return [ms, ma]
+
+    def _diag_frames(self, T: float, stamp: float) -> list[can.Message]:
+        out = []
+        for pos, pipe in self.wheels.items():
+            code = pipe.faults.code(T)
+            if code != self._last_faults[pos]:
+                (log.warning if code else log.info)("%s fault %s -> %s at t=%.3f", pos,
+                                                      self._last_faults[pos].name, code.name, T)
+                self._last_faults[pos] = code
+            out.append(self.encoder.diag(pos, stamp, pipe.sensor_model(), int(code)))
+            self.stats.sent["WHEEL_DIAG"] += 1
+        return out
+
+    def _status_frame(self, T: float, stamp: float) -> can.Message:
+        faults = {pos: pipe.fault_class(T) for pos, pipe in self.wheels.items()}
+        lost = self.decoder.lost_frames
+        lost_period = lost - self._period.get("lost_mark", 0)
+        self._period["lost_mark"] = lost
+        msg = self.encoder.status(stamp, T - self.start, faults, self._period["received"],
+                                  self._period["rejected"], lost_period,
+                                  100.0 * self._period_bits / STATUS_PERIOD / 1e6)
+        self._period["received"] = self._period["rejected"] = 0
+        self._period_bits = 0
+        self.stats.sent["GATEWAY_STATUS"] += 1
+        return msg
+
+    def last_time(self) -> float:
+        """Bus time of the newest frame or tick seen."""
+        return self._last_time
+
+    def counters(self) -> dict:
+        """Every counter, for the log, GATEWAY_STATUS and tests."""
+        return {
+            "received": self.stats.received, "accepted": self.stats.accepted, "ignored": self.stats.ignored,
+            "rejected": dict(self.stats.rejected + self.decoder.rejected),
+            "lost_input_frames": self.decoder.lost_frames,
+            "sent": dict(self.stats.sent), "skipped_ticks": self.stats.skipped_ticks,
+            "saturated": sum(self.encoder.saturated.values()),
+            "wheels": {pos: dict(p.counters, faults_raised={f.name: n for f, n in p.faults.raised.items() if n})
+                       for pos, p in self.wheels.items()},
+        }
+
+
+def _next_due(core: GatewayCore) -> float | None:
+    """Earliest pending tick of any periodic output (bus clock), or None before the first frame."""
+    if core.start is None:
+        return None
+    return min([*core._next_tick.values(), *core._next_lock.values(), core._next_diag, core._next_status])
+
+
+GatewayCore.next_due = _next_due

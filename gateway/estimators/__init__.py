@@ -1,0 +1,48 @@
+"""Speed/acceleration estimators, chosen per wheel by name from one registry.
+
+``ESTIMATORS[name]`` is the class; ``make_estimator(name, **params)`` builds
+one with the wheel's parameters, passing only those the class accepts.
+"""
+from __future__ import annotations
+
+import inspect
+
+from .base import EncoderEstimator, Estimate, SinCosEstimator, run_streaming
+from .savgol import SavitzkyGolaySinCos
+from .tonewheel import MTMethod
+
+ESTIMATORS: dict[str, type] = {
+    "sg": SavitzkyGolaySinCos,
+    "mt": MTMethod,
+}
+
+#: default per sensor
+DEFAULT_SINCOS = "sg"
+DEFAULT_ENCODER = "mt"
+
+
+def register(cls: type) -> type:
+    """Class decorator: add an estimator to the registry under ``cls.name``."""
+    ESTIMATORS[cls.name] = cls
+    return cls
+
+
+def sensor_of(name: str) -> str:
+    """'sincos', 'encoder' or 'both' (fused) for a registered estimator name."""
+    try:
+        return ESTIMATORS[name].sensor
+    except KeyError:
+        raise ValueError(f"unknown estimator {name!r}; known: {', '.join(sorted(ESTIMATORS))}") from None
+
+
+def make_estimator(name: str, **params):
+    cls = ESTIMATORS.get(name)
+    if cls is None:
+        raise ValueError(f"unknown estimator {name!r}; known: {', '.join(sorted(ESTIMATORS))}")
+    accepted = inspect.signature(cls.__init__).parameters
+    return cls(**{k: v for k, v in params.items() if k in accepted})
+
+
+__all__ = ["ESTIMATORS", "DEFAULT_SINCOS", "DEFAULT_ENCODER", "Estimate", "SinCosEstimator",
+           "EncoderEstimator", "make_estimator", "register", "sensor_of", "run_streaming",
+           "SavitzkyGolaySinCos", "MTMethod"]

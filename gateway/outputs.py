@@ -1,0 +1,72 @@
+"""Reading the gateway's own output frames back (for tests, benchmarks, analysis and the demo).
+
+Decoded with cantools by the ICD's message and signal names, exactly as a
+consumer would; "NotAvailable" patterns become NaN.
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+
+from .codec import WHEELS, load_dbc
+
+
+def decode_outputs(frames, db=None) -> dict[str, dict[str, np.ndarray]]:
+    """Per wheel: arrays ``t``, ``speed``, ``linear``, ``quality``, ``accel``, ``accel_quality``;
+    ``lock_t``, ``locked``, ``slip``, ``locked_time``; ``diag_t``, ``fault``. Frames of other nodes are skipped."""
+    db = db or load_dbc()
+    by_id = {}
+    for w in WHEELS:
+        for kind in ("SPEED", "ACCEL", "LOCK", "DIAG"):
+            m = db.get_message_by_name(f"WHEEL_{kind}_{w}")
+            by_id[m.frame_id] = (kind, w, m)
+    cols = {w: defaultdict(list) for w in WHEELS}
+    for msg in frames:
+        entry = by_id.get(msg.arbitration_id)
+        if entry is None or msg.is_error_frame or msg.is_remote_frame:
+            continue
+        kind, w, m = entry
+        d = m.decode(bytes(msg.data), decode_choices=True)
+        c = cols[w]
+        if kind == "SPEED":
+            c["t"].append(msg.timestamp)
+            c["speed"].append(_num(d["Speed"]))
+            c["linear"].append(_num(d["LinearSpeed"]))
+            c["quality"].append(_num(d["Quality"]))
+        elif kind == "ACCEL":
+            c["accel_t"].append(msg.timestamp)
+            c["accel"].append(_num(d["Accel"]))
+            c["accel_quality"].append(_num(d["Quality"]))
+        elif kind == "LOCK":
+            c["lock_t"].append(msg.timestamp)
+            c["locked"].append(_num(d["Locked"]))
+            c["slip"].append(_num(d["Slip"]))
+            c["locked_time"].append(_num(d["LockedTime"]))
+        else:
+            c["diag_t"].append(msg.timestamp)
+            c["fault"].append(_num(d["FaultCode"]))
+            c["amplitude"].append(_num(d["Amplitude"]))
+    return {w: {k: np.asarray(v, float) for k, v in c.items()} for w, c in cols.items() if c}
+
+
+def _num(v) -> float:
+    """cantools value -> float; a named 'NotAvailable' choice -> NaN, other named choices -> their raw value."""
+    if isinstance(v, (int, float)):
+        return float(v)
+    if str(v) == "NotAvailable":
+        return math.nan
+    return float(v.value)
+
+
+def rmse_against_truth(t, value, truth_fn, delay: float, mask=None) -> float:
+    """RMSE of ``value`` against ``truth_fn(t - delay)`` over finite samples (and ``mask``)."""
+    t, value = np.asarray(t), np.asarray(value)
+    ok = np.isfinite(value)
+    if mask is not None:
+        ok &= mask
+    if not ok.any():
+        return math.nan
+    err = value[ok] - truth_fn(t[ok] - delay)
+    return float(np.sqrt(np.mean(err * err)))
