@@ -73,6 +73,8 @@ class WheelPipeline:
                                      sample_rate=SINCOS_RATE, periods=spec.periods) if spec.has_sincos else None
         self.encoder = make_estimator(spec.primary if kind == "encoder" else DEFAULT_ENCODER,
                                       ppr=spec.ppr) if spec.has_encoder else None
+        if self.encoder is not None and hasattr(calibration, "wrap_encoder"):
+            self.encoder = calibration.wrap_encoder(self.encoder)   # e.g. per-tooth angle corrections
         self.lock = LockDetector(spec.lock_thresholds)
         self.faults = FaultLatch()
         self.sc_clock, self.enc_clock = _ClockOffset(), _ClockOffset()

@@ -18,7 +18,10 @@ from .common import make_config, wheel_option
 @click.option("--interface", help="Send live on this python-can interface instead of writing a log.")
 @click.option("--channel", help="Channel for --interface.")
 @click.option("--as-fast-as-possible", "afap", is_flag=True, help="Live: do not pace in real time.")
-def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, channel, afap):
+@click.option("--effect", "effects", multiple=True, metavar="[POS.]SENSOR.FIELD=VALUE",
+              help="Sensor imperfection, e.g. sincos.offset_sin=0.05, FL.encoder.eccentricity=0.002, "
+                   "sincos_drift_ppm=80. Fields: see gateway/sim/sensors.py. Repeatable.")
+def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, channel, afap, effects):
     """Generate the frames of the simulated sensor ECUs for a scenario."""
     from ..sim import generate_frames, make_scenario, send_frames, write_log
     from ..sim.ecu import sensors_for
@@ -27,7 +30,18 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
     cfg = make_config(None, wheels)
     radius = next(iter(cfg.wheels.values())).radius if cfg.wheels else 0.30
     sc = make_scenario(scenario, duration, radius=radius, speed=speed)
-    frames = generate_frames(sc, sensors_for(cfg), seed=seed, vehicle_ref=not no_ref)
+    parsed = {}
+    for e in effects:
+        key, eq, value = e.partition("=")
+        try:
+            parsed[key.strip()] = float(value)
+        except ValueError:
+            raise click.UsageError(f"--effect {e!r}: expected KEY=NUMBER") from None
+    try:
+        sensors = sensors_for(cfg, parsed)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    frames = generate_frames(sc, sensors, seed=seed, vehicle_ref=not no_ref)
     if out:
         write_log(out, frames, channel=channel or "can0")
         click.echo(f"{len(frames)} frames, {sc.duration:g} s of '{scenario}' -> {out}")

@@ -132,13 +132,36 @@ def send_frames(bus: can.BusABC, frames, realtime: bool = True, stop=None) -> in
     return sent
 
 
-def sensors_for(config) -> dict[str, WheelSensors]:
-    """Simulated sensors matching a gateway configuration (sensors fitted, periods, ppr)."""
+def sensors_for(config, effects: dict[str, float] | None = None) -> dict[str, WheelSensors]:
+    """Simulated sensors matching a gateway configuration (sensors fitted, periods, ppr).
+
+    ``effects`` sets sensor-model fields, ``[POS.]sincos.FIELD``, ``[POS.]encoder.FIELD`` or
+    ``[POS.]sincos_drift_ppm`` / ``encoder_drift_ppm`` (no POS: every wheel), e.g.
+    ``{"sincos.offset_sin": 0.05, "FL.encoder.eccentricity": 0.002}``."""
     out = {}
     for pos, spec in config.wheels.items():
         out[pos] = WheelSensors(
             sincos=SinCosSensor(periods=spec.periods) if spec.has_sincos else None,
             encoder=ToneWheel(ppr=spec.ppr) if spec.has_encoder else None)
+    for key, value in (effects or {}).items():
+        parts = key.split(".")
+        targets = [parts.pop(0)] if parts[0] in ("FL", "FR", "RL", "RR") else list(out)
+        for pos in targets:
+            ws = out.get(pos)
+            if ws is None:
+                raise ValueError(f"effect {key!r}: wheel {pos} is not simulated")
+            if len(parts) == 1 and hasattr(ws, parts[0]) and parts[0].endswith("_ppm"):
+                setattr(ws, parts[0], float(value))
+            elif len(parts) == 2 and parts[0] in ("sincos", "encoder"):
+                model = getattr(ws, parts[0])
+                if model is None:
+                    raise ValueError(f"effect {key!r}: wheel {pos} has no {parts[0]} sensor")
+                if not hasattr(model, parts[1]):
+                    raise ValueError(f"effect {key!r}: {type(model).__name__} has no field {parts[1]!r}")
+                setattr(model, parts[1], type(getattr(model, parts[1]))(value))
+            else:
+                raise ValueError(f"effect {key!r}: expected [POS.]sincos.FIELD, [POS.]encoder.FIELD or "
+                                 f"[POS.]sincos_drift_ppm / encoder_drift_ppm")
     return out
 
 
