@@ -124,8 +124,10 @@ class InputDecoder:
         self.rejected[reason] += 1
         return Rejected(reason, wheel)
 
-    def decode(self, msg: can.Message):
-        """Typed frame, ``Rejected`` (counted by reason) or None for a foreign frame outside the input range."""
+    def decode(self, msg: can.Message, t: float | None = None):
+        """Typed frame, ``Rejected`` (counted by reason) or None for a foreign frame outside the input range.
+
+        ``t`` overrides the arrival time (default ``msg.timestamp``)."""
         if msg.is_error_frame:
             return self._reject("error_frame")
         aid = msg.arbitration_id
@@ -141,7 +143,7 @@ class InputDecoder:
             return self._reject("fd_frame")
         if msg.dlc != 8 or len(msg.data) != 8:
             return self._reject("wrong_dlc")
-        t = msg.timestamp
+        t = msg.timestamp if t is None else t
         if not math.isfinite(t):
             return self._reject("bad_timestamp")
         data = bytes(msg.data)

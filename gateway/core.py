@@ -77,14 +77,20 @@ class GatewayCore:
 
     # ------------------------------------------------------------ inputs
     def on_message(self, msg: can.Message) -> list[can.Message]:
-        t = msg.timestamp
+        # Arrival times are used at 1 us resolution, the resolution of candump logs, so that a live
+        # run and the replay of its own log take the same decisions at every tick boundary.
+        t = round(msg.timestamp, 6)
+        if not math.isfinite(t):
+            self.stats.received += 1
+            self._reject("bad_timestamp")
+            return []
         if self.start is None:
             self._begin(t)
         self._last_time = t
         self.stats.received += 1
         self._period["received"] += 1
         self._period_bits += frame_bits(min(msg.dlc, 8))
-        r = self.decoder.decode(msg)
+        r = self.decoder.decode(msg, t)
         out: list[can.Message] = []
         if r is None:
             self.stats.ignored += 1
@@ -115,9 +121,9 @@ class GatewayCore:
         return out
 
     def on_time(self, now: float) -> list[can.Message]:
-        if self.start is None:
+        if self.start is None or not math.isfinite(now):
             return []
-        return self._due(now - GRACE, GRACE)
+        return self._due(round(now, 6) - GRACE, GRACE)
 
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] += 1

@@ -1,0 +1,21 @@
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED = Path(os.environ.get("GATEWAY_SHARED", ROOT.parent / "shared"))
+
+
+@pytest.fixture(scope="session")
+def db():
+    from gateway.codec import load_dbc
+    return load_dbc()
+
+
+@pytest.fixture(scope="session")
+def icd_text():
+    p = SHARED / "ICD.md"
+    if not p.exists():
+        pytest.skip(f"ICD not found at {p} (set GATEWAY_SHARED)")
+    return p.read_text()

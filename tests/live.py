@@ -1,0 +1,59 @@
+"""Helpers to run the simulated ECUs and the daemon as separate asyncio tasks on python-can's virtual bus."""
+import asyncio
+import os
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from gateway.config import GatewayConfig
+from gateway.core import GatewayCore
+from gateway.daemon import acceptance_filters, serve
+from gateway.sim import generate_frames, make_scenario
+from gateway.sim.ecu import send_frames_async, sensors_for
+
+
+@dataclass
+class LiveRun:
+    scenario: object
+    core: GatewayCore
+    gateway_inputs: list = field(default_factory=list)   # what the daemon received, as it received it
+    gateway_outputs: list = field(default_factory=list)  # what it sent
+    monitor: list = field(default_factory=list)          # what an independent node on the bus saw
+    wall_at_first_frame: float = 0.0
+    t_first: float = 0.0
+    exit_code: int = -1
+
+    def wall(self, sim_t):
+        """Bus (wall-clock) time of a simulator instant."""
+        return self.wall_at_first_frame + (sim_t - self.t_first)
+
+
+async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=None, effects=None, tail=0.1):
+    cfg = config or GatewayConfig()
+    sc = make_scenario(scenario, duration, radius=next(iter(cfg.wheels.values())).radius)
+    frames = frames if frames is not None else generate_frames(sc, sensors_for(cfg, effects), seed=seed)
+    channel = f"test-{os.getpid()}-{time.monotonic_ns()}"
+    core = GatewayCore(cfg)
+    run = LiveRun(sc, core, t_first=frames[0].timestamp)
+    ecu = can.Bus(interface="virtual", channel=channel)
+    gw = can.Bus(interface="virtual", channel=channel, can_filters=acceptance_filters(core.db))
+    mon = can.Bus(interface="virtual", channel=channel)
+    loop = asyncio.get_running_loop()
+    notifier = can.Notifier(mon, [run.monitor.append], loop=loop)
+
+    def recorder(m):
+        (run.gateway_outputs if m.is_rx is False else run.gateway_inputs).append(m)
+
+    stop = asyncio.Event()
+    daemon = asyncio.create_task(serve(core, gw, stop, recorder=recorder))
+    await asyncio.sleep(0.05)
+    run.wall_at_first_frame = time.time()
+    await send_frames_async(ecu, frames)
+    await asyncio.sleep(tail)
+    stop.set()
+    run.exit_code = await daemon
+    notifier.stop()
+    for b in (ecu, gw, mon):
+        b.shutdown()
+    return run

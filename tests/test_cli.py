@@ -1,0 +1,80 @@
+"""The CLI as a user runs it: simulate -> replay gives decodable outputs that match the truth, and the
+replay of a live run's own input log reproduces the live outputs exactly."""
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from gateway.codec import load_dbc
+from gateway.outputs import decode_outputs
+from gateway.sim import make_scenario
+
+from .live import run_live
+
+DB = load_dbc()
+CLI = [str(Path(sys.executable).parent / "can-gateway")]
+
+
+def cli(*args, check=True):
+    p = subprocess.run(CLI + [str(a) for a in args], capture_output=True, text=True, timeout=300)
+    if check and p.returncode:
+        raise AssertionError(f"can-gateway {' '.join(map(str, args))} -> {p.returncode}\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.mark.parametrize("scenario,bound", [("constant", 0.5), ("linear", 1.0)])
+def test_simulate_then_replay_matches_truth(tmp_path, scenario, bound):
+    log, out = tmp_path / "in.log", tmp_path / "out.log"
+    cli("simulate", "--scenario", scenario, "--out", log, "--seed", 7)
+    assert log.read_text().startswith("(")  # candump -L format
+    cli("replay", log, "--out", out)
+    dec = decode_outputs(can.LogReader(str(out)), DB)
+    sc = make_scenario(scenario)
+    for w, c in dec.items():
+        valid = c["quality"] == 0
+        assert valid.sum() >= 0.9 * len(c["t"])
+        err = c["speed"][valid] - sc.wheels[w].at(c["t"][valid] - 0.005)[1]
+        assert np.sqrt(np.mean(err ** 2)) < bound, w
+        assert len(c["lock_t"]) >= 5 and not np.any(c["locked"] == 1)
+        assert np.all(np.isfinite(c["accel"][c["accel_quality"] == 0]))
+
+
+def test_replay_of_the_abs_braking_locks_and_reports_it(tmp_path):
+    log, out = tmp_path / "abs.blf", tmp_path / "abs_out.csv"   # other python-can formats by suffix (ASC would store relative times)
+    cli("simulate", "--scenario", "abs", "--out", log)
+    cli("replay", log, "--out", out)
+    dec = decode_outputs(can.LogReader(str(out)), DB)
+    sc = make_scenario("abs")
+    for w in dec:
+        locked = dec[w]["lock_t"][dec[w]["locked"] == 1]
+        assert len(locked) and locked[0] >= sc.lock_time[w] - 0.005 and locked[0] - sc.lock_time[w] < 0.03
+
+
+async def test_replay_reproduces_the_live_run(tmp_path):
+    run = await run_live("abs", duration=2.0, seed=9)
+    log = tmp_path / "live_inputs.log"
+    with can.Logger(str(log)) as w:
+        for m in run.gateway_inputs:
+            m.channel = "vcan0"
+            w.on_message_received(m)
+    out = tmp_path / "replayed.log"
+    cli("replay", log, "--out", out)
+    replayed = list(can.LogReader(str(out)))
+    last_input = round(run.gateway_inputs[-1].timestamp, 6)
+    live = [m for m in run.gateway_outputs if m.timestamp <= last_input]
+    assert len(live) > 700
+    key = lambda m: (m.arbitration_id, bytes(m.data))
+    assert [key(m) for m in replayed[:len(live)]] == [key(m) for m in live]
+
+
+def test_bad_wheel_spec_is_a_clear_error(tmp_path):
+    p = cli("replay", tmp_path / "x.log", "--out", tmp_path / "y.log", check=False)
+    assert p.returncode == 2
+    (tmp_path / "x.log").write_text("")
+    p = cli("replay", tmp_path / "x.log", "--out", tmp_path / "y.log", "--wheel", "FL:ppr=zero", check=False)
+    assert p.returncode == 2 and "ppr = 'zero'" in p.stderr and "integer" in p.stderr
+    p = cli("replay", tmp_path / "x.log", "--out", tmp_path / "y.log", "--wheel", "XX", check=False)
+    assert p.returncode == 2 and "'XX'" in p.stderr

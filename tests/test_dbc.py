@@ -1,0 +1,145 @@
+"""The DBC implements ../shared/ICD.md: names, units, scaling, ranges, DLC, ids, one input filter, bus load."""
+import re
+
+import pytest
+
+WHEELS = ("FL", "FR", "RL", "RR")
+
+
+def _input_tables(icd):
+    """{message: {signal: (unit, type text)}} from the ICD's input tables."""
+    out = {}
+    for m in re.finditer(r"### `(\w+?)(?:_<W>)?`.*?\n\n(\|.*?)(?:\n\n|\Z)", icd, re.S):
+        name, table = m.group(1), m.group(2)
+        rows, previous = {}, None
+        for line in table.splitlines()[2:]:
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            typ = previous if cells[2] == "same" else cells[2]   # "Sin1, Cos1: same" as the row above
+            previous = typ
+            for sig in re.findall(r"`(\w+)`", cells[0]):
+                rows[sig] = (cells[1], typ)
+        out[name] = rows
+    return out
+
+
+def _output_rows(icd):
+    """{message: [(signal, unit, signed?, bits, scale)]} from the ICD's output table."""
+    out = {}
+    for line in icd.split("## Outputs")[1].split("## Constraints")[0].splitlines():
+        m = re.match(r"\| `(\w+?)(?:_<W>)?` \| (.*?) \| (.*?) \|$", line)
+        if not m:
+            continue
+        sigs = []
+        for s in re.finditer(r"`(\w+)` ([\w/^%]+ )?\((?:((?:un)?signed) )?(\d+) bit(?:, ([\d.]+) )?", m.group(2)):
+            unit = s.group(2).strip() if s.group(2) else None
+            sigs.append((s.group(1), unit, s.group(3) == "signed", int(s.group(4)),
+                         float(s.group(5)) if s.group(5) else 1.0))
+        out[m.group(1)] = (sigs, m.group(2))
+    return out
+
+
+def test_every_icd_message_exists_per_wheel(db, icd_text):
+    names = {m.name for m in db.messages}
+    for base in ("SINCOS", "ENC", "WHEEL_SPEED", "WHEEL_ACCEL", "WHEEL_LOCK", "WHEEL_DIAG"):
+        assert f"`{base}_<W>`" in icd_text
+        for w in WHEELS:
+            assert f"{base}_{w}" in names
+    assert {"VEHICLE_REF", "GATEWAY_STATUS"} <= names
+
+
+def test_input_signals_match_icd(db, icd_text):
+    tables = _input_tables(icd_text)
+    assert set(tables) == {"SINCOS", "ENC", "VEHICLE_REF"}
+    for base, rows in tables.items():
+        for w in WHEELS if base != "VEHICLE_REF" else (None,):
+            msg = db.get_message_by_name(base if w is None else f"{base}_{w}")
+            assert {s.name for s in msg.signals} == set(rows), msg.name
+            for sig_name, (unit, typ) in rows.items():
+                s = msg.get_signal_by_name(sig_name)
+                assert (s.unit or "-") == unit, (msg.name, sig_name)
+                bits = int(re.search(r"(\d+) bit", typ).group(1))
+                assert s.length == bits, (msg.name, sig_name)
+                assert s.is_signed == ("signed" in typ and "unsigned" not in typ)
+                res = re.search(r"([\d.]+) (?:V|m/s)/bit", typ)
+                if res:
+                    assert s.scale == pytest.approx(float(res.group(1)))
+                rng = re.search(r"(-?[\d.]+) \.\. \+?([\d.]+)", typ)
+                if rng:
+                    assert s.minimum == pytest.approx(float(rng.group(1)))
+                    assert s.maximum == pytest.approx(float(rng.group(2)))
+
+
+def test_output_signals_match_icd(db, icd_text):
+    rows = _output_rows(icd_text)
+    assert {"WHEEL_SPEED", "WHEEL_ACCEL", "WHEEL_LOCK", "WHEEL_DIAG", "GATEWAY_STATUS"} <= set(rows)
+    speed_sigs, _ = rows["WHEEL_SPEED"]
+    expect = {name: (unit, signed, bits, scale) for name, unit, signed, bits, scale in speed_sigs}
+    for base in ("WHEEL_SPEED", "WHEEL_ACCEL", "WHEEL_LOCK"):
+        sigs, text = rows[base]
+        for name, unit, signed, bits, scale in sigs:
+            expect.setdefault(name, (unit, signed, bits, scale))
+        names = set(re.findall(r"`(\w+)`", text))
+        for w in WHEELS:
+            msg = db.get_message_by_name(f"{base}_{w}")
+            assert {s.name for s in msg.signals} == names, msg.name
+            for n in names:
+                unit, signed, bits, scale = expect[n]
+                s = msg.get_signal_by_name(n)
+                assert s.length == bits and s.is_signed == signed, (msg.name, n)
+                assert s.scale == pytest.approx(scale), (msg.name, n)
+                if unit and unit not in ("-",):
+                    assert s.unit == unit, (msg.name, n)
+
+
+def test_quality_and_not_available_patterns(db):
+    q = db.get_message_by_name("WHEEL_SPEED_FL").get_signal_by_name("Quality")
+    assert {int(k): str(v) for k, v in q.choices.items()} == {0: "Valid", 1: "Degraded", 2: "Invalid",
+                                                              3: "Initialising"}
+    slip = db.get_message_by_name("WHEEL_LOCK_FL").get_signal_by_name("Slip")
+    assert str(slip.choices[-128]) == "NotAvailable"  # 0x80 = not available (ICD)
+    ref = db.get_message_by_name("VEHICLE_REF").get_signal_by_name("RefSpeed")
+    assert str(ref.choices[0xFFFF]) == "NotAvailable"
+
+
+def test_classic_can_constraints(db):
+    for m in db.messages:
+        assert m.length == 8, m.name
+        assert not m.is_extended_frame and m.frame_id <= 0x7FF, m.name
+        assert not getattr(m, "is_fd", False)
+
+
+def test_one_acceptance_filter_admits_exactly_the_input_range(db):
+    from gateway.codec import INPUT_ID_BASE, INPUT_ID_MASK
+    inputs = [m for m in db.messages if m.name.startswith(("SINCOS_", "ENC_", "VEHICLE_REF"))]
+    outputs = [m for m in db.messages if m not in inputs]
+    assert all(m.frame_id & INPUT_ID_MASK == INPUT_ID_BASE for m in inputs)
+    assert not any(m.frame_id & INPUT_ID_MASK == INPUT_ID_BASE for m in outputs)
+    # priorities on purpose: every input outranks every output; lock outranks speed outranks accel
+    assert max(m.frame_id for m in inputs) < min(m.frame_id for m in outputs)
+    ids = {m.name: m.frame_id for m in db.messages}
+    assert ids["WHEEL_LOCK_RR"] < ids["WHEEL_SPEED_FL"] < ids["WHEEL_ACCEL_FL"] < ids["WHEEL_DIAG_FL"]
+
+
+def test_bus_load_comment_states_the_figure_and_is_under_60_percent(db):
+    import gateway.codec  # noqa: F401
+    text = open(gateway.codec.default_dbc_path()).read()
+    m = re.search(r'CM_ "(.*?)";', text, re.S)
+    assert m, "network comment missing"
+    load = re.search(r"= ([\d.]+) % of 1 Mbit/s", m.group(1))
+    assert load and float(load.group(1)) < 60.0
+    # recompute from the cycle times in the DBC itself
+    total = 0.0
+    for msg in db.messages:
+        if msg.cycle_time:
+            total += 1000.0 / msg.cycle_time * 135
+    assert total / 1e6 * 100 == pytest.approx(float(load.group(1)), abs=0.2)
+
+
+def test_cycle_times_match_icd_rates(db):
+    expected = {"SINCOS": 2, "ENC": 5, "WHEEL_SPEED": 10, "WHEEL_ACCEL": 10, "WHEEL_LOCK": 100,
+                "WHEEL_DIAG": 100}
+    for base, ms in expected.items():
+        for w in WHEELS:
+            assert db.get_message_by_name(f"{base}_{w}").cycle_time == ms
+    assert db.get_message_by_name("VEHICLE_REF").cycle_time == 10
+    assert db.get_message_by_name("GATEWAY_STATUS").cycle_time == 1000

@@ -1,0 +1,69 @@
+"""End to end on python-can's virtual bus: simulated ECUs and the daemon as separate asyncio tasks,
+outputs decoded with cantools by ICD names (by an independent node on the bus) and compared with the truth."""
+import numpy as np
+import pytest
+
+from gateway.codec import load_dbc
+from gateway.outputs import decode_outputs
+
+from .live import run_live
+
+DB = load_dbc()
+
+
+@pytest.fixture(scope="module")
+async def lock_run():
+    return await run_live("lock", seed=4)
+
+
+async def test_outputs_track_the_truth(lock_run):
+    run = lock_run
+    assert run.exit_code == 0
+    out = decode_outputs(run.monitor, DB)
+    assert set(out) == {"FL", "FR", "RL", "RR"}
+    for w, c in out.items():
+        valid = c["quality"] == 0
+        assert valid.mean() > 0.9, w
+        # truth at the instant each output describes: output time minus the SG's declared 5 ms
+        sim_t = c["t"][valid] - run.wall_at_first_frame + run.t_first - 0.005
+        true = run.scenario.wheels[w].at(sim_t)[1]
+        err = c["speed"][valid] - true
+        assert np.sqrt(np.mean(err ** 2)) < 1.0, w
+        assert np.all(np.isfinite(c["speed"][valid]))
+
+
+async def test_output_rates_match_the_icd(lock_run):
+    out = decode_outputs(lock_run.monitor, DB)
+    c = out["FR"]
+    dt = np.diff(c["t"])
+    assert np.median(dt) == pytest.approx(0.01, abs=0.001)     # 100 Hz default
+    lt = np.diff(c["lock_t"])
+    assert np.median(lt) == pytest.approx(0.1, abs=0.01)        # every 100 ms
+    assert np.median(np.diff(c["diag_t"])) == pytest.approx(0.1, abs=0.01)
+
+
+async def test_lock_detected_within_30_ms_and_no_false_lock_before(lock_run):
+    run = lock_run
+    out = decode_outputs(run.monitor, DB)
+    fl = out["FL"]
+    t_lock = run.wall(run.scenario.lock_time["FL"])
+    locked_t = fl["lock_t"][fl["locked"] == 1]
+    assert len(locked_t), "lock never reported"
+    assert locked_t[0] >= t_lock - 0.005, "lock reported before the wheel locked"
+    assert locked_t[0] - t_lock < 0.030
+    for w in ("FR", "RL", "RR"):
+        assert not np.any(out[w]["locked"] == 1), w
+    # Slip of the locked wheel says -100 %, LockedTime grows
+    after = fl["lock_t"] > locked_t[0] + 0.2
+    assert np.all(fl["slip"][after] <= -95)
+    assert np.all(np.diff(fl["locked_time"][after]) >= 0)
+
+
+async def test_every_output_is_accounted_for(lock_run):
+    run = lock_run
+    c = run.core.counters()
+    assert c["lost_input_frames"] == 0 and not c["rejected"]
+    assert c["received"] == len(run.gateway_inputs)
+    sent_ids = {m.arbitration_id for m in run.gateway_outputs}
+    seen = [m for m in run.monitor if m.arbitration_id in sent_ids]
+    assert len(seen) == len(run.gateway_outputs) == sum(c["sent"].values())
