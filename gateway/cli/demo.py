@@ -58,7 +58,8 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
         seen.append(msg)
         m = out_ids.get(msg.arbitration_id)
         if m is not None:
-            latest[m.name] = m.decode(msg.data, decode_choices=False)
+            latest[m.name] = {k: (math.nan if str(v) == "NotAvailable" else float(getattr(v, "value", v)))
+                              for k, v in m.decode(msg.data).items()}
 
     loop = asyncio.get_running_loop()
     mon = can.Notifier(mon_bus, [monitor], loop=loop)
@@ -71,13 +72,13 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     while not ecus.done():
         await asyncio.sleep(0.25 if tty else 0.5)
         _table(sc, latest, time.monotonic() - start, cfg, tty)
-    await asyncio.sleep(0.05)
+    await asyncio.sleep(0.02)
+    _table(sc, latest, sc.duration, cfg, False)
     stop.set()
     code = await gw
     mon.stop()
     for b in (ecu_bus, gw_bus, mon_bus):
         b.shutdown()
-    _table(sc, latest, sc.duration, cfg, False)
     with can.Logger(out) as writer:
         for m in seen:
             m.channel = "vcan0"
@@ -98,9 +99,9 @@ def _table(sc, latest, t, cfg, redraw):
         lk = latest.get(f"WHEEL_LOCK_{w}", {})
         _, wt, at = sc.wheels[w].at(t)
         sp = s.get("Speed", math.nan)
-        slip = lk.get("Slip", -128)
+        slip = lk.get("Slip", math.nan)
         lines.append(f"{w:5}  {sp:8.2f} ({float(wt):8.2f})   {a.get('Accel', math.nan):9.1f} ({float(at):9.1f})"
-                     f"   {s.get('Quality', '-')}  {'LOCK' if lk.get('Locked') else '  - '}   "
-                     f"{'n/a' if slip == -128 else slip}")
+                     f"   {int(s['Quality']) if 'Quality' in s else '-'}  {'LOCK' if lk.get('Locked') else '  - '}   "
+                     f"{'n/a' if math.isnan(slip) else int(slip)}")
     text = "\n".join(lines)
     click.echo(("\x1b[H\x1b[2J" + text) if redraw else text + "\n")
