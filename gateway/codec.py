@@ -112,6 +112,7 @@ class InputDecoder:
         self._enc_state = {w: _EncUnwrap() for w in WHEELS}
         self._ref_counter = None
         self.rejected: Counter[str] = Counter()
+        self.flagged: Counter[str] = Counter()
         self.accepted = 0
         self.ignored = 0          # frames of other nodes outside the gateway's input range
         self.lost_frames = 0      # inferred from counter gaps
@@ -178,7 +179,7 @@ class InputDecoder:
         st.index, st.t = index, t
         status = int(s["Status"])
         if status & ~0x03:
-            self.rejected["status_reserved_bits"] += 1   # flagged, frame still used
+            self.flagged["status_reserved_bits"] += 1   # the frame is still used, the oddity counted
         if gap:
             self.lost_frames += gap // 2
         self.accepted += 1

@@ -249,7 +249,8 @@ class GatewayCore:
         """Every counter, for the log, GATEWAY_STATUS and tests."""
         return {
             "received": self.stats.received, "accepted": self.stats.accepted, "ignored": self.stats.ignored,
-            "rejected": dict(self.stats.rejected + self.decoder.rejected),
+            "rejected": dict(self.stats.rejected),
+            "flagged": dict(self.decoder.flagged),
             "lost_input_frames": self.decoder.lost_frames,
             "sent": dict(self.stats.sent), "skipped_ticks": self.stats.skipped_ticks,
             "saturated": sum(self.encoder.saturated.values()),

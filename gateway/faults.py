@@ -24,7 +24,8 @@ class Fault(IntEnum):
     SUPPLY_FAULT = 6          # ECU reports its supply out of range (Status bit 1)
     IMPLAUSIBLE_ENCODER = 7   # edges faster than 500 rad/s, or ECU time going backwards
     ESTIMATOR_DIVERGENCE = 8  # non-finite or |speed| > 500 rad/s or |accel| > 20000 rad/s^2
-    SENSOR_DISAGREEMENT = 9   # Sin-Cos and encoder differ by > max(2 rad/s, 10 %) for 50 ms
+    SENSOR_DISAGREEMENT = 9   # Sin-Cos and encoder differ by > max(2 rad/s, 10 %) for 50 ms (compared
+                              # only while the encoder updates within 20 ms, i.e. above ~7 rad/s at 48 ppr)
 
 
 #: faults that make the output invalid (Quality 2); every other active fault degrades it (Quality 1)
@@ -41,6 +42,7 @@ RADIUS_BAND = (3.0, 5.6)
 MAX_PLAUSIBLE_SPEED = 500.0
 MAX_PLAUSIBLE_ACCEL = 20000.0
 DISAGREE_ABS, DISAGREE_REL, DISAGREE_TIME = 2.0, 0.10, 0.05
+DISAGREE_MAX_LAG = 0.02  # s: compared only when both values describe instants this close (encoder fast enough)
 
 
 @dataclass

@@ -20,7 +20,7 @@ import numpy as np
 from .codec import QUALITY_DEGRADED, QUALITY_INITIALISING, QUALITY_INVALID, QUALITY_VALID, SINCOS_RATE
 from .config import WheelSpec
 from .estimators import DEFAULT_ENCODER, DEFAULT_SINCOS, Estimate, make_estimator, sensor_of
-from .faults import (DISAGREE_ABS, DISAGREE_REL, DISAGREE_TIME, INVALIDATING, LOS_RADIUS,
+from .faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, INVALIDATING, LOS_RADIUS,
                      MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND, Fault, FaultLatch)
 from .lock import LockDetector
 from .sincos_model import fit_sincos_ellipse
@@ -85,6 +85,7 @@ class WheelPipeline:
         self.start_time = start_time
         self._diag = deque(maxlen=DIAG_WINDOW)
         self._disagree_since = None
+        self._disagree_n, self._disagree_last = 0, None
         self._prev_enc = None
         self.counters = {"sincos_frames": 0, "encoder_frames": 0, "estimates": 0, "restarts": 0,
                          "bridged_gaps": 0, "implausible_encoder_frames": 0}
@@ -131,7 +132,11 @@ class WheelPipeline:
                 self.faults.raise_(Fault.LOSS_OF_SIGNAL, t)
             elif not RADIUS_BAND[0] <= e.radius <= RADIUS_BAND[1]:
                 self.faults.raise_(Fault.DEGRADED_SIGNAL, t)
-            self._check_divergence(e, t)
+            if self._check_divergence(e, t):
+                # recovery rule: a diverged estimator restarts from fresh samples (its state is not trusted)
+                self.sincos.reset()
+                self.sc_est = None
+                self.counters["restarts"] += 1
         self._check_agreement(t)
 
     def on_encoder(self, f) -> None:
@@ -172,25 +177,35 @@ class WheelPipeline:
         self.enc_arrival = t
         self._check_agreement(t)
 
-    def _check_divergence(self, e: Estimate, t: float) -> None:
+    def _check_divergence(self, e: Estimate, t: float) -> bool:
         if not math.isfinite(e.speed) or abs(e.speed) > MAX_PLAUSIBLE_SPEED or \
                 (math.isfinite(e.accel) and abs(e.accel) > MAX_PLAUSIBLE_ACCEL):
             self.faults.raise_(Fault.ESTIMATOR_DIVERGENCE, t)
+            return True
+        return False
 
     def _check_agreement(self, t: float) -> None:
         sc, en = self.sc_est, self.enc_est
-        if sc is None or en is None or en.stale or not math.isfinite(sc.speed) or not math.isfinite(en.speed):
+        if sc is None or en is None or not math.isfinite(sc.speed) or not math.isfinite(en.speed):
             self._disagree_since = None
             return
+        if en.stale:
+            return  # between encoder updates nothing new to compare: keep the verdict running
         # Compare at the encoder estimate's instant (bus clock), extrapolating the Sin-Cos value.
         t_sc = self.sc_clock.to_bus(sc.t)
         t_en = self.enc_clock.to_bus(en.t)
+        if abs(t_en - t_sc) > DISAGREE_MAX_LAG:
+            # the encoder value averages over a long window (slow wheel): not comparable to an instant
+            return
         a = sc.accel if math.isfinite(sc.accel) else 0.0
         predicted = abs(sc.speed + a * (t_en - t_sc))
         if abs(predicted - en.speed) > max(DISAGREE_ABS, DISAGREE_REL * max(predicted, en.speed)):
             if self._disagree_since is None:
-                self._disagree_since = t
-            elif t - self._disagree_since >= DISAGREE_TIME:
+                self._disagree_since, self._disagree_n = t, 0
+            self._disagree_n += en.t != self._disagree_last
+            self._disagree_last = en.t
+            # persistent over time *and* over several independent encoder updates, not one noisy pair
+            if t - self._disagree_since >= DISAGREE_TIME and self._disagree_n >= 4:
                 self.faults.raise_(Fault.SENSOR_DISAGREEMENT, t)
         else:
             self._disagree_since = None

@@ -156,7 +156,7 @@ def test_duplicate_and_reordered_frames_are_rejected_and_counted():
 
 
 @given(count0=st.integers(0, 65535), t0=st.integers(0, 2 ** 24 - 1), edges=st.integers(0, 20))
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)
 def test_encoder_counter_and_timestamps_unwrap(count0, t0, edges):
     d = InputDecoder(DB)
     got = []

@@ -35,8 +35,8 @@ def bus_load() -> tuple[int, float]:
 
 def sg(name, start, length, signed, scale, offset, lo, hi, unit, receivers="GATEWAY"):
     sign = "-" if signed else "+"
-    return (f' SG_ {name} : {start}|{length}@1{sign} ({scale:g},{offset:g}) '
-            f'[{lo:g}|{hi:g}] "{unit}" {receivers}')
+    return (f' SG_ {name} : {start}|{length}@1{sign} ({scale:.10g},{offset:.10g}) '
+            f'[{lo:.10g}|{hi:.10g}] "{unit}" {receivers}')
 
 
 def main() -> None:
