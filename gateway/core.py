@@ -125,6 +125,12 @@ class GatewayCore:
             return []
         return self._due(round(now, 6) - GRACE, GRACE)
 
+    def start_clock(self, t: float) -> None:
+        """Start the output grid at bus time ``t`` before the first frame (the daemon, at start-up)."""
+        if self.start is None:
+            self._begin(round(t, 6))
+            self._last_time = round(t, 6)
+
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] += 1
         self._period["rejected"] += 1

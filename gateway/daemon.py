@@ -115,6 +115,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     next_status = time.monotonic() + 1.0
     stop_wait = asyncio.ensure_future(stop.wait())
     code = EXIT_OK
+    core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
+    flush = getattr(recorder, "flush", None)
     try:
         while not stop.is_set():
             due = core.next_due()
@@ -143,6 +145,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 send(outs)
                 if on_outputs is not None:
                     on_outputs(outs)
+            if flush is not None:
+                flush()
             now = time.monotonic()
             if watchdog is not None and watchdog.should_ping(
                     now, last_input is not None and now - last_input < HEALTHY_INPUT_AGE):
@@ -153,6 +157,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     finally:
         stop_wait.cancel()
         sd.stopping("stopping")
+        if flush is not None:
+            flush()
         rx.stop()
         loop.set_exception_handler(previous_handler)
         c = core.counters()

@@ -56,6 +56,7 @@ class WheelOutput:
     quality: int
     source: str         # "sincos", "encoder" or "none"
     t_estimate: float   # bus time the value describes (NaN when none)
+    held: bool = False  # an old value repeated (MT with no new edge): shown, flagged, never decided on
 
 
 class WheelPipeline:
@@ -232,7 +233,7 @@ class WheelPipeline:
             if sincos_bad and name in ("sincos", "fused") and e.source == "sincos":
                 continue  # the Sin-Cos signal is not believable: fall back to the other sensor
             q = QUALITY_VALID if rank == 0 and not active and not e.stale else QUALITY_DEGRADED
-            return WheelOutput(e.speed, e.accel, q, e.source, clock.to_bus(e.t))
+            return WheelOutput(e.speed, e.accel, q, e.source, clock.to_bus(e.t), e.stale)
         warming = (self.sincos is not None and self._fresh(self.sc_arrival, now) and self.sc_est is None) or \
                   (self.encoder is not None and self._fresh(self.enc_arrival, now) and self.enc_est is None)
         if sincos_bad or Fault.STALE_INPUT in active:
@@ -254,7 +255,7 @@ class WheelPipeline:
     def update_lock(self, now: float, reference_speed: float | None) -> bool:
         """Step the lock detector with the current best estimate; True when Locked changed."""
         o = self.output(now)
-        if o.quality in (QUALITY_VALID, QUALITY_DEGRADED):
+        if o.quality in (QUALITY_VALID, QUALITY_DEGRADED) and not o.held:
             lin = self.spec.radius * o.speed
         else:
             lin = float("nan")

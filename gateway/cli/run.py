@@ -5,6 +5,7 @@ import asyncio
 import logging
 import signal
 import sys
+import threading
 
 import click
 
@@ -21,24 +22,46 @@ log = logging.getLogger("gateway")
 @config_option
 @click.option("--calibration", type=click.Path(exists=True, dir_okay=False),
               help="calibration.toml written by 'can-gateway analyze'.")
+@click.option("--record", "record_dir", type=click.Path(file_okay=False),
+              help="Write every frame received and sent to rotating candump logs in this directory.")
+@click.option("--record-max-mb", type=click.FloatRange(0.1, 10000), default=64.0, show_default=True,
+              help="Size at which a record file is rotated.")
+@click.option("--simulate", "scenario", help="With --interface virtual: also run the simulated sensor ECUs "
+              "of this scenario in this process (the embedded default), paced in real time.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for --simulate.")
 @click.option("--duration", type=float, help="Stop after this many seconds (default: run until SIGINT/SIGTERM).")
-def command(interface, channel, dbc, wheels, config_file, calibration, duration):
-    """Run the gateway daemon until SIGINT or SIGTERM."""
+def command(interface, channel, dbc, wheels, config_file, calibration, record_dir, record_max_mb, scenario, seed,
+            duration):
+    """Run the gateway daemon until SIGINT or SIGTERM (exit 0), or a bus failure (exit 75)."""
     from ..core import GatewayCore
-    from ..daemon import open_bus, serve, acceptance_filters
+    from ..daemon import acceptance_filters, open_bus, serve
     cfg = make_config(config_file, wheels, interface=interface, channel=channel, dbc=dbc, calibration=calibration)
+    if scenario and cfg.bus.interface != "virtual":
+        raise click.UsageError("--simulate needs --interface virtual (on a real bus use 'can-gateway simulate')")
     cal = None
     if cfg.calibration:
         from ..calibration import load_calibration
-        cal = load_calibration(cfg.calibration)
+        try:
+            cal = load_calibration(cfg.calibration)
+        except ValueError as exc:
+            raise click.UsageError(str(exc)) from None
     logging.getLogger().setLevel(min(logging.getLogger().level, logging.INFO))
     core = GatewayCore(cfg, calibration=cal)
+    recorder = None
+    if record_dir:
+        from ..record import Recorder
+        try:
+            recorder = Recorder(record_dir, cfg.bus.channel, int(record_max_mb * 1e6))
+        except ValueError as exc:
+            raise click.UsageError(str(exc)) from None
     try:
         bus = open_bus(cfg, can_filters=acceptance_filters(core.db))
     except Exception as exc:  # python-can raises many kinds here; all mean "cannot open"
         raise click.ClickException(f"cannot open {cfg.bus.interface} channel {cfg.bus.channel}: {exc}") from None
     log.info("gateway on %s/%s, wheels %s", cfg.bus.interface, cfg.bus.channel,
              ", ".join(f"{w}({s.sensors},{s.primary})" for w, s in cfg.wheels.items()))
+    ecu_stop = threading.Event()
+    ecu_thread = _start_simulated_ecus(cfg, scenario, seed, ecu_stop) if scenario else None
 
     async def main():
         stop = asyncio.Event()
@@ -47,10 +70,40 @@ def command(interface, channel, dbc, wheels, config_file, calibration, duration)
             loop.add_signal_handler(sig, stop.set)
         if duration:
             loop.call_later(duration, stop.set)
-        return await serve(core, bus, stop)
+        return await serve(core, bus, stop, recorder=recorder)
 
     try:
         code = asyncio.run(main())
     finally:
+        ecu_stop.set()
+        if ecu_thread is not None:
+            ecu_thread.join(2.0)
         bus.shutdown()
+        if recorder is not None:
+            recorder.close()
+            log.info("recorded %d frames in %s", recorder.frames, record_dir)
     sys.exit(code)
+
+
+def _start_simulated_ecus(cfg, scenario, seed, stop) -> threading.Thread:
+    import can
+
+    from ..sim import generate_frames, make_scenario, send_frames
+    from ..sim.ecu import sensors_for
+    try:
+        sc = make_scenario(scenario, radius=next(iter(cfg.wheels.values())).radius)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    frames = generate_frames(sc, sensors_for(cfg), seed=seed)
+    ecu_bus = can.Bus(interface="virtual", channel=cfg.bus.channel)
+
+    def ecus():
+        try:
+            send_frames(ecu_bus, frames, realtime=True, stop=stop)
+        finally:
+            ecu_bus.shutdown()
+        log.info("simulated ECUs finished scenario %s", scenario)
+
+    th = threading.Thread(target=ecus, name="simulated-ecus", daemon=True)
+    th.start()
+    return th
