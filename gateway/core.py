@@ -40,6 +40,11 @@ REF_TIMEOUT = 0.1     # s: VEHICLE_REF older than this is not used
 MAX_CATCH_UP = 10.0   # s: longer silences (a pause in a log) skip ticks instead of filling them
 
 
+def to_microseconds(t: float) -> float:
+    """Bus time at 1 us, as a candump log stores it (n / 1e6 is the double nearest to the decimal)."""
+    return math.floor(t * 1e6 + 0.5) / 1e6
+
+
 def frame_bits(dlc: int) -> int:
     """Worst-case bits of a classic 11-bit frame incl. stuffing and interframe space."""
     return 8 * dlc + 44 + (34 + 8 * dlc - 1) // 4 + 3
@@ -74,16 +79,18 @@ class GatewayCore:
         self._last_faults: dict[str, Fault] = {w: Fault.NONE for w in self.wheels}
         self.last_outputs: dict[str, object] = {}
         self._last_time = 0.0
+        self._due_at = math.inf   # earliest pending tick
 
     # ------------------------------------------------------------ inputs
     def on_message(self, msg: can.Message) -> list[can.Message]:
         # Arrival times are used at 1 us resolution, the resolution of candump logs, so that a live
         # run and the replay of its own log take the same decisions at every tick boundary.
-        t = round(msg.timestamp, 6)
+        t = msg.timestamp
         if not math.isfinite(t):
             self.stats.received += 1
             self._reject("bad_timestamp")
             return []
+        t = to_microseconds(t)
         if self.start is None:
             self._begin(t)
         self._last_time = t
@@ -123,13 +130,13 @@ class GatewayCore:
     def on_time(self, now: float) -> list[can.Message]:
         if self.start is None or not math.isfinite(now):
             return []
-        return self._due(round(now, 6) - GRACE, GRACE)
+        return self._due(to_microseconds(now) - GRACE, GRACE)
 
     def start_clock(self, t: float) -> None:
         """Start the output grid at bus time ``t`` before the first frame (the daemon, at start-up)."""
         if self.start is None:
-            self._begin(round(t, 6))
-            self._last_time = round(t, 6)
+            self._begin(to_microseconds(t))
+            self._last_time = to_microseconds(t)
 
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] += 1
@@ -144,6 +151,8 @@ class GatewayCore:
             self._next_lock[pos] = (math.floor(t / LOCK_PERIOD) + 1) * LOCK_PERIOD
         self._next_diag = (math.floor(t / DIAG_PERIOD) + 1) * DIAG_PERIOD
         self._next_status = (math.floor(t / STATUS_PERIOD) + 1) * STATUS_PERIOD
+        self._due_at = min([*self._next_tick.values(), *self._next_lock.values(), self._next_diag,
+                            self._next_status])
 
     # ------------------------------------------------------------ reference and lock
     def reference_speed(self, now: float, exclude: str | None = None) -> float | None:
@@ -168,6 +177,8 @@ class GatewayCore:
     # ------------------------------------------------------------ periodic outputs
     def _due(self, limit: float, stamp_delay: float | None) -> list[can.Message]:
         """Every output with its tick <= limit, stamped at the tick + stamp_delay (timer) or at limit (frame)."""
+        if limit < self._due_at:
+            return []   # the common case on the per-frame hot path: nothing due yet
         events: list[tuple[float, int, object]] = []
         for pos, pipe in self.wheels.items():
             period = 1.0 / pipe.spec.output_rate
@@ -197,6 +208,8 @@ class GatewayCore:
         while self._next_status <= limit:
             events.append((self._next_status, 3, None))
             self._next_status += STATUS_PERIOD
+        self._due_at = min([*self._next_tick.values(), *self._next_lock.values(), self._next_diag,
+                            self._next_status])
         if not events:
             return []
         events.sort(key=lambda e: (e[0], e[1], str(e[2])))
@@ -247,6 +260,10 @@ class GatewayCore:
         self.stats.sent["GATEWAY_STATUS"] += 1
         return msg
 
+    def next_due(self) -> float | None:
+        """Earliest pending tick of any periodic output (bus clock), or None before the first frame."""
+        return None if self.start is None else self._due_at
+
     def last_time(self) -> float:
         """Bus time of the newest frame or tick seen."""
         return self._last_time
@@ -265,11 +282,3 @@ class GatewayCore:
         }
 
 
-def _next_due(core: GatewayCore) -> float | None:
-    """Earliest pending tick of any periodic output (bus clock), or None before the first frame."""
-    if core.start is None:
-        return None
-    return min([*core._next_tick.values(), *core._next_lock.values(), core._next_diag, core._next_status])
-
-
-GatewayCore.next_due = _next_due

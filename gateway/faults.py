@@ -10,7 +10,6 @@ flickering condition reads as one fault and the recovery is visible.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from enum import IntEnum
 
 
@@ -45,12 +44,12 @@ DISAGREE_ABS, DISAGREE_REL, DISAGREE_TIME = 2.0, 0.10, 0.05
 DISAGREE_MAX_LAG = 0.02  # s: compared only when both values describe instants this close (encoder fast enough)
 
 
-@dataclass
 class FaultLatch:
     """Active faults of one wheel: ``raise_(code, t)`` whenever the condition is seen."""
 
     def __init__(self):
         self._last: dict[Fault, float] = {}
+        self._newest = -float("inf")   # latest raise of any fault: a cheap "nothing active" test
         self.raised: dict[Fault, int] = {f: 0 for f in Fault if f}  # rising edges, for counters
 
     def raise_(self, code: Fault, t: float) -> bool:
@@ -58,6 +57,8 @@ class FaultLatch:
         if new:
             self.raised[code] += 1
         self._last[code] = t
+        if t > self._newest:
+            self._newest = t
         return new
 
     def is_active(self, code: Fault, t: float) -> bool:
@@ -65,6 +66,8 @@ class FaultLatch:
         return last is not None and t - last <= HOLD_S
 
     def active(self, t: float) -> list[Fault]:
+        if t - self._newest > HOLD_S:
+            return []
         return [f for f in SEVERITY if self.is_active(f, t)]
 
     def code(self, t: float) -> Fault:
