@@ -21,7 +21,10 @@ from .common import make_config, wheel_option
 @click.option("--effect", "effects", multiple=True, metavar="[POS.]SENSOR.FIELD=VALUE",
               help="Sensor imperfection, e.g. sincos.offset_sin=0.05, FL.encoder.eccentricity=0.002, "
                    "sincos_drift_ppm=80. Fields: see gateway/sim/sensors.py. Repeatable.")
-def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, channel, afap, effects):
+@click.option("--ecu", "ecus", multiple=True, metavar="POS.SENSOR|ref",
+              help="Only this ECU's frames (e.g. FL.sincos, RR.encoder, ref); repeat for several. "
+                   "Run one process per ECU this way; the same --seed keeps them one consistent vehicle.")
+def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, channel, afap, effects, ecus):
     """Generate the frames of the simulated sensor ECUs for a scenario."""
     from ..sim import generate_frames, make_scenario, send_frames, write_log
     from ..sim.ecu import sensors_for
@@ -42,6 +45,8 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     frames = generate_frames(sc, sensors, seed=seed, vehicle_ref=not no_ref)
+    if ecus:
+        frames = [f for f in frames if f.arbitration_id in _ecu_ids(ecus)]
     if out:
         write_log(out, frames, channel=channel or "can0")
         click.echo(f"{len(frames)} frames, {sc.duration:g} s of '{scenario}' -> {out}")
@@ -50,3 +55,19 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
         with can.Bus(interface=interface, channel=channel or "vcan0") as bus:
             n = send_frames(bus, frames, realtime=not afap)
         click.echo(f"sent {n} frames on {interface}/{channel or 'vcan0'}")
+
+
+def _ecu_ids(ecus) -> set[int]:
+    from ..codec import load_dbc
+    db = load_dbc()
+    ids = set()
+    for e in ecus:
+        if e.lower() == "ref":
+            ids.add(db.get_message_by_name("VEHICLE_REF").frame_id)
+            continue
+        pos, _, sensor = e.partition(".")
+        name = {"sincos": "SINCOS", "encoder": "ENC"}.get(sensor.lower())
+        if pos.upper() not in ("FL", "FR", "RL", "RR") or name is None:
+            raise click.UsageError(f"--ecu {e!r}: expected POS.sincos, POS.encoder or ref (POS in FL FR RL RR)")
+        ids.add(db.get_message_by_name(f"{name}_{pos.upper()}").frame_id)
+    return ids
