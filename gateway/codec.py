@@ -109,6 +109,15 @@ class InputDecoder:
         ref = self.db.get_message_by_name("VEHICLE_REF")
         self._ref_id, self._ref = ref.frame_id, ref
         self._sc_state = {w: _SinCosUnwrap() for w in WHEELS}
+        sig = self.db.get_message_by_name("SINCOS_FL").get_signal_by_name("Sin0")
+        if sig.offset != 0:
+            raise ValueError("SINCOS samples with a non-zero offset are not supported by this decoder")
+        self._sincos_scale = sig.scale
+        for w in WHEELS:
+            for name in ("Sin0", "Cos0", "Sin1", "Cos1"):
+                s2 = self.db.get_message_by_name(f"SINCOS_{w}").get_signal_by_name(name)
+                if (s2.scale, s2.offset) != (sig.scale, 0):
+                    raise ValueError(f"SINCOS_{w}.{name}: all Sin-Cos samples must share one scaling")
         self._enc_state = {w: _EncUnwrap() for w in WHEELS}
         self._ref_counter = None
         self.rejected: Counter[str] = Counter()
@@ -161,7 +170,9 @@ class InputDecoder:
         return None
 
     def _decode_sincos(self, wheel, m, t, data):
-        s = m.decode(data, decode_choices=False)
+        # raw integers, scaled here with the DBC's own factor: cantools' per-signal scaling loop is
+        # the biggest cost of the hot path and this gives the very same floats (raw * scale)
+        s = m.decode(data, decode_choices=False, scaling=False)
         st = self._sc_state[wheel]
         raw = int(s["Counter"])
         if raw & 1:
@@ -183,7 +194,8 @@ class InputDecoder:
         if gap:
             self.lost_frames += gap // 2
         self.accepted += 1
-        return SinCosFrame(wheel, t, index, s["Sin0"], s["Cos0"], s["Sin1"], s["Cos1"], status, gap)
+        k = self._sincos_scale
+        return SinCosFrame(wheel, t, index, s["Sin0"] * k, s["Cos0"] * k, s["Sin1"] * k, s["Cos1"] * k, status, gap)
 
     def _decode_enc(self, wheel, m, t, data):
         s = m.decode(data, decode_choices=False)
@@ -266,8 +278,9 @@ class OutputEncoder:
         return value, False
 
     def _message(self, m, values, t):
+        # strict=False: every value has been saturated into its range (or is "NotAvailable") above
         return can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=False, is_rx=False,
-                           data=m.encode(values, scaling=True, padding=False, strict=True))
+                           data=m.encode(values, scaling=True, padding=False, strict=False))
 
     def speed(self, wheel, t, speed, radius, quality):
         m = self._msgs[("WHEEL_SPEED", wheel)]

@@ -115,17 +115,20 @@ class WheelPipeline:
             s0, c0, s1, c1 = self.calibration.apply(s0, c0, s1, c1)
         t0 = f.index / SINCOS_RATE
         self.sc_clock.update(t, t0 + 1.0 / SINCOS_RATE)
-        for k, (s, c) in enumerate(((s0, c0), (s1, c1))):
-            tk = t0 + k / SINCOS_RATE
-            e = self.sincos.update(tk, s, c)
-            if self.fused is not None:
-                fe = self.fused.update_sincos(tk, s, c)
-                if fe is not None:
-                    self.fused_est = fe
-            if e is not None:
-                self.sc_est = e
-                self.counters["estimates"] += 1
-            self._diag.append((s, c))
+        # both samples in, one estimate out: nothing downstream looks at the first sample's estimate
+        self.sincos.push(t0, s0, c0)
+        self.sincos.push(t0 + 1.0 / SINCOS_RATE, s1, c1)
+        e = self.sincos.estimate()
+        if e is not None:
+            self.sc_est = e
+            self.counters["estimates"] += 1
+        if self.fused is not None:
+            self.fused.update_sincos(t0, s0, c0)
+            fe = self.fused.update_sincos(t0 + 1.0 / SINCOS_RATE, s1, c1)
+            if fe is not None:
+                self.fused_est = fe
+        self._diag.append((s0, c0))
+        self._diag.append((s1, c1))
         self.sc_arrival = t
         e = self.sc_est
         if e is not None:

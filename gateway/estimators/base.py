@@ -67,6 +67,16 @@ class SinCosEstimator(ABC):
     def update(self, t: float, sin: float, cos: float) -> Estimate | None:
         """Take one sample taken at sensor time ``t``; return the newest estimate or None while warming up."""
 
+    def push(self, t: float, sin: float, cos: float) -> None:
+        """Take one sample without asking for an estimate. The pipeline pushes both samples of a frame
+        and calls ``estimate`` once: window methods override both so that only asked-for estimates
+        are computed; recursive ones (PLL, filters) keep this default, which steps ``update``."""
+        self._latest = self.update(t, sin, cos)
+
+    def estimate(self) -> Estimate | None:
+        """The estimate for the newest pushed sample (same value ``update`` would have returned)."""
+        return getattr(self, "_latest", None)
+
     @classmethod
     @abstractmethod
     def batch(cls, t: np.ndarray, sin: np.ndarray, cos: np.ndarray, **params) -> dict[str, np.ndarray]:

@@ -56,17 +56,25 @@ class SavitzkyGolaySinCos(SinCosEstimator):
         self._n = 0
 
     def update(self, t: float, sin: float, cos: float) -> Estimate | None:
+        self.push(t, sin, cos)
+        return self.estimate()
+
+    def push(self, t: float, sin: float, cos: float) -> None:
         w = self.window
         i = self._n % w
         self._x[i] = self._x[i + w] = cos
         self._y[i] = self._y[i + w] = sin
         self._n += 1
+        self._t = t
+
+    def estimate(self) -> Estimate | None:
+        w = self.window
         if self._n < w:
             return None
         start = self._n % w
         x = self.kernels @ self._x[start:start + w]
         y = self.kernels @ self._y[start:start + w]
-        return _estimate(t - self.delay_s, x, y, self.periods)
+        return _estimate(self._t - self.delay_s, x, y, self.periods)
 
     @classmethod
     def batch(cls, t, sin, cos, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 5,
