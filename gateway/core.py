@@ -32,7 +32,8 @@ from .pipeline import WheelPipeline
 
 log = logging.getLogger("gateway")
 
-GRACE = 0.02          # s: a tick is emitted by the timer only after this long without frames
+GRACE = 0.05          # s: a tick is emitted by the timer only after this long without frames (a quiet bus);
+                      # long enough that a loaded machine delivering frames late does not race it
 LOCK_PERIOD = 0.1     # s, WHEEL_LOCK periodic repeat
 DIAG_PERIOD = 0.1     # s, WHEEL_DIAG
 STATUS_PERIOD = 1.0   # s, GATEWAY_STATUS
@@ -80,6 +81,8 @@ class GatewayCore:
         self.last_outputs: dict[str, object] = {}
         self._last_time = 0.0
         self._due_at = math.inf   # earliest pending tick
+        self.kernel_drops = 0
+        self.tx_dropped = 0
 
     # ------------------------------------------------------------ inputs
     def on_message(self, msg: can.Message) -> list[can.Message]:
@@ -137,6 +140,15 @@ class GatewayCore:
         if self.start is None:
             self._begin(to_microseconds(t))
             self._last_time = to_microseconds(t)
+
+    def report_lost(self, n: int) -> None:
+        """Input frames known lost outside the core (kernel receive-queue drops): counted in
+        GATEWAY_STATUS.FramesLost and the counters."""
+        self.kernel_drops += n
+
+    def report_tx_dropped(self, total: int) -> None:
+        """Output frames the transmit queue refused so far (the daemon's send policy drops them)."""
+        self.tx_dropped = total
 
     def _reject(self, reason: str) -> None:
         self.stats.rejected[reason] += 1
@@ -249,7 +261,7 @@ class GatewayCore:
 
     def _status_frame(self, T: float, stamp: float) -> can.Message:
         faults = {pos: pipe.fault_class(T) for pos, pipe in self.wheels.items()}
-        lost = self.decoder.lost_frames
+        lost = self.decoder.lost_frames + self.kernel_drops
         lost_period = lost - self._period.get("lost_mark", 0)
         self._period["lost_mark"] = lost
         msg = self.encoder.status(stamp, T - self.start, faults, self._period["received"],
@@ -274,7 +286,8 @@ class GatewayCore:
             "received": self.stats.received, "accepted": self.stats.accepted, "ignored": self.stats.ignored,
             "rejected": dict(self.stats.rejected),
             "flagged": dict(self.decoder.flagged),
-            "lost_input_frames": self.decoder.lost_frames,
+            "lost_input_frames": self.decoder.lost_frames + self.kernel_drops,
+            "kernel_drops": self.kernel_drops, "tx_dropped": self.tx_dropped,
             "sent": dict(self.stats.sent), "skipped_ticks": self.stats.skipped_ticks,
             "saturated": sum(self.encoder.saturated.values()),
             "wheels": {pos: dict(p.counters, faults_raised={f.name: n for f, n in p.faults.raised.items() if n})

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import can
 
 from .config import GatewayConfig
-from .core import GatewayCore
+from .core import GRACE, GatewayCore
 from .sdnotify import SystemdNotifier, WatchdogPolicy
 
 log = logging.getLogger("gateway.daemon")
@@ -105,6 +105,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             lp.default_exception_handler(context)
 
     loop.set_exception_handler(loop_errors)
+    from .socketcan import prepare
+    kernel_drops = prepare(bus)     # SocketCAN: receive buffer for the worst burst, kernel drop counter
     rx = can.Notifier(bus, [listener], loop=loop)
     send = Sender(bus, recorder)
     sd = notifier or SystemdNotifier()
@@ -120,7 +122,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     try:
         while not stop.is_set():
             due = core.next_due()
-            timeout = 0.1 if due is None else min(0.1, max(0.0, due + 0.02 - time.time()))
+            timeout = 0.1 if due is None else min(0.1, max(0.0, due + GRACE - time.time()))
             get = asyncio.ensure_future(queue.get())
             done, _ = await asyncio.wait({get, stop_wait}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
             if get not in done:
@@ -153,6 +155,12 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 sd.watchdog()
             if now >= next_status:
                 next_status = now + 1.0
+                if kernel_drops is not None:
+                    dropped = kernel_drops.poll()
+                    if dropped:
+                        core.report_lost(dropped)
+                        log.warning("kernel dropped %d received frames (receive buffer full)", dropped)
+                core.report_tx_dropped(send.dropped)
                 sd.status(status_line(core, send))
     finally:
         stop_wait.cancel()

@@ -24,9 +24,27 @@ class LiveRun:
     t_first: float = 0.0
     exit_code: int = -1
 
+    frames: list = field(default_factory=list)           # what the simulated ECUs sent, in order
+
+    def _pacing(self):
+        """(bus time at which the monitor saw each ECU frame, its simulator time): the real pacing,
+        however late a loaded machine made the sender."""
+        import numpy as np
+        seen = np.array([m.timestamp for m in self.monitor if m.arbitration_id < 0x090])
+        sim = np.array([f.timestamp for f in self.frames])[:len(seen)]
+        return seen, sim
+
     def wall(self, sim_t):
         """Bus (wall-clock) time of a simulator instant."""
-        return self.wall_at_first_frame + (sim_t - self.t_first)
+        import numpy as np
+        seen, sim = self._pacing()
+        return np.interp(sim_t, sim, seen)
+
+    def sim_time(self, wall_t):
+        """Simulator instant of a bus time."""
+        import numpy as np
+        seen, sim = self._pacing()
+        return np.interp(wall_t, seen, sim)
 
 
 async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=None, effects=None, tail=0.1):
@@ -35,7 +53,7 @@ async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=N
     frames = frames if frames is not None else generate_frames(sc, sensors_for(cfg, effects), seed=seed)
     channel = f"test-{os.getpid()}-{time.monotonic_ns()}"
     core = GatewayCore(cfg)
-    run = LiveRun(sc, core, t_first=frames[0].timestamp)
+    run = LiveRun(sc, core, t_first=frames[0].timestamp, frames=frames)
     ecu = can.Bus(interface="virtual", channel=channel)
     gw = can.Bus(interface="virtual", channel=channel, can_filters=acceptance_filters(core.db))
     mon = can.Bus(interface="virtual", channel=channel)
@@ -50,6 +68,9 @@ async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=N
     await asyncio.sleep(0.05)
     run.wall_at_first_frame = time.time()
     await send_frames_async(ecu, frames)
+    deadline = time.monotonic() + 30
+    while core.stats.received < len(frames) and time.monotonic() < deadline:
+        await asyncio.sleep(0.01)   # a loaded machine may leave the daemon behind: let it drain
     await asyncio.sleep(tail)
     stop.set()
     run.exit_code = await daemon

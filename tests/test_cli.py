@@ -62,11 +62,21 @@ async def test_replay_reproduces_the_live_run(tmp_path):
             w.on_message_received(m)
     out = tmp_path / "replayed.log"
     cli("replay", log, "--out", out)
-    replayed = list(can.LogReader(str(out)))
+    # The daemon starts its output clock at start-up, a replay at the log's first frame: compare from the
+    # first input on, without GATEWAY_STATUS (its Uptime and per-second counts depend on that start).
+    status_id = DB.get_message_by_name("GATEWAY_STATUS").frame_id
+    first_input = round(run.gateway_inputs[0].timestamp, 6) + 0.1   # past the start-up ticks of both
     last_input = round(run.gateway_inputs[-1].timestamp, 6)
-    live = [m for m in run.gateway_outputs if m.timestamp <= last_input]
+    replayed = [m for m in can.LogReader(str(out)) if m.arbitration_id != status_id
+                and first_input <= m.timestamp <= last_input]
+    live = [m for m in run.gateway_outputs
+            if first_input <= m.timestamp <= last_input and m.arbitration_id != status_id]
     assert len(live) > 700
-    key = lambda m: (m.arbitration_id, bytes(m.data))
+
+    def key(m):  # rolling counters start where each run started: everything else must be identical
+        d = DB.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)
+        d.pop("Counter", None)
+        return m.arbitration_id, d
     assert [key(m) for m in replayed[:len(live)]] == [key(m) for m in live]
 
 

@@ -25,7 +25,7 @@ async def test_outputs_track_the_truth(lock_run):
         valid = c["quality"] == 0
         assert valid.mean() > 0.9, w
         # truth at the instant each output describes: output time minus the SG's declared 5 ms
-        sim_t = c["t"][valid] - run.wall_at_first_frame + run.t_first - 0.005
+        sim_t = run.sim_time(c["t"][valid]) - 0.005
         true = run.scenario.wheels[w].at(sim_t)[1]
         err = c["speed"][valid] - true
         assert np.sqrt(np.mean(err ** 2)) < 1.0, w

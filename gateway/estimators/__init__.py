@@ -9,15 +9,32 @@ import inspect
 
 from .base import EncoderEstimator, Estimate, SinCosEstimator, run_streaming
 from .savgol import SavitzkyGolaySinCos
-from .tonewheel import MTMethod
+from .tonewheel import DLMTMethod, MMethod, MTMethod, TMethod
+from .tsa import TSA, TSANotch, TSANRLS
+from .fused import FusedSinCosEncoder
+from .kalman import FixedLagKalman
+from .phase import UnwrappedPhaseFit
+from .pll import DualPLL
+from .savgol_offline import SavitzkyGolayOffline
 
 ESTIMATORS: dict[str, type] = {
     "sg": SavitzkyGolaySinCos,
+    "sg-offline": SavitzkyGolayOffline,
+    "pll": DualPLL,
+    "phase-fit": UnwrappedPhaseFit,
+    "phase-kf": FixedLagKalman,
+    "fused": FusedSinCosEncoder,
     "mt": MTMethod,
+    "m": MMethod,
+    "t": TMethod,
+    "dlmt": DLMTMethod,
+    "tsa": TSA,
+    "tsa-nrls": TSANRLS,
+    "notch": TSANotch,
 }
 
 #: default per sensor
-DEFAULT_SINCOS = "sg"
+DEFAULT_SINCOS = "phase-fit"   # beats "sg" on every scenario at equal delay: docs/accuracy.md
 DEFAULT_ENCODER = "mt"
 
 
@@ -45,4 +62,6 @@ def make_estimator(name: str, **params):
 
 __all__ = ["ESTIMATORS", "DEFAULT_SINCOS", "DEFAULT_ENCODER", "Estimate", "SinCosEstimator",
            "EncoderEstimator", "make_estimator", "register", "sensor_of", "run_streaming",
-           "SavitzkyGolaySinCos", "MTMethod"]
+           "SavitzkyGolaySinCos", "MTMethod",
+           "MMethod", "TMethod", "DLMTMethod", "TSA", "TSANRLS", "TSANotch",
+           "SavitzkyGolayOffline", "DualPLL", "UnwrappedPhaseFit", "FixedLagKalman", "FusedSinCosEncoder"]
