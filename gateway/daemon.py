@@ -1,16 +1,17 @@
 """The asyncio shell around ``GatewayCore``: it only moves frames.
 
 python-can's ``Notifier`` runs on the event loop and hands each received frame
-to ``FrameQueue``; the loop passes it to the core and sends what comes back.
-When the bus is quiet the loop wakes at the next output tick so outputs keep
-flowing (flagged stale).
+to ``GatewayListener``, which passes it to the core and sends what comes back
+at once (no queue: the output carries the freshest data, latency is processing
+only). When the bus is quiet the loop wakes at the next output tick so outputs
+keep flowing (flagged stale).
 
 Receive errors: python-can's asyncio notifier delivers a reader error either
 to ``Listener.on_error`` (thread reader) or to the event loop's exception
 handler (file-descriptor reader), where an awaiting consumer would hang for
-ever. Both paths here put a ``BusFailure`` into the same queue, so the loop
-wakes, logs it and ``serve`` returns a non-zero exit code for systemd to
-restart the service (``Restart=on-failure``).
+ever. Both paths here set the same failure event, so the loop wakes, logs it
+and ``serve`` returns a non-zero exit code for systemd to restart the service
+(``Restart=on-failure``).
 """
 from __future__ import annotations
 
@@ -31,24 +32,21 @@ EXIT_OK, EXIT_BUS_FAILURE = 0, 75   # 75 = EX_TEMPFAIL: worth a restart
 HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs arrived this recently
 
 
-@dataclass
-class BusFailure:
-    exc: BaseException
+class GatewayListener(can.Listener):
+    """python-can Listener that hands each frame straight to the daemon's handler on the loop's thread
+    (the Notifier runs on the event loop), and turns a receive error into a wake-up of the loop."""
 
-
-class FrameQueue(can.Listener):
-    """python-can Listener that feeds an asyncio queue (called on the loop's thread)."""
-
-    def __init__(self, queue: asyncio.Queue, loop: asyncio.AbstractEventLoop):
-        self.queue = queue
+    def __init__(self, handle, fail, loop: asyncio.AbstractEventLoop):
+        self.handle = handle
+        self.fail = fail
         self.loop = loop
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.queue.put_nowait(msg)
+        self.handle(msg)
 
     def on_error(self, exc: Exception) -> None:
-        # may run on the notifier's thread
-        self.loop.call_soon_threadsafe(self.queue.put_nowait, BusFailure(exc))
+        # may run on the notifier's reader thread
+        self.loop.call_soon_threadsafe(self.fail, exc)
 
 
 def acceptance_filters(db) -> list[dict]:
@@ -91,14 +89,50 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 notifier: SystemdNotifier | None = None, on_outputs=None) -> int:
     """Run until ``stop`` is set (exit 0) or the bus fails (non-zero)."""
     loop = asyncio.get_running_loop()
-    queue: asyncio.Queue = asyncio.Queue()
-    listener = FrameQueue(queue, loop)
+    failure: list[BaseException] = []
+    failed = asyncio.Event()
+    send = Sender(bus, recorder)
+    sd = notifier or SystemdNotifier()
+    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False}
+    flush = getattr(recorder, "flush", None)
+
+    def fail(exc: BaseException) -> None:
+        if not failure:
+            failure.append(exc)
+        failed.set()
+
+    def handle(msg: can.Message) -> None:
+        """One received frame: record, process, send. Runs on the loop's thread, never raises."""
+        if state["closed"]:
+            return  # delivered after shutdown began: neither processed nor recorded, so counts agree
+        try:
+            if recorder is not None:
+                recorder(msg)
+            outs = core.on_message(msg)
+            if outs:
+                send(outs)
+                if on_outputs is not None:
+                    on_outputs(outs)
+            if flush is not None:
+                flush()
+            if core.stats.accepted and not state["ready"]:
+                state["ready"] = True
+                sd.ready("inputs flowing")
+                log.info("inputs flowing; ready")
+            state["last_input"] = time.monotonic() if core.stats.accepted else None
+        except Exception:  # a bug must not stop the other wheels: count it, log it, go on
+            state["internal_errors"] += 1
+            if state["internal_errors"] <= 10 or state["internal_errors"] % 1000 == 0:
+                log.exception("internal error handling %s (%d so far)", msg, state["internal_errors"])
+
     previous_handler = loop.get_exception_handler()
 
     def loop_errors(lp, context):
+        # python-can's file-descriptor reader raises here, not in on_error: without this an awaiting
+        # daemon would never learn that the interface has gone
         exc = context.get("exception")
         if isinstance(exc, (can.CanError, OSError)):
-            queue.put_nowait(BusFailure(exc))
+            fail(exc)
         elif previous_handler is not None:
             previous_handler(lp, context)
         else:
@@ -107,51 +141,34 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     loop.set_exception_handler(loop_errors)
     from .socketcan import prepare
     kernel_drops = prepare(bus)     # SocketCAN: receive buffer for the worst burst, kernel drop counter
-    rx = can.Notifier(bus, [listener], loop=loop)
-    send = Sender(bus, recorder)
-    sd = notifier or SystemdNotifier()
+    core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
+    rx = can.Notifier(bus, [GatewayListener(handle, fail, loop)], loop=loop)
     wd_interval = sd.watchdog_interval()
     watchdog = WatchdogPolicy(wd_interval) if wd_interval else None
-    ready = False
-    last_input = None
     next_status = time.monotonic() + 1.0
-    stop_wait = asyncio.ensure_future(stop.wait())
+    waits = {asyncio.ensure_future(stop.wait()), asyncio.ensure_future(failed.wait())}
     code = EXIT_OK
-    core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
-    flush = getattr(recorder, "flush", None)
     try:
         while not stop.is_set():
+            # Frames are handled as they arrive (``handle``); this loop only wakes for the timer of a
+            # quiet bus, the watchdog and the status line.
             due = core.next_due()
-            timeout = 0.1 if due is None else min(0.1, max(0.0, due + GRACE - time.time()))
-            get = asyncio.ensure_future(queue.get())
-            done, _ = await asyncio.wait({get, stop_wait}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
-            if get not in done:
-                get.cancel()
-                outs = core.on_time(time.time())
-            else:
-                item = get.result()
-                if isinstance(item, BusFailure):
-                    log.error("CAN bus failure: %s; exiting so the service manager can restart", item.exc)
-                    code = EXIT_BUS_FAILURE
-                    break
-                if recorder is not None:
-                    recorder(item)
-                outs = core.on_message(item)
-                if core.stats.accepted:
-                    last_input = time.monotonic()
-                    if not ready:
-                        ready = True
-                        sd.ready("inputs flowing")
-                        log.info("inputs flowing; ready")
+            timeout = 0.1 if due is None else min(0.1, max(0.001, due + GRACE - time.time()))
+            await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            if failure:
+                log.error("CAN bus failure: %s; exiting so the service manager can restart", failure[0])
+                code = EXIT_BUS_FAILURE
+                break
+            outs = core.on_time(time.time())
             if outs:
                 send(outs)
                 if on_outputs is not None:
                     on_outputs(outs)
-            if flush is not None:
-                flush()
+                if flush is not None:
+                    flush()
             now = time.monotonic()
-            if watchdog is not None and watchdog.should_ping(
-                    now, last_input is not None and now - last_input < HEALTHY_INPUT_AGE):
+            last = state["last_input"]
+            if watchdog is not None and watchdog.should_ping(now, last is not None and now - last < HEALTHY_INPUT_AGE):
                 sd.watchdog()
             if now >= next_status:
                 next_status = now + 1.0
@@ -163,16 +180,18 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 core.report_tx_dropped(send.dropped)
                 sd.status(status_line(core, send))
     finally:
-        stop_wait.cancel()
+        state["closed"] = True
+        for w in waits:
+            w.cancel()
         sd.stopping("stopping")
+        rx.stop()
         if flush is not None:
             flush()
-        rx.stop()
         loop.set_exception_handler(previous_handler)
         c = core.counters()
-        log.info("stopped: received %d, accepted %d, rejected %s, lost %d, sent %d, tx dropped %d",
-                 c["received"], c["accepted"], c["rejected"] or "{}", c["lost_input_frames"], send.sent,
-                 send.dropped)
+        log.info("stopped: received %d, accepted %d, rejected %s, lost %d, sent %d, tx dropped %d, "
+                 "internal errors %d", c["received"], c["accepted"], c["rejected"] or "{}",
+                 c["lost_input_frames"], send.sent, send.dropped, state["internal_errors"])
     return code
 
 

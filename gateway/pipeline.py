@@ -78,6 +78,8 @@ class WheelPipeline:
             self.encoder = calibration.wrap_encoder(self.encoder)   # e.g. per-tooth angle corrections
         self.lock = LockDetector(spec.lock_thresholds)
         self.faults = FaultLatch()
+        self._order = {"sincos": ("sincos", "encoder"), "encoder": ("encoder", "sincos"),
+                       "both": ("fused", "sincos", "encoder")}[kind]
         self.sc_clock, self.enc_clock = _ClockOffset(), _ClockOffset()
         self.sc_est: Estimate | None = None
         self.enc_est: Estimate | None = None
@@ -215,30 +217,39 @@ class WheelPipeline:
             self._disagree_since = None
 
     # ------------------------------------------------------------ outputs
-    def _fresh(self, arrival, now) -> bool:
-        return arrival is not None and now - arrival <= self.spec.stale_timeout
-
     def output(self, now: float) -> WheelOutput:
         """The value to send at bus time ``now`` and its Quality."""
-        started = self.start_time if self.start_time is not None else now
-        for sensor, arrival in (("sincos", self.sc_arrival), ("encoder", self.enc_arrival)):
-            configured = self.spec.has_sincos if sensor == "sincos" else self.spec.has_encoder
-            if configured and not self._fresh(arrival, now) and (arrival is not None or now - started > 1.0):
+        timeout = self.spec.stale_timeout
+        sc_arr, en_arr = self.sc_arrival, self.enc_arrival
+        sc_fresh = sc_arr is not None and now - sc_arr <= timeout
+        en_fresh = en_arr is not None and now - en_arr <= timeout
+        if (self.sincos is not None and not sc_fresh) or (self.encoder is not None and not en_fresh):
+            started = self.start_time if self.start_time is not None else now
+            if (self.sincos is not None and not sc_fresh and (sc_arr is not None or now - started > 1.0)) or \
+                    (self.encoder is not None and not en_fresh and (en_arr is not None or now - started > 1.0)):
                 self.faults.raise_(Fault.STALE_INPUT, now)
-        order = {"sincos": ("sincos", "encoder"), "encoder": ("encoder", "sincos"),
-                 "both": ("fused", "sincos", "encoder")}[self.primary]
         active = self.faults.active(now)
-        sincos_bad = Fault.LOSS_OF_SIGNAL in active or Fault.ESTIMATOR_DIVERGENCE in active
-        for rank, name in enumerate(order):
-            e, arrival, clock = self._candidate(name)
-            if e is None or not self._fresh(arrival, now) or not math.isfinite(e.speed):
+        sincos_bad = bool(active) and (Fault.LOSS_OF_SIGNAL in active or Fault.ESTIMATOR_DIVERGENCE in active)
+        for rank, name in enumerate(self._order):
+            if name == "sincos":
+                e, fresh, clock = self.sc_est, sc_fresh, self.sc_clock
+            elif name == "encoder":
+                e, fresh, clock = self.enc_est, en_fresh, self.enc_clock
+            else:  # fused: fresh by the stream its value came from
+                e = self.fused_est
+                if e is None:
+                    continue
+                on_sincos = e.source == "sincos"
+                fresh, clock = (sc_fresh, self.sc_clock) if on_sincos else (en_fresh, self.enc_clock)
+            if e is None or not fresh or not math.isfinite(e.speed):
                 continue
-            if sincos_bad and name in ("sincos", "fused") and e.source == "sincos":
+            if sincos_bad and e.source == "sincos":
                 continue  # the Sin-Cos signal is not believable: fall back to the other sensor
             q = QUALITY_VALID if rank == 0 and not active and not e.stale else QUALITY_DEGRADED
             return WheelOutput(e.speed, e.accel, q, e.source, clock.to_bus(e.t), e.stale)
-        warming = (self.sincos is not None and self._fresh(self.sc_arrival, now) and self.sc_est is None) or \
-                  (self.encoder is not None and self._fresh(self.enc_arrival, now) and self.enc_est is None)
+        warming = (self.sincos is not None and sc_fresh and self.sc_est is None) or \
+                  (self.encoder is not None and en_fresh and self.enc_est is None)
+        started = self.start_time if self.start_time is not None else now
         if sincos_bad or Fault.STALE_INPUT in active:
             q = QUALITY_INVALID
         elif warming or now - started <= 1.0:
@@ -246,14 +257,6 @@ class WheelPipeline:
         else:
             q = QUALITY_INVALID
         return WheelOutput(float("nan"), float("nan"), q, "none", float("nan"))
-
-    def _candidate(self, name):
-        if name == "fused":
-            return self.fused_est, max(filter(None, (self.sc_arrival, self.enc_arrival)), default=None), \
-                self.sc_clock if (self.fused_est and self.fused_est.source == "sincos") else self.enc_clock
-        if name == "sincos":
-            return (self.sc_est if self.sincos else None), self.sc_arrival, self.sc_clock
-        return (self.enc_est if self.encoder else None), self.enc_arrival, self.enc_clock
 
     def update_lock(self, now: float, reference_speed: float | None) -> bool:
         """Step the lock detector with the current best estimate; True when Locked changed."""
