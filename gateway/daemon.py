@@ -86,14 +86,14 @@ class Sender:
 
 
 async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, recorder=None,
-                notifier: SystemdNotifier | None = None, on_outputs=None) -> int:
+                notifier: SystemdNotifier | None = None, on_outputs=None, rcvbuf: int | None = None) -> int:
     """Run until ``stop`` is set (exit 0) or the bus fails (non-zero)."""
     loop = asyncio.get_running_loop()
     failure: list[BaseException] = []
     failed = asyncio.Event()
     send = Sender(bus, recorder)
     sd = notifier or SystemdNotifier()
-    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False}
+    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False, "last_handled": None}
     flush = getattr(recorder, "flush", None)
 
     def fail(exc: BaseException) -> None:
@@ -120,6 +120,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 sd.ready("inputs flowing")
                 log.info("inputs flowing; ready")
             state["last_input"] = time.monotonic() if core.stats.accepted else None
+            state["last_handled"] = time.monotonic()
         except Exception:  # a bug must not stop the other wheels: count it, log it, go on
             state["internal_errors"] += 1
             if state["internal_errors"] <= 10 or state["internal_errors"] % 1000 == 0:
@@ -140,7 +141,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
 
     loop.set_exception_handler(loop_errors)
     from .socketcan import prepare
-    kernel_drops = prepare(bus)     # SocketCAN: receive buffer for the worst burst, kernel drop counter
+    kernel_drops = prepare(bus, rcvbuf)  # SocketCAN: receive buffer for the worst burst, kernel drops
     core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
     rx = can.Notifier(bus, [GatewayListener(handle, fail, loop)], loop=loop)
     wd_interval = sd.watchdog_interval()
@@ -159,7 +160,11 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 log.error("CAN bus failure: %s; exiting so the service manager can restart", failure[0])
                 code = EXIT_BUS_FAILURE
                 break
-            outs = core.on_time(time.time())
+            # The timer speaks only for a quiet bus: while frames are being handled (even late, from a
+            # backlog in the socket buffer) they emit the ticks themselves, with their own timestamps.
+            handled = state["last_handled"]
+            quiet = handled is None or time.monotonic() - handled >= GRACE
+            outs = core.on_time(time.time()) if quiet else None
             if outs:
                 send(outs)
                 if on_outputs is not None:

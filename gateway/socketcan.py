@@ -67,13 +67,13 @@ class KernelDrops:
         return new
 
 
-def prepare(bus) -> KernelDrops | None:
-    """Size the receive buffer of a python-can SocketcanBus and start counting kernel drops.
-    Returns None for buses without a kernel socket (virtual, vendor interfaces)."""
+def prepare(bus, rcvbuf: int | None = None) -> KernelDrops | None:
+    """Size the receive buffer of a python-can SocketcanBus (``rcvbuf`` bytes, default for
+    BURST_FRAMES) and start counting kernel drops. None for buses without a kernel socket."""
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", -1):
         return None
-    want = BURST_FRAMES * BYTES_PER_QUEUED_FRAME
+    want = rcvbuf or BURST_FRAMES * BYTES_PER_QUEUED_FRAME
     try:
         got = set_rcvbuf(sock, want)
     except OSError as exc:

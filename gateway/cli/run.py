@@ -30,8 +30,10 @@ log = logging.getLogger("gateway")
               "of this scenario in this process (the embedded default), paced in real time.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for --simulate.")
 @click.option("--duration", type=float, help="Stop after this many seconds (default: run until SIGINT/SIGTERM).")
+@click.option("--rcvbuf", type=click.IntRange(1024), help="SocketCAN receive buffer in bytes (default: room "
+              "for 3 s of full load, about 8 MiB; the kernel counts what overflows it).")
 def command(interface, channel, dbc, wheels, config_file, calibration, record_dir, record_max_mb, scenario, seed,
-            duration):
+            duration, rcvbuf):
     """Run the gateway daemon until SIGINT or SIGTERM (exit 0), or a bus failure (exit 75)."""
     from ..core import GatewayCore
     from ..daemon import acceptance_filters, open_bus, serve
@@ -70,7 +72,7 @@ def command(interface, channel, dbc, wheels, config_file, calibration, record_di
             loop.add_signal_handler(sig, stop.set)
         if duration:
             loop.call_later(duration, stop.set)
-        return await serve(core, bus, stop, recorder=recorder)
+        return await serve(core, bus, stop, recorder=recorder, rcvbuf=rcvbuf)
 
     try:
         code = asyncio.run(main())

@@ -43,7 +43,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from .base import Estimate, SinCosEstimator
 from .bounds import phase_noise_sigma, polyfit_kernel
@@ -75,6 +74,7 @@ def fixed_lag_gains(q: float, sigma_phi: float, dt: float, lag: int) -> LagGains
     f, qm = _model(q, dt)
     h = np.array([[1.0, 0.0, 0.0]])
     r = np.array([[sigma_phi ** 2]])
+    import scipy.linalg  # lazily: only this estimator needs it
     p = scipy.linalg.solve_discrete_are(f.T, h.T, qm, r)       # a priori (predicted) covariance
     s = float(p[0, 0] + r[0, 0])
     k = p[:, 0] / s

@@ -17,14 +17,13 @@ electrical periods per revolution, to give the wheel's mechanical speed.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_coeffs
-
 from .base import Estimate, SinCosEstimator
 
 
 def savgol_derivative_kernels(side_points: int, order: int, dt: float) -> np.ndarray:
     """Rows: dot-product kernels for the value, 1st and 2nd derivative at the window centre,
     in physical units (V, V/s, V/s^2), ordered oldest sample first (paper eqs. 9-11)."""
+    from scipy.signal import savgol_coeffs  # here, not at import: scipy.signal costs seconds to import
     window = 2 * side_points + 1
     if order < 2 or order >= window:
         raise ValueError(f"polynomial order must be 2 .. {window - 1} for {side_points} side points, got {order}")

@@ -1,0 +1,1 @@
+"""Fast offline path: the gateway over a whole recorded log at once (numpy), same outputs as streaming."""

@@ -1,0 +1,365 @@
+"""Fast reader and writer for candump ``-L`` text logs (``.log``), numpy over the whole file.
+
+python-can's ``CanutilsLogReader`` is the reference: ``read_candump`` gives
+exactly the messages it gives (tested attribute by attribute, incl. extended
+ids, remote and error frames, odd DLCs, R/T direction markers, channel names).
+
+How: the file is read at once; lines of the regular form
+
+    (SECONDS.FRACTION) CHANNEL ID#HEXDATA[ R|T]       (or ID#R[DLC] for a remote frame)
+
+are grouped by their column layout (line length, positions of ``)``, the spaces,
+``.`` and ``#``), and each group is parsed column-wise. Any other line (tabs,
+CAN FD ``##``, odd hex lengths, non-ASCII, anything unusual) is handed, line by
+line, to python-can's own reader, so its result - or its error - is exactly
+python-can's.
+
+Timestamps: ``float("S.F")`` is the double nearest to the decimal; with
+N = S*10^d + F < 2^53 that is the correctly rounded quotient N / 10^d, which is
+what is computed here (no string-to-float conversion involved).
+"""
+from __future__ import annotations
+
+import io
+import locale
+from pathlib import Path
+
+import numpy as np
+
+from .frames import FrameTable
+
+CAN_ERR_FLAG = 0x20000000
+CAN_ERR_BUSERROR = 0x00000080
+
+_HEX = np.full(256, 255, np.uint8)
+for _i, _c in enumerate(b"0123456789abcdef"):
+    _HEX[_c] = _i
+for _i, _c in enumerate(b"ABCDEF"):
+    _HEX[_c] = 10 + _i
+_DIGIT = np.full(256, 255, np.uint8)
+_DIGIT[48:58] = np.arange(10)
+# characters allowed in a channel name on the fast path: printable ASCII except space ( ) #
+_CHANOK = np.zeros(256, bool)
+_CHANOK[0x21:0x7F] = True
+for _c in b"()#":
+    _CHANOK[_c] = False
+_POW10 = [10 ** k for k in range(19)]
+TWO53 = 2 ** 53
+
+
+def _lines(buf: np.ndarray):
+    """Start and end (exclusive, newline excluded) of every line, after universal-newline translation."""
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate(([0], nl + 1))
+    ends = np.concatenate((nl, [len(buf)]))
+    if starts[-1] == len(buf):      # file ends with a newline: no last partial line
+        starts, ends = starts[:-1], ends[:-1]
+    return starts.astype(np.int64), ends.astype(np.int64)
+
+
+def _horner(cols: np.ndarray, table: np.ndarray, base: int):
+    """Integer value of the digit columns (rows x width) and whether every character was a valid digit."""
+    d = table[cols]
+    ok = np.all(d != 255, axis=1)
+    v = np.zeros(len(cols), np.int64)
+    for j in range(cols.shape[1]):
+        v = v * base + d[:, j]
+    return v, ok
+
+
+class _Group:
+    """Parse lines of identical column layout."""
+
+    def __init__(self, M: np.ndarray, rp: int, dot: int, sp1: int, sp2: int, sp3: int, hp: int):
+        self.M, self.rp, self.dot, self.sp1, self.sp2, self.sp3, self.hp = M, rp, dot, sp1, sp2, sp3, hp
+
+    def parse(self):
+        M, rp, dot, sp1, sp2, sp3, hp = self.M, self.rp, self.dot, self.sp1, self.sp2, self.sp3, self.hp
+        n, L = M.shape
+        ok = (M[:, 0] == ord("(")) & (rp == sp1 - 1)
+        end = sp3 if sp3 >= 0 else L
+        # timestamp: digits '.' digits, at least one each side, value < 2^53
+        nint, nfrac = dot - 1, rp - dot - 1
+        if nint < 1 or nfrac < 0 or nint + nfrac > 18:
+            return None
+        ip, ok1 = _horner(M[:, 1:dot], _DIGIT, 10)
+        fp, ok2 = _horner(M[:, dot + 1:rp], _DIGIT, 10) if nfrac else (np.zeros(n, np.int64), np.ones(n, bool))
+        ok &= ok1 & ok2
+        num = ip * _POW10[nfrac] + fp
+        ok &= num < TWO53
+        ts = num.astype(np.float64) / float(_POW10[nfrac])
+        # channel
+        cw = sp2 - sp1 - 1
+        if cw < 1:
+            return None
+        chan_cols = np.ascontiguousarray(M[:, sp1 + 1:sp2])
+        ok &= np.all(_CHANOK[chan_cols], axis=1)
+        # id
+        iw = hp - sp2 - 1
+        if iw < 1 or iw > 8:
+            return None
+        cid, ok3 = _horner(M[:, sp2 + 1:hp], _HEX, 16)
+        ok &= ok3
+        # data
+        dw = end - hp - 1
+        first = M[:, hp + 1] if dw > 0 else np.zeros(n, np.uint8)
+        remote = (first == ord("R")) | (first == ord("r"))
+        if dw > 0 and remote.any():
+            if not remote.all() or dw > 3:
+                return None          # mixed or unusual: let python-can decide
+            if dw > 1:
+                dlc, ok4 = _horner(M[:, hp + 2:end], _DIGIT, 10)
+                ok &= ok4
+            else:
+                dlc = np.zeros(n, np.int64)
+            data = np.zeros((n, 0), np.uint8)
+            dlen = np.zeros(n, np.int64)
+            is_remote = np.ones(n, bool)
+        else:
+            if dw % 2:
+                return None
+            nb = dw // 2
+            h = _HEX[M[:, hp + 1:end]]
+            ok &= np.all(h != 255, axis=1)
+            data = (h[:, 0::2] * 16 + h[:, 1::2]).astype(np.uint8) if nb else np.zeros((n, 0), np.uint8)
+            dlc = np.full(n, nb, np.int64)
+            dlen = np.full(n, nb, np.int64)
+            is_remote = np.zeros(n, bool)
+        # direction marker
+        if sp3 >= 0:
+            if L != sp3 + 2:
+                return None
+            d = M[:, sp3 + 1]
+            ok &= (d == ord("R")) | (d == ord("r")) | (d == ord("T")) | (d == ord("t"))
+            is_rx = (d == ord("R")) | (d == ord("r"))
+        else:
+            is_rx = np.ones(n, bool)
+        return dict(ok=ok, ts=ts, chan_cols=chan_cols, cid=cid, ext=np.full(n, iw > 3), data=data, dlc=dlc,
+                    dlen=dlen, is_remote=is_remote, is_rx=is_rx)
+
+
+def _python_lines(texts: list[str]) -> list:
+    """python-can's own parsing of individual lines (its result, or its exception, is the reference)."""
+    from can.io.canutils import CanutilsLogReader
+    out = []
+    for text in texts:
+        msgs = list(CanutilsLogReader(io.StringIO(text)))
+        out.append(msgs[0] if msgs else None)
+    return out
+
+
+def _layout(line: bytes):
+    """Column layout of one line (positions of ')', '.', the spaces and '#'), or None if irregular."""
+    rp = line.find(b")")
+    sp = [i for i, c in enumerate(line) if c == 32]
+    hp = line.find(b"#")
+    dot = line.find(b".", 0, rp if rp >= 0 else 0)
+    if rp < 0 or hp < 0 or dot < 0 or len(sp) not in (2, 3):
+        return None
+    sp1, sp2 = sp[0], sp[1]
+    sp3 = sp[2] if len(sp) == 3 else -1
+    if not (rp < sp1 < sp2 < hp) or (sp3 >= 0 and sp3 < hp):
+        return None
+    return rp, dot, sp1, sp2, sp3, hp
+
+
+MIN_RUN = 64          # consecutive lines of one length parsed in place (a zero-copy 2-D view of the file)
+MAX_LAYOUTS = 8       # layouts tried per block before the rest goes to python-can
+
+
+def _parse_block(M: np.ndarray, line_idx: np.ndarray, enc: str, parts: list, order_parts: list,
+                 slow: np.ndarray) -> None:
+    todo = np.arange(len(M))
+    for _ in range(MAX_LAYOUTS):
+        if not len(todo):
+            return
+        lay = _layout(M[todo[0]].tobytes())
+        if lay is None:
+            slow[line_idx[todo[0]]] = True
+            todo = todo[1:]
+            continue
+        sub = M[todo] if len(todo) != len(M) else M
+        res = _Group(sub, *lay).parse()
+        if res is None:
+            ok = np.zeros(len(todo), bool)
+        else:
+            ok = res["ok"]
+        if not ok[0]:
+            slow[line_idx[todo[0]]] = True
+        if ok.any():
+            keep = np.flatnonzero(ok)
+            parts.append(_table_from_group(res, keep, enc))
+            order_parts.append(line_idx[todo[keep]])
+        rest = np.flatnonzero(~ok)
+        todo = todo[rest[rest > 0]] if len(rest) and rest[0] == 0 else todo[rest]
+    slow[line_idx[todo]] = True
+
+
+def read_candump(path, encoding: str | None = None) -> FrameTable:
+    """All frames of a candump -L log, exactly as python-can's ``CanutilsLogReader`` reads them."""
+    raw = Path(path).read_bytes()
+    if b"\r" in raw:                 # universal newlines, as a text-mode file gives them to python-can
+        raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    enc = encoding or locale.getpreferredencoding(False)
+    buf = np.frombuffer(raw, np.uint8)
+    starts, ends = _lines(buf)
+    lengths = ends - starts
+    n_lines = len(starts)
+    slow = np.zeros(n_lines, bool)          # lines for python-can
+    parts: list[FrameTable] = []
+    order_parts: list[np.ndarray] = []
+    # runs of consecutive lines of one length; every line of a run but the file's last ends in a newline
+    change = np.flatnonzero(np.diff(lengths)) + 1
+    run_start = np.concatenate(([0], change)).astype(np.int64)
+    run_len = np.diff(np.concatenate((run_start, [n_lines])))
+    pool = []
+    for r0, k in zip(run_start.tolist(), run_len.tolist()):
+        L = int(lengths[r0])
+        if L == 0:
+            continue                        # empty lines: python-can skips them
+        if k >= MIN_RUN:
+            kk = k if (r0 + k < n_lines or ends[r0 + k - 1] < len(buf)) else k - 1
+            if kk >= MIN_RUN:
+                s0 = int(starts[r0])
+                M = buf[s0:s0 + kk * (L + 1)].reshape(kk, L + 1)[:, :L]
+                _parse_block(M, np.arange(r0, r0 + kk), enc, parts, order_parts, slow)
+                if kk < k:
+                    pool.append(np.arange(r0 + kk, r0 + k))
+                continue
+        pool.append(np.arange(r0, r0 + k))
+    if pool:
+        rest = np.concatenate(pool)
+        rl = lengths[rest]
+        for L in np.unique(rl):
+            rows = rest[rl == L]
+            M = buf[starts[rows, None] + np.arange(L)]
+            _parse_block(M, rows, enc, parts, order_parts, slow)
+    # python-can for the rest
+    slow_idx = np.flatnonzero(slow)
+    if len(slow_idx):
+        texts = [raw[starts[i]:ends[i]].decode(enc) for i in slow_idx]
+        msgs = _python_lines(texts)
+        got = [i for i, m in zip(slow_idx, msgs) if m is not None]
+        if got:
+            parts.append(FrameTable.from_messages([m for m in msgs if m is not None]))
+            order_parts.append(np.asarray(got, np.int64))
+    if not parts:
+        return FrameTable.empty()
+    line_of_row = np.concatenate(order_parts)
+    if len(parts) == 1 and np.all(np.diff(line_of_row) > 0):
+        return parts[0]
+    order = np.argsort(line_of_row, kind="stable")
+    return FrameTable.concat_rows(parts, order)
+
+
+def _table_from_group(res: dict, keep: np.ndarray, enc: str) -> FrameTable:
+    n = len(keep)
+    cid = res["cid"][keep]
+    err = ((cid & CAN_ERR_FLAG) != 0) & ((cid & CAN_ERR_BUSERROR) != 0)
+    chan_cols = res["chan_cols"][keep]
+    cw = chan_cols.shape[1]
+    chan_bytes = np.ascontiguousarray(chan_cols).view(f"S{cw}").ravel()
+    uniq, inv = np.unique(chan_bytes, return_inverse=True)
+    channels = []
+    for u in uniq:
+        s = u.decode(enc)
+        channels.append(int(s) if s.isdigit() else s)
+    chan = inv.astype(np.int32)
+    data = res["data"][keep]
+    width = max(8, data.shape[1])
+    if data.shape[1] < width:
+        data = np.concatenate([data, np.zeros((n, width - data.shape[1]), np.uint8)], axis=1)
+    dlc = res["dlc"][keep].copy()
+    dlen = res["dlen"][keep].copy()
+    is_rx = res["is_rx"][keep].copy()
+    ext = res["ext"][keep].copy()
+    remote = res["is_remote"][keep].copy()
+    aid = cid & 0x1FFFFFFF
+    if err.any():
+        # python-can: Message(timestamp=..., is_error_frame=True) and nothing else
+        none_idx = len(channels)
+        channels.append(None)
+        chan[err] = none_idx
+        aid[err] = 0
+        ext[err] = True
+        remote[err] = False
+        is_rx[err] = True
+        dlc[err] = 0
+        dlen[err] = 0
+        data[err] = 0
+    z = np.zeros(n, bool)
+    return FrameTable(ts=res["ts"][keep], arb_id=aid.astype(np.int64), is_ext=ext, is_remote=remote, is_error=err,
+                      is_fd=z, brs=z.copy(), esi=z.copy(), is_rx=is_rx, dlc=dlc, dlen=dlen, data=data, chan=chan,
+                      channels=channels)
+
+
+# ---------------------------------------------------------------- writer
+def _digits(values: np.ndarray, width: int) -> np.ndarray:
+    """ASCII decimal digits (rows x width, zero padded on the left) of non-negative int64 values."""
+    out = np.empty((len(values), width), np.uint8)
+    v = values.copy()
+    for j in range(width - 1, -1, -1):
+        out[:, j] = 48 + v % 10
+        v //= 10
+    return out
+
+
+_HEXCHARS = np.frombuffer(b"0123456789ABCDEF", np.uint8)
+
+
+def format_candump(ts: np.ndarray, arb_id: np.ndarray, data: np.ndarray, dlen: np.ndarray, channel: str,
+                   is_rx: bool = False) -> bytes | None:
+    """candump -L text of standard-id data frames, byte for byte what ``CanutilsLogWriter`` writes.
+
+    Returns None when the fast formatting cannot guarantee that (timestamps that are not a whole number of
+    microseconds, negative or beyond 2^33 s, decreasing times, extended ids); the caller then uses python-can."""
+    n = len(ts)
+    if n == 0:
+        return b""
+    if np.any(arb_id > 0x7FF) or np.any(arb_id < 0):
+        return None
+    if not np.all(np.isfinite(ts)) or np.any(ts < 0) or np.any(ts >= 2.0 ** 33) or np.any(np.diff(ts) < 0):
+        return None
+    us = np.rint(ts * 1e6).astype(np.int64)
+    if not np.array_equal(us / 1e6, ts):
+        return None
+    ip, fp = us // 1_000_000, us % 1_000_000
+    nd = 1 + np.searchsorted(np.asarray(_POW10[1:], np.int64), ip, side="right")   # decimal digits of ip
+    chan = channel.encode("ascii")
+    tail = b" R\n" if is_rx else b" T\n"
+    # (I.FFFFFF) chan III#DATA T\n
+    fixed = 1 + 1 + 6 + 2 + len(chan) + 1 + 3 + 1 + len(tail)
+    lens = fixed + nd + 2 * dlen
+    offs = np.concatenate(([0], np.cumsum(lens)[:-1]))
+    out = np.zeros(int(lens.sum()), np.uint8)
+    out[offs] = ord("(")
+    maxnd = int(nd.max())
+    dig = _digits(ip, maxnd)
+    for j in range(maxnd):                    # integer digits, right-aligned in a field of nd[i]
+        m = nd > j
+        out[offs[m] + 1 + nd[m] - 1 - j] = dig[m, maxnd - 1 - j]
+    p = offs + 1 + nd
+    out[p] = ord(".")
+    fd = _digits(fp, 6)
+    for j in range(6):
+        out[p + 1 + j] = fd[:, j]
+    p = p + 7
+    out[p] = ord(")")
+    out[p + 1] = 32
+    p = p + 2
+    for j, c in enumerate(chan):
+        out[p + j] = c
+    p = p + len(chan)
+    out[p] = 32
+    for j, shift in enumerate((8, 4, 0)):
+        out[p + 1 + j] = _HEXCHARS[(arb_id >> shift) & 0xF]
+    out[p + 4] = ord("#")
+    p = p + 5
+    for j in range(int(dlen.max()) if len(dlen) else 0):
+        m = dlen > j
+        out[p[m] + 2 * j] = _HEXCHARS[data[m, j] >> 4]
+        out[p[m] + 2 * j + 1] = _HEXCHARS[data[m, j] & 0xF]
+    p = p + 2 * dlen
+    for j, c in enumerate(tail):
+        out[p + j] = c
+    return out.tobytes()
