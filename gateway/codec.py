@@ -52,6 +52,7 @@ class SinCosFrame:
     cos1: float
     status: int       # bit 0 ADC over-range, bit 1 supply fault
     gap: int = 0      # samples missing since the previous accepted frame of this wheel
+    resync: bool = False  # the ECU's counter jumped back (restart): a new epoch, history is void
 
 
 @dataclass(slots=True)
@@ -62,6 +63,7 @@ class EncoderFrame:
     last_edge_time: float    # ECU time of the newest edge, s (unwrapped)
     frame_time: float        # ECU time at which the frame was latched, s (unwrapped)
     gap: int = 0             # frames missing since the previous accepted frame (from FrameTime)
+    resync: bool = False     # the ECU's clock jumped back (restart): a new epoch, history is void
 
 
 @dataclass(slots=True)
@@ -82,21 +84,29 @@ def nearest_congruent(raw: int, modulus: int, expected: float) -> int:
     return raw + modulus * round((expected - raw) / modulus)
 
 
+#: consecutive frames of one ECU that look older than the last accepted one before the gateway
+#: concludes the ECU restarted (its counters jumped back) and starts a new epoch instead of
+#: rejecting that wheel for ever; a single late frame is still just "reordered"
+RESYNC_AFTER = 3
+
+
 class _SinCosUnwrap:
-    __slots__ = ("index", "t")
+    __slots__ = ("index", "t", "backwards")
 
     def __init__(self):
         self.index = None
         self.t = None
+        self.backwards = 0
 
 
 class _EncUnwrap:
-    __slots__ = ("frame_us", "count", "t")
+    __slots__ = ("frame_us", "count", "t", "backwards")
 
     def __init__(self):
         self.frame_us = None
         self.count = None
         self.t = None
+        self.backwards = 0
 
 
 class InputDecoder:
@@ -177,17 +187,21 @@ class InputDecoder:
         raw = int(s["Counter"])
         if raw & 1:
             return self._reject("odd_counter", wheel)
+        resync = False
         if st.index is None:
             index, gap = raw, 0
         else:
-            expected = st.index + 2 + max(0.0, t - st.t) * SINCOS_RATE - 2
-            index = nearest_congruent(raw, 256, expected)
-            if index == st.index:
-                return self._reject("duplicate", wheel)
-            if index < st.index:
-                return self._reject("reordered", wheel)
-            gap = index - st.index - 2
-        st.index, st.t = index, t
+            index = nearest_congruent(raw, 256, st.index + max(0.0, t - st.t) * SINCOS_RATE)
+            if index <= st.index:
+                st.backwards += 1
+                if st.backwards < RESYNC_AFTER:
+                    return self._reject("duplicate" if index == st.index else "reordered", wheel)
+                self._reject("reordered", wheel)
+                self.flagged["ecu_restart"] += 1
+                index, gap, resync = raw, 0, True
+            else:
+                gap = index - st.index - 2
+        st.index, st.t, st.backwards = index, t, 0
         status = int(s["Status"])
         if status & ~0x03:
             self.flagged["status_reserved_bits"] += 1   # the frame is still used, the oddity counted
@@ -195,28 +209,34 @@ class InputDecoder:
             self.lost_frames += gap // 2
         self.accepted += 1
         k = self._sincos_scale
-        return SinCosFrame(wheel, t, index, s["Sin0"] * k, s["Cos0"] * k, s["Sin1"] * k, s["Cos1"] * k, status, gap)
+        return SinCosFrame(wheel, t, index, s["Sin0"] * k, s["Cos0"] * k, s["Sin1"] * k, s["Cos1"] * k, status, gap,
+                           resync)
 
     def _decode_enc(self, wheel, m, t, data):
         s = m.decode(data, decode_choices=False)
         st = self._enc_state[wheel]
         frame_raw, last_raw, count_raw = int(s["FrameTime"]), int(s["LastEdgeTime"]), int(s["EdgeCount"])
+        resync = False
         if st.frame_us is None:
             frame_us, count, gap = frame_raw, count_raw, 0
         else:
             frame_us = nearest_congruent(frame_raw, 1 << 24, st.frame_us + max(0.0, t - st.t) * 1e6)
-            if frame_us == st.frame_us:
-                return self._reject("duplicate", wheel)
-            if frame_us < st.frame_us:
-                return self._reject("reordered", wheel)
-            count = st.count + ((count_raw - st.count) % 65536)   # edges never go backwards
-            gap = max(0, round((frame_us - st.frame_us) / 5000.0) - 1)
+            if frame_us <= st.frame_us:
+                st.backwards += 1
+                if st.backwards < RESYNC_AFTER:
+                    return self._reject("duplicate" if frame_us == st.frame_us else "reordered", wheel)
+                self._reject("reordered", wheel)
+                self.flagged["ecu_restart"] += 1
+                frame_us, count, gap, resync = frame_raw, count_raw, 0, True
+            else:
+                count = st.count + ((count_raw - st.count) % 65536)   # edges never go backwards
+                gap = max(0, round((frame_us - st.frame_us) / 5000.0) - 1)
         last_us = frame_us - ((frame_raw - last_raw) % (1 << 24))
-        st.frame_us, st.count, st.t = frame_us, count, t
+        st.frame_us, st.count, st.t, st.backwards = frame_us, count, t, 0
         if gap:
             self.lost_frames += gap
         self.accepted += 1
-        return EncoderFrame(wheel, t, count, last_us * 1e-6, frame_us * 1e-6, gap)
+        return EncoderFrame(wheel, t, count, last_us * 1e-6, frame_us * 1e-6, gap, resync)
 
     def _decode_ref(self, t, data):
         s = self._ref.decode(data, decode_choices=False)

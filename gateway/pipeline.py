@@ -99,7 +99,9 @@ class WheelPipeline:
         if self.sc_arrival is None and self.start_time is None:
             self.start_time = t
         self.counters["sincos_frames"] += 1
-        if f.gap:
+        if f.resync:
+            self.sc_clock = _ClockOffset()   # a restarted ECU has a new time base
+        if f.gap or f.resync:
             # Missing samples break the equal spacing the polynomial fit needs: restart, say so.
             self.faults.raise_(Fault.COUNTER_GAP, t)
             self.counters["restarts"] += 1
@@ -150,6 +152,14 @@ class WheelPipeline:
         if self.enc_arrival is None and self.start_time is None:
             self.start_time = t
         self.counters["encoder_frames"] += 1
+        if f.resync:
+            # a restarted ECU: new time base, and its edge count says nothing about the old one
+            self.enc_clock = _ClockOffset()
+            self.encoder.reset()
+            self.enc_est = None
+            self._prev_enc = None
+            self.faults.raise_(Fault.COUNTER_GAP, t)
+            self.counters["restarts"] += 1
         prev = self._prev_enc
         if prev is not None:
             edges = f.edge_count - prev.edge_count

@@ -200,3 +200,12 @@ def test_foreign_frames_are_ignored_not_rejected():
     assert d.decode(can.Message(arbitration_id=0x123, data=b"\x00" * 8, is_extended_id=False)) is None
     assert d.decode(can.Message(arbitration_id=0x18FEF100, data=b"\x00" * 8, is_extended_id=True)) is None
     assert d.ignored == 2 and not d.rejected
+
+
+def test_a_restarted_ecu_is_resynchronised_not_rejected_for_ever():
+    d = InputDecoder(DB)
+    sincos_stream(d, 100, 50)                 # counter ~ 100..198, then the ECU restarts at 0
+    after = sincos_stream(d, 150, 10, t0=0.1)  # 150 is just behind 198: looks "older" for ever
+    ok = [f for f in after if isinstance(f, SinCosFrame)]
+    assert len(ok) == 8 and ok[0].resync and not ok[1].resync
+    assert d.flagged["ecu_restart"] == 1 and d.rejected["reordered"] == 3
