@@ -1,0 +1,312 @@
+"""HIL-style tests on a real kernel vcan: simulated ECUs, the gateway and an independent logger, each in
+its own process, as on a rig.
+
+One gateway process serves the phases of this module in order (starting a Python process costs tens of
+seconds inside the software-emulated VM): ECUs -> vcan -> gateway -> vcan -> ``candump -L``; the same
+frames injected with ``canplayer``; a flood of foreign and error frames; a burst larger than the default
+socket buffer while the gateway is stopped; and last the interface going down. Assertions are on
+throughput and correctness, never on wall-clock pacing: inside the VM the gateway lags behind real time,
+which its receive buffer and kernel timestamps make harmless.
+"""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from gateway.codec import load_dbc
+from gateway.config import GatewayConfig, WheelSpec
+from gateway.outputs import decode_outputs
+from gateway.sim import generate_frames, make_scenario, write_log
+from gateway.sim.ecu import sensors_for
+
+pytestmark = pytest.mark.vcan
+
+CLI = str(Path(sys.executable).parent / "can-gateway")
+DB = load_dbc()
+WHEELS = ("FL", "FR")                       # two wheels keep the emulated CPU within reach
+WHEEL_ARGS = [a for w in WHEELS for a in ("--wheel", w)]
+SEED = 21
+ID = {m.name: m.frame_id for m in DB.messages}
+
+
+def candump_frames(path: Path) -> list[can.Message]:
+    return list(can.LogReader(str(path))) if path.exists() else []
+
+
+def wait_for(predicate, timeout, step=0.2):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(step)
+    return predicate()
+
+
+class Rig:
+    """candump + the gateway process on the vcan, recording everything."""
+
+    def __init__(self, channel: str, tmp: Path):
+        self.channel = channel
+        self.tmp = tmp
+        self.dump = tmp / "candump.log"
+        self.candump = subprocess.Popen(["candump", "-L", channel], stdout=open(self.dump, "w"),
+                                        stderr=subprocess.DEVNULL)
+        self.gw_log = open(tmp / "gateway.err", "w")
+        self.gateway = subprocess.Popen([CLI, "-v", "run", "--interface", "socketcan", "--channel", channel,
+                                         *WHEEL_ARGS, "--record", str(tmp / "record")],
+                                        stdout=subprocess.DEVNULL, stderr=self.gw_log)
+        # up when its first output (sent from start-up on) reaches the independent logger
+        assert wait_for(lambda: any(m.arbitration_id == ID["GATEWAY_STATUS"] for m in candump_frames(self.dump)),
+                        240), "gateway did not come up"
+
+    def frames(self):
+        return candump_frames(self.dump)
+
+    def log_text(self) -> str:
+        self.gw_log.flush()
+        return (self.tmp / "gateway.err").read_text()
+
+    def quiesce(self, timeout=240):
+        """Wait until the gateway has worked off its backlog: its status reports no frames received
+        in the last second."""
+        def idle():
+            st = [m for m in self.frames() if m.arbitration_id == ID["GATEWAY_STATUS"]]
+            return len(st) >= 2 and all(DB.decode_message(m.arbitration_id, m.data)["FramesReceived"] == 0
+                                        for m in st[-2:])
+        assert wait_for(idle, timeout, step=0.5), "gateway never went idle"
+
+    def close(self):
+        for p in (self.gateway, self.candump):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in (self.gateway, self.candump):
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.gw_log.close()
+
+
+@pytest.fixture(scope="module")
+def rig(vcan_channel, tmp_path_factory):
+    import shutil
+    if shutil.which("candump") is None:
+        pytest.skip("candump not found (install Debian's can-utils; tools/setup-vcan-vm does)")
+    r = Rig(vcan_channel, tmp_path_factory.mktemp("rig"))
+    yield r
+    r.close()
+
+
+def config():
+    return GatewayConfig(wheels={w: WheelSpec(w) for w in WHEELS})
+
+
+def ticks_of(times, period):
+    """Tick instants of a gap-free sequence of periodic outputs, from their send times alone: the k-th
+    frame belongs to tick T0 + k period, T0 the latest grid point not after any frame's send time."""
+    k = np.arange(len(times))
+    t0 = np.min(np.asarray(times) - k * period)
+    return np.floor(t0 / period + 1e-6) * period + k * period
+
+
+def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
+    """Simulated ECUs process -> vcan -> gateway process -> vcan -> candump -L; decoded with cantools."""
+    phase_start = time.time()
+    frames = [f for f in generate_frames(make_scenario("lock"), sensors_for(config()), seed=SEED)]
+    ecu = subprocess.run([CLI, "simulate", "--scenario", "lock", "--interface", "socketcan", "--channel",
+                          rig.channel, *WHEEL_ARGS, "--seed", str(SEED)], capture_output=True, text=True,
+                         timeout=600)
+    assert ecu.returncode == 0, ecu.stderr
+    sent = int(re.search(r"sent (\d+) frames", ecu.stdout).group(1))
+    assert sent == len(frames)
+    rig.quiesce()
+    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
+    inputs = [m for m in seen if m.arbitration_id < 0x090]
+    assert len(inputs) == sent                                   # the logger saw every ECU frame
+    # simulator time of each bus instant, from the ECU frames as the logger saw them
+    bus_t = np.array([m.timestamp for m in inputs])
+    sim_t = np.array([f.timestamp for f in frames])
+    t_first, t_last = bus_t[0], bus_t[-1]
+    outs = [m for m in seen if m.arbitration_id >= 0x090]
+    dec = decode_outputs(outs, DB)
+    sc = make_scenario("lock")
+    for w in WHEELS:
+        c = dec[w]
+        ticks = ticks_of(c["t"], 0.01)
+        live = (ticks >= t_first + 0.05) & (ticks <= t_last)
+        # rate: one WHEEL_SPEED per 10 ms of input time, none omitted
+        assert abs(live.sum() - (t_last - t_first - 0.05) / 0.01) <= 3, w
+        valid = live & (c["quality"] == 0)
+        assert valid.sum() >= 0.9 * live.sum(), w
+        truth = sc.wheels[w].at(np.interp(ticks[valid], bus_t, sim_t) - 0.005)[1]
+        rmse = float(np.sqrt(np.mean((c["speed"][valid] - truth) ** 2)))
+        vcan_report(f"{w}: {valid.sum()} valid outputs, speed RMSE {rmse:.3f} rad/s")
+        assert rmse < 1.0, w
+    # lock of FL, in input time: the gateway's own record stamps each output with the arrival time of the
+    # input frame that produced it (candump shows when a lagging emulated gateway got to send it)
+    rec = [m for f in sorted((rig.tmp / "record").glob("*.log")) for m in can.LogReader(str(f))
+           if m.timestamp >= phase_start]
+    rec_in = [m for m in rec if m.arbitration_id < 0x090]
+    rec_t = np.array([m.timestamp for m in rec_in])
+    assert len(rec_in) == sent
+    fl = decode_outputs([m for m in rec if m.arbitration_id >= 0x090], DB)["FL"]
+    t_lock = float(np.interp(sc.lock_time["FL"], sim_t, rec_t))
+    locked_at = fl["lock_t"][fl["locked"] == 1]
+    assert len(locked_at) and t_lock - 0.005 <= locked_at[0] <= t_lock + 0.030
+    assert not np.any(decode_outputs([m for m in rec if m.arbitration_id >= 0x090], DB)["FR"]["locked"] == 1)
+    vcan_report(f"FL lock reported {1000 * (locked_at[0] - t_lock):.1f} ms after the true lock (input time)")
+    # status frames: nothing lost, the gateway's own counters agree
+    status = [DB.decode_message(m.arbitration_id, m.data) for m in seen if m.arbitration_id == ID["GATEWAY_STATUS"]]
+    assert status and all(s["FramesLost"] == 0 for s in status)
+    assert sum(s["FramesReceived"] for s in status) == sent
+    vcan_report(f"frames sent by the ECU process {sent}, seen by candump {len(inputs)}, "
+                f"received by the gateway {sum(s['FramesReceived'] for s in status)}, lost 0")
+
+
+def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, require_tool, vcan_report):
+    require_tool("canplayer")
+    log = tmp_path / "inject.log"
+    write_log(log, generate_frames(make_scenario("abs", 1.5), sensors_for(config()), seed=SEED + 1), channel="can0")
+    phase_start = time.time()
+    p = subprocess.run(["canplayer", "-I", str(log), f"{rig.channel}=can0"], capture_output=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    rig.quiesce()
+    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
+    inputs = [m for m in seen if m.arbitration_id < 0x090]
+    assert len(inputs) == sum(1 for _ in can.LogReader(str(log)))
+    # replay of the frames as the rig received them (kernel timestamps) must give the gateway's outputs
+    received = tmp_path / "received.log"
+    with can.Logger(str(received)) as w:
+        for m in inputs:
+            w.on_message_received(m)
+    out = tmp_path / "replayed.log"
+    subprocess.run([CLI, "replay", str(received), "--out", str(out), *WHEEL_ARGS], check=True, timeout=600)
+    live = decode_outputs([m for m in seen if m.arbitration_id >= 0x090], DB)
+    rep = decode_outputs(list(can.LogReader(str(out))), DB)
+    t0 = inputs[0].timestamp + 0.3       # past the live gateway's memory of the previous phase
+    for w in WHEELS:
+        lt, rt = ticks_of(live[w]["t"], 0.01), ticks_of(rep[w]["t"], 0.01)
+        lsel = (lt >= max(t0, rt[0])) & (lt <= min(inputs[-1].timestamp - 0.05, rt[-1]))
+        rs = rep[w]["speed"][np.searchsorted(np.round(rt / 0.01), np.round(lt[lsel] / 0.01))]
+        diff = np.abs(live[w]["speed"][lsel] - rs)
+        vcan_report(f"{w}: {lsel.sum()} outputs compared, max |live - replay| {np.nanmax(diff):.3f} rad/s")
+        assert np.nanmax(diff) <= 0.011      # one LSB: the replay sees the same frames at the same times
+
+
+def _send_error_frames(channel: str, n: int) -> int:
+    s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    s.bind((channel,))
+    sent = 0
+    for i in range(n):
+        try:
+            s.send(struct.pack("=IB3x8s", 0x20000000 | 0x004, 8, bytes(8)))   # CAN_ERR_FLAG | CAN_ERR_CRTL
+            sent += 1
+        except OSError:
+            break
+    s.close()
+    return sent
+
+
+def test_flood_of_foreign_and_error_frames(rig, require_tool, vcan_report):
+    require_tool("cangen")
+    phase_start = time.time()
+    ecu = subprocess.Popen([CLI, "simulate", "--scenario", "constant", "--duration", "3", "--interface",
+                            "socketcan", "--channel", rig.channel, *WHEEL_ARGS, "--seed", str(SEED + 2)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # foreign traffic as fast as the VM goes: ids outside the gateway's filter, some extended
+    time.sleep(1.0)
+    flood = subprocess.run(["cangen", rig.channel, "-g", "0", "-I", "555", "-L", "8", "-n", "20000", "-p", "10"],
+                           capture_output=True, timeout=300)
+    flood_ext = subprocess.run(["cangen", rig.channel, "-g", "0", "-e", "-n", "5000", "-p", "10"],
+                               capture_output=True, timeout=300)
+    n_err = _send_error_frames(rig.channel, 200)
+    out, err = ecu.communicate(timeout=600)
+    assert ecu.returncode == 0, err
+    sent = int(re.search(r"sent (\d+) frames", out).group(1))
+    rig.quiesce()
+    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
+    foreign = [m for m in seen if m.arbitration_id == 0x555 or m.is_extended_id]
+    status = [DB.decode_message(m.arbitration_id, m.data) for m in seen if m.arbitration_id == ID["GATEWAY_STATUS"]]
+    received = sum(s["FramesReceived"] for s in status)
+    rejected = sum(s["FramesRejected"] for s in status)
+    vcan_report(f"flood: {len(foreign)} foreign frames on the bus, {n_err} error frames sent; gateway received "
+                f"{received}, rejected {rejected}, ECU frames {sent}")
+    assert len(foreign) >= 20000
+    # the kernel filter keeps foreign frames away; error frames are delivered and counted as rejected
+    extended_in_range = sum(1 for m in foreign if m.is_extended_id and (m.arbitration_id & 0x7F0) == 0x080)
+    assert received == sent + rejected          # only the gateway's own ids got through the kernel filter...
+    assert rejected <= n_err + extended_in_range  # ...plus the error frames, every one counted
+    assert all(s["FramesLost"] == 0 for s in status)
+    dec = decode_outputs([m for m in seen if m.arbitration_id >= 0x090], DB)
+    for w in WHEELS:
+        c = dec[w]
+        ticks = ticks_of(c["t"], 0.01)
+        inputs = [m.timestamp for m in seen if m.arbitration_id < 0x090]
+        sel = (ticks > inputs[0] + 0.1) & (ticks < inputs[-1])
+        assert (c["quality"][sel] == 0).mean() > 0.95, w    # the wheels never noticed
+        assert np.all(np.abs(c["speed"][sel][c["quality"][sel] == 0] - 60.0) < 1.5), w
+
+
+def test_burst_larger_than_the_default_socket_buffer(rig, tmp_path, require_tool, vcan_report):
+    """5000 frames while the gateway is stopped: the default buffer would keep ~280 of them (measured by the
+    smoke test); the gateway's own buffer keeps all, and says it lost nothing."""
+    require_tool("canplayer")
+    log = tmp_path / "burst.log"
+    frames = generate_frames(make_scenario("constant", 3.0), sensors_for(config()), seed=SEED + 3)
+    burst = [f for f in frames if f.timestamp < 3.0][:5000]
+    for i, f in enumerate(burst):
+        f.timestamp = i * 1e-5                      # as one back-to-back burst
+    write_log(log, burst, channel="can0")
+    phase_start = time.time()
+    rig.gateway.send_signal(signal.SIGSTOP)
+    try:
+        p = subprocess.run(["canplayer", "-I", str(log), f"{rig.channel}=can0"], capture_output=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+    finally:
+        rig.gateway.send_signal(signal.SIGCONT)
+    rig.quiesce()
+    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
+    status = [DB.decode_message(m.arbitration_id, m.data) for m in seen if m.arbitration_id == ID["GATEWAY_STATUS"]]
+    received = sum(s["FramesReceived"] for s in status)
+    lost = sum(s["FramesLost"] for s in status)
+    vcan_report(f"burst: {len(burst)} frames while stopped; gateway received {received}, lost {lost}")
+    assert received == len(burst) and lost == 0
+
+
+def test_interface_down_exits_for_a_restart_and_a_restart_resumes(rig, vcan_channel, tmp_path, vcan_report):
+    """Chosen behaviour: the daemon exits with 75 when its interface fails, within 1 s, so that systemd
+    (Restart=on-failure) restarts it; started again on the interface it works at once."""
+    down_at = time.monotonic()
+    subprocess.run(["ip", "link", "set", vcan_channel, "down"], check=True)
+    try:
+        code = rig.gateway.wait(timeout=60)
+        exited_after = time.monotonic() - down_at
+    finally:
+        subprocess.run(["ip", "link", "set", vcan_channel, "up"], check=True)
+    text = rig.log_text()
+    vcan_report(f"interface down: gateway exited {code} after {exited_after:.2f} s")
+    assert code == 75 and "CAN bus failure" in text
+    assert exited_after < 1.0 + 5.0           # 1 s of daemon time; the emulated VM adds its own slowness
+    # what systemd would do next: start it again; it must come up and answer on the interface
+    dump = tmp_path / "after.log"
+    cd = subprocess.Popen(["candump", "-L", vcan_channel], stdout=open(dump, "w"), stderr=subprocess.DEVNULL)
+    gw = subprocess.Popen([CLI, "run", "--interface", "socketcan", "--channel", vcan_channel, *WHEEL_ARGS,
+                           "--duration", "2"], stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = gw.communicate(timeout=300)
+    finally:
+        cd.send_signal(signal.SIGTERM)
+        cd.wait(10)
+    assert gw.returncode == 0, err
+    assert any(m.arbitration_id == ID["GATEWAY_STATUS"] for m in candump_frames(dump))
