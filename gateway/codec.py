@@ -88,6 +88,10 @@ def nearest_congruent(raw: int, modulus: int, expected: float) -> int:
 #: concludes the ECU restarted (its counters jumped back) and starts a new epoch instead of
 #: rejecting that wheel for ever; a single late frame is still just "reordered"
 RESYNC_AFTER = 3
+#: silence after which a stream is taken up afresh: beyond it the 8-bit Sin-Cos counter (256 ms)
+#: cannot tell how many frames were missed, and an ECU that was quiet (unplugged, restarted) has not
+#: "lost" frames on the bus; the wheel goes stale meanwhile, and that is what gets reported
+SILENCE_RESYNC = 0.1
 
 
 class _SinCosUnwrap:
@@ -190,6 +194,8 @@ class InputDecoder:
         resync = False
         if st.index is None:
             index, gap = raw, 0
+        elif t - st.t > SILENCE_RESYNC:
+            index, gap, resync = raw, 0, True
         else:
             index = nearest_congruent(raw, 256, st.index + max(0.0, t - st.t) * SINCOS_RATE)
             if index <= st.index:
@@ -219,6 +225,8 @@ class InputDecoder:
         resync = False
         if st.frame_us is None:
             frame_us, count, gap = frame_raw, count_raw, 0
+        elif t - st.t > SILENCE_RESYNC:
+            frame_us, count, gap, resync = frame_raw, count_raw, 0, True
         else:
             frame_us = nearest_congruent(frame_raw, 1 << 24, st.frame_us + max(0.0, t - st.t) * 1e6)
             if frame_us <= st.frame_us:

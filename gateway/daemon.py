@@ -140,8 +140,11 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             lp.default_exception_handler(context)
 
     loop.set_exception_handler(loop_errors)
-    from .socketcan import prepare
+    from .socketcan import prepare, watch
     kernel_drops = prepare(bus, rcvbuf)  # SocketCAN: receive buffer for the worst burst, kernel drops
+    iface = watch(bus)                   # SocketCAN: link down (resume by itself) or gone (exit, restart)
+    link = "up"
+    next_link_check = time.monotonic() + 0.2
     core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
     rx = can.Notifier(bus, [GatewayListener(handle, fail, loop)], loop=loop)
     wd_interval = sd.watchdog_interval()
@@ -172,6 +175,15 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 if flush is not None:
                     flush()
             now = time.monotonic()
+            if iface is not None and now >= next_link_check:
+                next_link_check = now + 0.2
+                state_now = iface.poll()
+                if state_now == "gone":
+                    fail(OSError(f"interface {iface.name} is gone (removed or re-created)"))
+                    continue
+                if state_now != link:
+                    (log.warning if state_now == "down" else log.info)("interface %s is %s", iface.name, state_now)
+                    link = state_now
             last = state["last_input"]
             if watchdog is not None and watchdog.should_ping(now, last is not None and now - last < HEALTHY_INPUT_AGE):
                 sd.watchdog()

@@ -85,3 +85,48 @@ def prepare(bus, rcvbuf: int | None = None) -> KernelDrops | None:
     else:
         log.info("receive buffer %d bytes (about %d frames)", got, got // BYTES_PER_QUEUED_FRAME)
     return KernelDrops(sock)
+
+
+IFF_UP = 0x1
+
+
+class InterfaceWatch:
+    """Watches the kernel interface a SocketCAN bus is bound to.
+
+    ``poll()`` returns "up", "down" or "gone". Down (``ip link set can0 down``): the socket stays
+    bound and frames flow again once the link is up, so the daemon keeps running and resumes by
+    itself; sends fail meanwhile and are counted. Gone (the interface was removed, or re-created with
+    a new index, e.g. a USB adapter re-plugged): the socket is bound to a device that no longer
+    exists and will never receive again, so the daemon exits non-zero and systemd restarts it.
+    """
+
+    def __init__(self, name: str, root: str = "/sys/class/net"):
+        self.name = name
+        self.root = root
+        self.ifindex = self._read("ifindex")
+
+    def _read(self, what: str) -> str | None:
+        try:
+            with open(f"{self.root}/{self.name}/{what}") as fh:
+                return fh.read().strip()
+        except OSError:
+            return None
+
+    def poll(self) -> str:
+        idx = self._read("ifindex")
+        if idx is None or idx != self.ifindex:
+            return "gone"
+        flags = self._read("flags")
+        try:
+            return "up" if flags is not None and int(flags, 16) & IFF_UP else "down"
+        except ValueError:
+            return "up"
+
+
+def watch(bus) -> InterfaceWatch | None:
+    sock = getattr(bus, "socket", None)
+    channel = getattr(bus, "channel", None)
+    if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", -1) or not channel:
+        return None
+    w = InterfaceWatch(str(channel))
+    return w if w.ifindex is not None else None

@@ -134,12 +134,20 @@ def test_sincos_counter_unwraps_across_256(start):
     assert all(f.gap == 0 for f in frames)
 
 
-def test_sincos_gap_longer_than_the_counter_span_is_resolved_by_arrival_time():
+def test_sincos_gap_is_counted_as_lost_frames_while_the_counter_can_tell():
     d = InputDecoder(DB)
     a = sincos_stream(d, 10, 1)[0]
-    # 400 ms later (200 frames, counter wrapped 1.5 times): index from the arrival-time hint
+    # 60 ms later (30 frames): missing frames, counted
+    b = d.decode(frame("SINCOS_FL", dict(Counter=(10 + 60) % 256, Sin0=0, Cos0=4, Sin1=0, Cos1=4, Status=0), t=0.06))
+    assert b.index == a.index + 60 and b.gap == 58 and not b.resync and d.lost_frames == 29
+
+
+def test_a_long_silence_is_an_interruption_not_lost_frames():
+    d = InputDecoder(DB)
+    sincos_stream(d, 10, 1)
+    # 400 ms later the 8-bit counter has wrapped 1.5 times: taken up afresh, nothing claimed as lost
     b = d.decode(frame("SINCOS_FL", dict(Counter=(10 + 400) % 256, Sin0=0, Cos0=4, Sin1=0, Cos1=4, Status=0), t=0.4))
-    assert b.index == a.index + 400 and b.gap == 398 and d.lost_frames == 199
+    assert b.resync and b.gap == 0 and d.lost_frames == 0
 
 
 def test_duplicate_and_reordered_frames_are_rejected_and_counted():

@@ -52,9 +52,11 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
         click.echo(f"{len(frames)} frames, {sc.duration:g} s of '{scenario}' -> {out}")
     if interface:
         import can
+        failed = [0]
         with can.Bus(interface=interface, channel=channel or "vcan0") as bus:
-            n = send_frames(bus, frames, realtime=not afap)
-        click.echo(f"sent {n} frames on {interface}/{channel or 'vcan0'}")
+            n = send_frames(bus, frames, realtime=not afap, failed=failed)
+        click.echo(f"sent {n} frames on {interface}/{channel or 'vcan0'}"
+                   + (f"; {failed[0]} refused by the bus" if failed[0] else ""))
 
 
 def _ecu_ids(ecus) -> set[int]:

@@ -122,7 +122,10 @@ class MessageCodec:
         return {n: self.signals[n].raw(le, be) for n in (names or self.signals)}
 
     def encode_raw(self, raws: dict[str, np.ndarray], n: int) -> np.ndarray:
-        """Payloads (n x length uint8) from raw values of every signal (missing signals: 0)."""
+        """Payloads (n x length uint8) from raw values of every signal (missing signals: 0).
+
+        Little-endian signals are bits of the payload read as a little-endian integer, big-endian ones of the
+        payload read as a big-endian integer; the bytes of both are OR-ed (cantools' ``packed_union``)."""
         le = np.zeros(n, np.uint64)
         be = np.zeros(n, np.uint64)
         for name, r in raws.items():
@@ -132,7 +135,7 @@ class MessageCodec:
                 be |= p
             else:
                 le |= p
-        word = le | be     # the union cantools writes big-endian
         L = self.length
-        out = (word << np.uint64(8 * (8 - L))).astype(">u8").view(np.uint8).reshape(n, 8)
-        return out[:, :L].copy()
+        b_le = le.astype("<u8").view(np.uint8).reshape(n, 8)
+        b_be = (be << np.uint64(8 * (8 - L))).astype(">u8").view(np.uint8).reshape(n, 8)
+        return (b_le[:, :L] | b_be[:, :L]).copy()

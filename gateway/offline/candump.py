@@ -60,10 +60,16 @@ def _lines(buf: np.ndarray):
 def _horner(cols: np.ndarray, table: np.ndarray, base: int):
     """Integer value of the digit columns (rows x width) and whether every character was a valid digit."""
     d = table[cols]
-    ok = np.all(d != 255, axis=1)
-    v = np.zeros(len(cols), np.int64)
-    for j in range(cols.shape[1]):
-        v = v * base + d[:, j]
+    if d.size and d.max() != 255:
+        ok = np.ones(len(cols), bool)
+    else:
+        ok = np.all(d != 255, axis=1)
+    if cols.shape[1] == 0:
+        return np.zeros(len(cols), np.int64), ok
+    v = d[:, 0].astype(np.int64)
+    for j in range(1, cols.shape[1]):
+        v *= base
+        v += d[:, j]
     return v, ok
 
 
@@ -76,7 +82,14 @@ class _Group:
     def parse(self):
         M, rp, dot, sp1, sp2, sp3, hp = self.M, self.rp, self.dot, self.sp1, self.sp2, self.sp3, self.hp
         n, L = M.shape
-        ok = (M[:, 0] == ord("(")) & (rp == sp1 - 1)
+        if rp != sp1 - 1:
+            return None
+        # the delimiters of this layout must be where the layout says, in every row (the fields' own character
+        # classes exclude delimiters, so a row that passes has exactly this layout)
+        ok = (M[:, 0] == ord("(")) & (M[:, rp] == ord(")")) & (M[:, dot] == ord(".")) & (M[:, sp1] == 32) & \
+            (M[:, sp2] == 32) & (M[:, hp] == ord("#"))
+        if sp3 >= 0:
+            ok &= M[:, sp3] == 32
         end = sp3 if sp3 >= 0 else L
         # timestamp: digits '.' digits, at least one each side, value < 2^53
         nint, nfrac = dot - 1, rp - dot - 1
@@ -93,7 +106,8 @@ class _Group:
         if cw < 1:
             return None
         chan_cols = np.ascontiguousarray(M[:, sp1 + 1:sp2])
-        ok &= np.all(_CHANOK[chan_cols], axis=1)
+        if not _CHANOK[chan_cols].all():
+            ok &= np.all(_CHANOK[chan_cols], axis=1)
         # id
         iw = hp - sp2 - 1
         if iw < 1 or iw > 8:
@@ -120,7 +134,8 @@ class _Group:
                 return None
             nb = dw // 2
             h = _HEX[M[:, hp + 1:end]]
-            ok &= np.all(h != 255, axis=1)
+            if h.size and h.max() == 255:
+                ok &= np.all(h != 255, axis=1)
             data = (h[:, 0::2] * 16 + h[:, 1::2]).astype(np.uint8) if nb else np.zeros((n, 0), np.uint8)
             dlc = np.full(n, nb, np.int64)
             dlen = np.full(n, nb, np.int64)
@@ -203,6 +218,8 @@ def read_candump(path, encoding: str | None = None) -> FrameTable:
     enc = encoding or locale.getpreferredencoding(False)
     buf = np.frombuffer(raw, np.uint8)
     starts, ends = _lines(buf)
+    if len(starts) == 0:
+        return FrameTable.empty()
     lengths = ends - starts
     n_lines = len(starts)
     slow = np.zeros(n_lines, bool)          # lines for python-can
@@ -248,38 +265,46 @@ def read_candump(path, encoding: str | None = None) -> FrameTable:
     line_of_row = np.concatenate(order_parts)
     if len(parts) == 1 and np.all(np.diff(line_of_row) > 0):
         return parts[0]
+    if np.all(np.diff(line_of_row) > 0):
+        return FrameTable.concat_rows(parts, None)
     order = np.argsort(line_of_row, kind="stable")
     return FrameTable.concat_rows(parts, order)
 
 
 def _table_from_group(res: dict, keep: np.ndarray, enc: str) -> FrameTable:
     n = len(keep)
-    cid = res["cid"][keep]
+    every = n == len(res["ok"])
+    pick = (lambda a: a) if every else (lambda a: a[keep])
+    cid = pick(res["cid"])
     err = ((cid & CAN_ERR_FLAG) != 0) & ((cid & CAN_ERR_BUSERROR) != 0)
-    chan_cols = res["chan_cols"][keep]
+    chan_cols = pick(res["chan_cols"])
     cw = chan_cols.shape[1]
     chan_bytes = np.ascontiguousarray(chan_cols).view(f"S{cw}").ravel()
-    uniq, inv = np.unique(chan_bytes, return_inverse=True)
+    if np.all(chan_bytes == chan_bytes[0]):
+        uniq, inv = chan_bytes[:1], np.zeros(n, np.int64)
+    else:
+        uniq, inv = np.unique(chan_bytes, return_inverse=True)
     channels = []
     for u in uniq:
         s = u.decode(enc)
         channels.append(int(s) if s.isdigit() else s)
     chan = inv.astype(np.int32)
-    data = res["data"][keep]
+    data = pick(res["data"])
     width = max(8, data.shape[1])
     if data.shape[1] < width:
         data = np.concatenate([data, np.zeros((n, width - data.shape[1]), np.uint8)], axis=1)
-    dlc = res["dlc"][keep].copy()
-    dlen = res["dlen"][keep].copy()
-    is_rx = res["is_rx"][keep].copy()
-    ext = res["ext"][keep].copy()
-    remote = res["is_remote"][keep].copy()
+    dlc, dlen, is_rx = pick(res["dlc"]), pick(res["dlen"]), pick(res["is_rx"])
+    ext, remote = pick(res["ext"]), pick(res["is_remote"])
+    if err.any():
+        dlc, dlen, is_rx, ext, remote, data = dlc.copy(), dlen.copy(), is_rx.copy(), ext.copy(), remote.copy(), \
+            data.copy()
     aid = cid & 0x1FFFFFFF
     if err.any():
         # python-can: Message(timestamp=..., is_error_frame=True) and nothing else
         none_idx = len(channels)
         channels.append(None)
         chan[err] = none_idx
+        aid = aid.copy()
         aid[err] = 0
         ext[err] = True
         remote[err] = False
@@ -288,7 +313,7 @@ def _table_from_group(res: dict, keep: np.ndarray, enc: str) -> FrameTable:
         dlen[err] = 0
         data[err] = 0
     z = np.zeros(n, bool)
-    return FrameTable(ts=res["ts"][keep], arb_id=aid.astype(np.int64), is_ext=ext, is_remote=remote, is_error=err,
+    return FrameTable(ts=pick(res["ts"]), arb_id=aid.astype(np.int64), is_ext=ext, is_remote=remote, is_error=err,
                       is_fd=z, brs=z.copy(), esi=z.copy(), is_rx=is_rx, dlc=dlc, dlen=dlen, data=data, chan=chan,
                       channels=channels)
 
@@ -327,39 +352,36 @@ def format_candump(ts: np.ndarray, arb_id: np.ndarray, data: np.ndarray, dlen: n
     nd = 1 + np.searchsorted(np.asarray(_POW10[1:], np.int64), ip, side="right")   # decimal digits of ip
     chan = channel.encode("ascii")
     tail = b" R\n" if is_rx else b" T\n"
-    # (I.FFFFFF) chan III#DATA T\n
-    fixed = 1 + 1 + 6 + 2 + len(chan) + 1 + 3 + 1 + len(tail)
-    lens = fixed + nd + 2 * dlen
-    offs = np.concatenate(([0], np.cumsum(lens)[:-1]))
-    out = np.zeros(int(lens.sum()), np.uint8)
-    out[offs] = ord("(")
-    maxnd = int(nd.max())
-    dig = _digits(ip, maxnd)
-    for j in range(maxnd):                    # integer digits, right-aligned in a field of nd[i]
-        m = nd > j
-        out[offs[m] + 1 + nd[m] - 1 - j] = dig[m, maxnd - 1 - j]
-    p = offs + 1 + nd
-    out[p] = ord(".")
-    fd = _digits(fp, 6)
-    for j in range(6):
-        out[p + 1 + j] = fd[:, j]
-    p = p + 7
-    out[p] = ord(")")
-    out[p + 1] = 32
-    p = p + 2
-    for j, c in enumerate(chan):
-        out[p + j] = c
-    p = p + len(chan)
-    out[p] = 32
-    for j, shift in enumerate((8, 4, 0)):
-        out[p + 1 + j] = _HEXCHARS[(arb_id >> shift) & 0xF]
-    out[p + 4] = ord("#")
-    p = p + 5
-    for j in range(int(dlen.max()) if len(dlen) else 0):
-        m = dlen > j
-        out[p[m] + 2 * j] = _HEXCHARS[data[m, j] >> 4]
-        out[p[m] + 2 * j + 1] = _HEXCHARS[data[m, j] & 0xF]
-    p = p + 2 * dlen
-    for j, c in enumerate(tail):
-        out[p + j] = c
-    return out.tobytes()
+    # (I.FFFFFF) chan III#DATA T\n  - lines of equal length are built as one 2-D block, column by column
+    lens = 1 + nd + 7 + 2 + len(chan) + 1 + 3 + 1 + 2 * dlen + len(tail)
+    change = np.flatnonzero(np.diff(lens)) + 1
+    bounds = np.concatenate(([0], change, [n]))
+    blocks = []
+    for b0, b1 in zip(bounds[:-1].tolist(), bounds[1:].tolist()):
+        k, L = b1 - b0, int(lens[b0])
+        ndk, dl = int(nd[b0]), int(dlen[b0])
+        B = np.empty((k, L), np.uint8)
+        B[:, 0] = ord("(")
+        B[:, 1:1 + ndk] = _digits(ip[b0:b1], ndk)
+        p = 1 + ndk
+        B[:, p] = ord(".")
+        B[:, p + 1:p + 7] = _digits(fp[b0:b1], 6)
+        p += 7
+        B[:, p] = ord(")")
+        B[:, p + 1] = 32
+        p += 2
+        B[:, p:p + len(chan)] = np.frombuffer(chan, np.uint8)
+        p += len(chan)
+        B[:, p] = 32
+        a = arb_id[b0:b1]
+        for j, shift in enumerate((8, 4, 0)):
+            B[:, p + 1 + j] = _HEXCHARS[(a >> shift) & 0xF]
+        B[:, p + 4] = ord("#")
+        p += 5
+        d = data[b0:b1, :dl]
+        B[:, p:p + 2 * dl:2] = _HEXCHARS[d >> 4]
+        B[:, p + 1:p + 2 * dl:2] = _HEXCHARS[d & 0xF]
+        p += 2 * dl
+        B[:, p:p + len(tail)] = np.frombuffer(tail, np.uint8)
+        blocks.append(B.ravel())
+    return np.concatenate(blocks).tobytes()

@@ -136,4 +136,4 @@ class FrameTable:
         t = FrameTable(cat("ts"), cat("arb_id"), cat("is_ext"), cat("is_remote"), cat("is_error"), cat("is_fd"),
                        cat("brs"), cat("esi"), cat("is_rx"), cat("dlc"), cat("dlen"), np.concatenate(datas),
                        np.concatenate(chans).astype(np.int32), channels)
-        return t.take(order)
+        return t if order is None else t.take(order)

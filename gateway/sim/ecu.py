@@ -115,8 +115,11 @@ def write_log(path, frames, channel: str = "can0") -> None:
             writer.on_message_received(m)
 
 
-def send_frames(bus: can.BusABC, frames, realtime: bool = True, stop=None) -> int:
-    """Send frames on a bus; with ``realtime`` keep their relative timing. Returns frames sent."""
+def send_frames(bus: can.BusABC, frames, realtime: bool = True, stop=None, failed: list | None = None) -> int:
+    """Send frames on a bus; with ``realtime`` keep their relative timing. Returns frames sent.
+
+    A send the bus refuses (link down, transmit queue full) is dropped like a real ECU would drop
+    it and counted in ``failed`` (a one-element list) instead of stopping the ECU."""
     start = time.monotonic()
     t_first = frames[0].timestamp if frames else 0.0
     sent = 0
@@ -127,8 +130,12 @@ def send_frames(bus: can.BusABC, frames, realtime: bool = True, stop=None) -> in
             delay = (m.timestamp - t_first) - (time.monotonic() - start)
             if delay > 0:
                 time.sleep(delay)
-        bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
-        sent += 1
+        try:
+            bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+            sent += 1
+        except can.CanError:
+            if failed is not None:
+                failed[0] += 1
     return sent
 
 

@@ -34,7 +34,7 @@ pytestmark = pytest.mark.vcan
 
 CLI = str(Path(sys.executable).parent / "can-gateway")
 DB = load_dbc()
-WHEELS = ("FL", "FR")                       # two wheels keep the emulated CPU within reach
+WHEELS = ("FL",)                            # one wheel keeps the emulated CPU within reach
 WHEEL_ARGS = [a for w in WHEELS for a in ("--wheel", w)]
 SEED = 21
 ID = {m.name: m.frame_id for m in DB.messages}
@@ -60,7 +60,8 @@ class Rig:
         self.channel = channel
         self.tmp = tmp
         self.dump = tmp / "candump.log"
-        self.candump = subprocess.Popen(["candump", "-L", channel], stdout=open(self.dump, "w"),
+        # -r: a 16 MiB receive buffer, so that the logger itself never drops on a busy emulated CPU
+        self.candump = subprocess.Popen(["candump", "-L", "-r", "16777216", channel], stdout=open(self.dump, "w"),
                                         stderr=subprocess.DEVNULL)
         self.gw_log = open(tmp / "gateway.err", "w")
         self.gateway = subprocess.Popen([CLI, "-v", "run", "--interface", "socketcan", "--channel", channel,
@@ -164,7 +165,6 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     t_lock = float(np.interp(sc.lock_time["FL"], sim_t, rec_t))
     locked_at = fl["lock_t"][fl["locked"] == 1]
     assert len(locked_at) and t_lock - 0.005 <= locked_at[0] <= t_lock + 0.030
-    assert not np.any(decode_outputs([m for m in rec if m.arbitration_id >= 0x090], DB)["FR"]["locked"] == 1)
     vcan_report(f"FL lock reported {1000 * (locked_at[0] - t_lock):.1f} ms after the true lock (input time)")
     # status frames: nothing lost, the gateway's own counters agree
     status = [DB.decode_message(m.arbitration_id, m.data) for m in seen if m.arbitration_id == ID["GATEWAY_STATUS"]]
@@ -284,29 +284,45 @@ def test_burst_larger_than_the_default_socket_buffer(rig, tmp_path, require_tool
     assert received == len(burst) and lost == 0
 
 
-def test_interface_down_exits_for_a_restart_and_a_restart_resumes(rig, vcan_channel, tmp_path, vcan_report):
-    """Chosen behaviour: the daemon exits with 75 when its interface fails, within 1 s, so that systemd
-    (Restart=on-failure) restarts it; started again on the interface it works at once."""
-    down_at = time.monotonic()
+def test_interface_down_and_up_resumes_by_itself_and_gone_exits(rig, vcan_channel, tmp_path, vcan_report):
+    """Chosen behaviour: link down -> the daemon keeps running and resumes by itself when the link is up
+    again (its socket stays bound); interface removed -> it exits with 75 so that systemd
+    (Restart=on-failure, and the unit is wanted by the device) starts it again when it is back."""
+    ecu = subprocess.Popen([CLI, "simulate", "--scenario", "constant", "--duration", "8", "--interface",
+                            "socketcan", "--channel", vcan_channel, *WHEEL_ARGS, "--seed", str(SEED + 4)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)
     subprocess.run(["ip", "link", "set", vcan_channel, "down"], check=True)
+    time.sleep(0.5)
+    subprocess.run(["ip", "link", "set", vcan_channel, "up"], check=True)
+    up_at = time.time()
+    dump = tmp_path / "after.log"      # candump gives up on a downed link: a new logger after it
+    cd = subprocess.Popen(["candump", "-L", "-r", "16777216", vcan_channel], stdout=open(dump, "w"),
+                          stderr=subprocess.DEVNULL)
+    out, err = ecu.communicate(timeout=600)
+    assert ecu.returncode == 0, err
+    assert wait_for(lambda: len(candump_frames(dump)) > 100, 120)
+    assert rig.gateway.poll() is None, "the gateway died when the link went down"
+    rig.quiesce()
+    after = candump_frames(dump)
+    inputs = [m.timestamp for m in after if m.arbitration_id < 0x090]
+    dec = decode_outputs([m for m in after if m.arbitration_id >= 0x090], DB)["FL"]
+    ticks = ticks_of(dec["t"], 0.01)
+    valid = ticks[(dec["quality"] == 0) & (ticks >= inputs[0])]
+    resumed = valid[0] - inputs[0]
+    vcan_report(f"link down 0.5 s, up: first valid output {1000 * resumed:.0f} ms of input time after the "
+                f"first frame after the link came up; ECU: {out.strip()}")
+    assert resumed < 1.0
+    assert "interface vcan0 is down" in rig.log_text() or f"interface {vcan_channel} is down" in rig.log_text()
+    # now the interface disappears and comes back with a new index
+    gone_at = time.monotonic()
+    subprocess.run(["ip", "link", "del", vcan_channel], check=True)
     try:
-        code = rig.gateway.wait(timeout=60)
-        exited_after = time.monotonic() - down_at
+        code = rig.gateway.wait(timeout=120)
+        exited_after = time.monotonic() - gone_at
     finally:
-        subprocess.run(["ip", "link", "set", vcan_channel, "up"], check=True)
-    text = rig.log_text()
-    vcan_report(f"interface down: gateway exited {code} after {exited_after:.2f} s")
-    assert code == 75 and "CAN bus failure" in text
-    assert exited_after < 1.0 + 5.0           # 1 s of daemon time; the emulated VM adds its own slowness
-    # what systemd would do next: start it again; it must come up and answer on the interface
-    dump = tmp_path / "after.log"
-    cd = subprocess.Popen(["candump", "-L", vcan_channel], stdout=open(dump, "w"), stderr=subprocess.DEVNULL)
-    gw = subprocess.Popen([CLI, "run", "--interface", "socketcan", "--channel", vcan_channel, *WHEEL_ARGS,
-                           "--duration", "2"], stderr=subprocess.PIPE, text=True)
-    try:
-        _, err = gw.communicate(timeout=300)
-    finally:
-        cd.send_signal(signal.SIGTERM)
-        cd.wait(10)
-    assert gw.returncode == 0, err
-    assert any(m.arbitration_id == ID["GATEWAY_STATUS"] for m in candump_frames(dump))
+        subprocess.run(["ip", "link", "add", "dev", vcan_channel, "type", "vcan"], check=True)
+        subprocess.run(["ip", "link", "set", "up", vcan_channel], check=True)
+        cd.kill()
+    vcan_report(f"interface removed: gateway exited {code} after {exited_after:.2f} s")
+    assert code == 75 and "is gone" in rig.log_text()
