@@ -76,6 +76,8 @@ class WheelPipeline:
                                       ppr=spec.ppr) if spec.has_encoder else None
         if self.encoder is not None and hasattr(calibration, "wrap_encoder"):
             self.encoder = calibration.wrap_encoder(self.encoder)   # e.g. per-tooth angle corrections
+        if self.sincos is not None and hasattr(calibration, "wrap_sincos"):
+            self.sincos = calibration.wrap_sincos(self.sincos)      # e.g. the ECU's sample-clock rate
         self.lock = LockDetector(spec.lock_thresholds)
         self.faults = FaultLatch()
         self._order = {"sincos": ("sincos", "encoder"), "encoder": ("encoder", "sincos"),

@@ -1,0 +1,413 @@
+"""Writing the analysis: report.md (for a test engineer), report.json, PNG plots, calibration.toml."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..calibration import dump_calibration
+from .structure import order_spectrum
+
+SENSOR_TITLE = {"sincos": "Sin-Cos encoder", "encoder": "tone wheel (ABS encoder)",
+                "wheel_speed": "wheel speeds between the wheels", "wheel_speed_vs_ref": "wheel speeds against the reference speed"}
+
+
+def _f(v, nd=4):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{nd}g}"
+
+
+def calibration_dict(result, sensor_ctx, vctx):
+    cal = {"version": 1, "source": result["input"], "wheels": {}}
+    comments = {}
+    for (w, kind), (an, sel, _) in sensor_ctx.items():
+        fa = sel.fit_all
+        sec = {}
+        for e in sel.active:
+            if not e.corrects:
+                continue
+            p = fa.params
+            entries = e.calibration({k: p[k] for k in e.param_names(an) if k in p}, an)
+            for k, v in entries.items():
+                if k == "tooth_error" and "tooth_error" in sec:
+                    sec[k] = list(np.add(sec[k], v))
+                elif k == "harmonic":
+                    sec.setdefault("harmonic", []).extend(v)
+                else:
+                    sec[k] = v
+        if not sec:
+            continue
+        if kind == "sincos" and "harmonic" in sec:
+            sec["amplitude"] = float(fa.params.get("amplitude", an.amplitude0))
+        if kind == "encoder":
+            sec = {"ppr": an.ppr, **sec}
+            if "tooth_error" in sec:
+                sec["tooth_error"] = [float(x) for x in sec["tooth_error"]]
+                comments[f"wheels.{w}.encoder.tooth_error"] = ("rad, index = gateway edge count mod ppr; valid "
+                                                                "for this power-up of the ECU")
+        cal["wheels"].setdefault(w, {})[kind] = sec
+        comments[f"wheels.{w}.{kind}"] = f"{w} {SENSOR_TITLE[kind]}: " + ", ".join(e.name for e in sel.active
+                                                                                   if e.corrects)
+    info = {}
+    for va, vsel, _ in vctx:
+        for e in vsel.active:
+            if e.name == "rolling_radius" and va.has_reference:
+                for w in va.wheels:
+                    k = f"scale_{w}"
+                    cal["wheels"].setdefault(w, {})["radius_scale"] = 1.0 + float(vsel.fit_all.params[k])
+                    comments[f"wheels.{w}.radius_scale"] = (f"effective rolling radius / configured, against "
+                                                             f"{va.ref_name} (informational)")
+        for e in vsel.active:
+            for k, v in vsel.fit_all.params.items():
+                if k in e.param_names(va):
+                    info[f"{va.kind}.{k}"] = float(v)
+    if info:
+        cal["vehicle"] = {k.replace(".", "_"): v for k, v in info.items()}
+        comments["vehicle"] = ("vehicle-level findings (informational: the kinematics are true wheel motion, "
+                               "reported, never applied as a correction)")
+    return cal, comments
+
+
+# ---------------------------------------------------------------- plots
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _sub(n, k=20000):
+    return np.arange(n) if n <= k else np.linspace(0, n - 1, k).astype(int)
+
+
+def _binned(x, y, nb=72, lo=0.0, hi=2 * np.pi):
+    b = np.clip(((x - lo) / (hi - lo) * nb).astype(int), 0, nb - 1)
+    cnt = np.bincount(b, minlength=nb)
+    s = np.bincount(b, y, minlength=nb)
+    c = lo + (np.arange(nb) + 0.5) * (hi - lo) / nb
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return c, s / cnt
+
+
+def plot_sensor(out: Path, w, kind, an, sel):
+    plt = _plt()
+    final, ft = sel.active, sel.fit_train
+    _, b = an.metrics([], None, final, ft, series=True)
+    _, a = an.metrics(final, ft, final, ft, series=True)
+    files = []
+    name = f"{w}_{kind}_residuals.png"
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    if kind == "sincos":
+        panels = [("radius_res", "radius residual [V]", ax[0, 0]), ("angle_res", "angle residual [rad el.]", ax[0, 1])]
+        xlab = "electrical angle [rad]"
+    else:
+        panels = [("angle_res", "edge-angle residual [rad]", ax[0, 0])]
+        xlab = "tooth (edge count mod N)"
+        ax[0, 1].axis("off")
+    for key, lab, axx in panels:
+        for ser, col, lbl in ((b, "tab:red", "nominal model"), (a, "tab:blue", "with selected effects")):
+            if len(ser[key]) == 0:
+                continue
+            x = ser["angle"] if kind == "sincos" else ser["angle"] * an.ppr / (2 * np.pi)
+            i = _sub(len(ser[key]), 2000)
+            axx.plot(x[i], ser[key][i], ".", ms=1, color=col, alpha=0.25)
+            if kind == "sincos":
+                c, mval = _binned(x, ser[key])
+            else:
+                c, mval = _binned(np.floor(x + 0.5) % an.ppr, ser[key], nb=an.ppr, lo=-0.5, hi=an.ppr - 0.5)
+            axx.plot(c, mval, "-" if kind == "sincos" else ".-", color=col, lw=2 if kind == "sincos" else 1,
+                     label=lbl)
+        axx.set_xlabel(xlab)
+        axx.set_ylabel(lab)
+        axx.legend(fontsize=8)
+        axx.grid(alpha=0.3)
+    axx = ax[1, 0]
+    for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+        if len(ser["speed_err"]):
+            i = _sub(len(ser["speed_err"]), 4000)
+            tt = ser["speed_t"] if "speed_t" in ser else ser["t"]
+            axx.plot(tt[i] - an.t_bus[0] if len(tt) == len(ser["speed_err"]) else i,
+                     ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
+    axx.set_xlabel("time [s] (held-out blocks)")
+    axx.set_ylabel("speed error [rad/s]")
+    axx.legend(fontsize=8, markerscale=6)
+    axx.grid(alpha=0.3)
+    axx = ax[1, 1]
+    for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+        if len(ser["speed_err"]) and len(ser["speed"]) == len(ser["speed_err"]):
+            i = _sub(len(ser["speed_err"]), 3000)
+            axx.plot(ser["speed"][i], ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
+    axx.set_xlabel("reference speed [rad/s]")
+    axx.set_ylabel("speed error [rad/s]")
+    axx.grid(alpha=0.3)
+    fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residuals on held-out time")
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.92, wspace=0.25, hspace=0.3)
+    fig.savefig(out / name, dpi=90)
+    plt.close(fig)
+    files.append(name)
+
+    name = f"{w}_{kind}_spectrum.png"
+    max_o = 8.0 if kind == "sincos" else float(min(an.ppr // 2, 24))
+    orders = np.arange(0.25, max_o + 1e-9, 0.25)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    keys = ["radius_res", "angle_res"] if kind == "sincos" else ["angle_res"]
+    for key, axx in zip(keys, ax):
+        for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+            if len(ser[key]) > 10:
+                axx.semilogy(orders, np.maximum(order_spectrum(ser["angle_u"], ser[key], orders), 1e-9), "o-",
+                             ms=3, color=col, label=lbl)
+        axx.set_xlabel(("electrical" if kind == "sincos" else "mechanical") + " order")
+        axx.set_ylabel(f"amplitude of {key.replace('_res', '')} residual")
+        axx.grid(alpha=0.3, which="both")
+        axx.legend(fontsize=8)
+    if kind != "sincos":
+        axx = ax[1]
+        for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+            e = ser["speed_err"]
+            if len(e) > 64:
+                from scipy.signal import welch
+                f, p = welch(e - e.mean(), fs=100.0, nperseg=min(512, len(e) // 2))
+                axx.semilogy(f, np.maximum(p, 1e-12), color=col, label=lbl)
+        axx.set_xlabel("frequency [Hz]")
+        axx.set_ylabel("speed error PSD [(rad/s)^2/Hz]")
+        axx.grid(alpha=0.3, which="both")
+        axx.legend(fontsize=8)
+    fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residual spectrum in the angle domain (held-out)")
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.14, top=0.88, wspace=0.25)
+    fig.savefig(out / name, dpi=90)
+    plt.close(fig)
+    files.append(name)
+    return files
+
+
+def plot_vehicle(out: Path, va, vsel):
+    plt = _plt()
+    sb = va.series([], None)
+    sa = va.series(vsel.active, vsel.fit_train)
+    files = []
+    name = f"{va.kind}_residuals.png"
+    n = len(va.wheels)
+    fig, ax = plt.subplots(n, 1, figsize=(11, 2.0 * n + 1), sharex=True, squeeze=False)
+    t0 = va.data.t[0]
+    for j, w in enumerate(va.wheels):
+        axx = ax[j, 0]
+        for s, col, lbl in ((sb, "tab:red", "all wheels at vehicle speed"), (sa, "tab:blue", "with selected effects")):
+            m = s["wheel"] == j
+            i = np.flatnonzero(m)[_sub(int(m.sum()), 4000)]
+            axx.plot(s["t"][i] - t0, s["res"][i], ".", ms=1.5, color=col, label=lbl)
+        axx.set_ylabel(f"{w} v_w - V [m/s]")
+        axx.grid(alpha=0.3)
+    ax[0, 0].legend(fontsize=8, markerscale=6)
+    ax[-1, 0].set_xlabel("time [s] (held-out blocks)")
+    fig.suptitle(f"wheel speed minus {va.ref_name}")
+    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.93, hspace=0.15)
+    fig.savefig(out / name, dpi=90)
+    plt.close(fig)
+    files.append(name)
+    name = f"{va.kind}_dependence.png"
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    regs = [("V", "speed [m/s]"), ("ax", "longitudinal accel [m/s^2]")]
+    if sb["yaw"] is not None:
+        regs.append(("yaw", "yaw rate [rad/s]"))
+    for (key, lab), axx in zip(regs, ax):
+        for s, col, lbl in ((sb, "tab:red", "nominal"), (sa, "tab:blue", "with effects")):
+            if key == "yaw" and len(va.wheels) > 1:
+                # right minus left at each instant: the cornering signature
+                nt = len(va.time_idx)
+                full = np.full(len(va.y), np.nan)
+                rows = va.rows("test")
+                full[rows] = s["res"]
+                M = full.reshape(len(va.wheels), nt)
+                right = [j for j, w in enumerate(va.wheels) if w[1] == "R"]
+                left = [j for j, w in enumerate(va.wheels) if w[1] == "L"]
+                import warnings
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    d = np.nanmean(M[right], axis=0) - np.nanmean(M[left], axis=0)
+                x = va.yaw[: nt]
+                i = np.isfinite(d)
+                axx.plot(x[i], d[i], ".", ms=1.5, color=col, label=lbl)
+                axx.set_ylabel("right - left residual [m/s]")
+            else:
+                i = _sub(len(s["res"]), 4000)
+                axx.plot(s[key][i], s["res"][i], ".", ms=1.5, color=col, label=lbl)
+                axx.set_ylabel("v_w - V [m/s]")
+        axx.set_xlabel(lab)
+        axx.grid(alpha=0.3)
+        axx.legend(fontsize=8, markerscale=6)
+    for axx in ax[len(regs):]:
+        axx.axis("off")
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.14, top=0.95, wspace=0.3)
+    fig.savefig(out / name, dpi=90)
+    plt.close(fig)
+    files.append(name)
+    return files
+
+
+# ---------------------------------------------------------------- markdown
+def _effects_table(effects):
+    if not effects:
+        return "_No effect earned its place: the nominal model is kept._\n"
+    lines = ["| effect | parameters (±1 sigma) | held-out gain | z | tied to | what is done with it |",
+             "|---|---|---|---|---|---|"]
+    for e in effects:
+        lines.append(f"| `{e['name']}` | {e['summary']} | {100 * e['heldout_gain']:.1f} % | {e['heldout_z']:.0f} | "
+                     f"{e['tied_to']} | {e.get('action', '')} |")
+    return "\n".join(lines) + "\n"
+
+
+def _metrics_table(before, after):
+    keys = [k for k in before if k in after]
+    lines = ["| metric (held-out) | nominal model | with effects | ratio |", "|---|---|---|---|"]
+    for k in keys:
+        b, a = before[k], after[k]
+        ratio = b / a if (isinstance(a, float) and a and math.isfinite(a) and math.isfinite(b)) else math.nan
+        lines.append(f"| `{k}` | {_f(b)} | {_f(a)} | {_f(ratio, 3)}x |")
+    return "\n".join(lines) + "\n"
+
+
+def _trials_table(trials, limit=12):
+    if not trials:
+        return ""
+    lines = ["| round | candidate | held-out gain | z | Wald chi2 / limit | eligible |", "|---|---|---|---|---|---|"]
+    for t in trials[: limit * 4]:
+        lines.append(f"| {t['round']} | `{t['effect']}` | {100 * t['heldout_gain']:+.2f} % | {t['z']:.1f} | "
+                     f"{t['wald']:.1f} / {t['wald_limit']:.1f} | {'yes' if t['eligible'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_markdown(out: Path, result, plots_by_key, specs):
+    L = [f"# Sensor and vehicle analysis of `{Path(result['input']).name}`", ""]
+    L.append("What the gateway's nominal model leaves in this log, which physical effect explains it, how sure that "
+             "is, and the error before and after, measured on **held-out time** (the log is cut into "
+             f"{result['method']['blocks']} alternating blocks: effects are fitted on the even blocks and judged on "
+             "the odd ones).")
+    L.append("")
+    L.append("## Summary")
+    L.append("")
+    L.append("| wheel | sensor | effects added | speed_rms before | after | unexplained structure? |")
+    L.append("|---|---|---|---|---|---|")
+    for w, sensors in result["wheels"].items():
+        for s, e in sensors.items():
+            names = ", ".join(x["name"] for x in e["effects"]) or "none"
+            unit = "rad/s"
+            L.append(f"| {w} | {s} | {names} | {_f(e['error_before'].get('speed_rms'))} {unit} | "
+                     f"{_f(e['error_after'].get('speed_rms'))} {unit} | "
+                     f"{'yes' if e['unexplained'].startswith('Structure') else 'no'} |")
+    L.append("")
+    for kind, v in (result.get("vehicle") or {}).items():
+        L.append(f"{SENSOR_TITLE[kind]} (V = {v['reference']}): "
+                 + (", ".join(f"`{e['name']}` ({e['summary']})" for e in v["effects"]) or "nothing added") + ".")
+        L.append("")
+    for w, bs in result.get("between_sensors", {}).items():
+        L.append(f"{w}: disagreement of the two sensors (tone wheel minus Sin-Cos, held-out): "
+                 f"{_f(bs['error_before']['speed_rms'])} rad/s RMS nominal, {_f(bs['error_after']['speed_rms'])} "
+                 f"rad/s calibrated (mean {_f(bs['error_before']['speed_mean'])} -> {_f(bs['error_after']['speed_mean'])}).")
+        L.append("")
+    L.append("## Method")
+    L.append("")
+    L.append("* **Nominal model** = what the gateway assumes: Sin-Cos `Sin = A sin th, Cos = A cos th`; tone-wheel "
+             "edges equally spaced (2 pi / N); ECU clocks exact; every wheel at the vehicle's speed.")
+    L.append("* **Reference for true motion**: a zero-phase least-squares cubic spline of the measured angle against "
+             "time with knots one electrical period (Sin-Cos) or one wheel revolution (tone wheel) apart, so that "
+             "errors locked to the sensor's angle stay in the residual and are not taken for motion. Speed errors "
+             "are the gateway's estimator (same code, batch form) against this reference.")
+    L.append("* **Selection**: greedy forward, largest held-out gain first; an effect is added only if its held-out "
+             "gain is >= 2 %, consistent over held-out batches (z >= 3 on the batch log-ratios of squared error) and "
+             "its parameters differ from 'absent' (Wald test, p < 1e-4); a Sin-Cos effect must in addition reduce the "
+             "held-out *radius* residual (true motion never distorts the circle). Parameter uncertainties are LS "
+             "covariances widened by a block-robust estimate; the parameters shown are refitted on the whole log "
+             "(what calibration.toml carries); held-out gains and errors come from the train-only fit.")
+    L.append("* **Physical tie**: every catalogued effect is locked to the sensor's channels, angle or clock, or is "
+             "vehicle kinematics. Kinematics (cornering, slip) are reported but never corrected. An angle-locked "
+             "tone-wheel effect is dropped when correcting it would make the wheel's two sensors disagree more "
+             "(then the wheel really moves that way). Between the wheels (V = their mean) only differences between "
+             "wheels/axles are identifiable: e.g. `radius_growth` front = -rear there is a front/rear difference.")
+    L.append("* **What remains** is searched for spectral lines (angle orders, time), and for dependence on speed, "
+             "acceleration and time; anything found is reported as unexplained instead of being forced into an effect.")
+    L.append("")
+    for w, sensors in result["wheels"].items():
+        for s, e in sensors.items():
+            if s.startswith("wheel_speed"):
+                continue
+            L.append(f"## {w} - {SENSOR_TITLE.get(s, s)}")
+            L.append("")
+            L.append(_effects_table(e["effects"]))
+            L.append(_metrics_table(e["error_before"], e["error_after"]))
+            L.append(f"**What remains.** {e['unexplained']}")
+            L.append("")
+            for eff in e["effects"]:
+                L.append(f"* `{eff['name']}`: {eff['signature']}.")
+            if e["effects"]:
+                L.append("")
+            for p in plots_by_key.get((w, s), []):
+                L.append(f"![{p}]({p})")
+            L.append("")
+            if e.get("trials"):
+                L.append("<details><summary>all candidates tried</summary>\n")
+                L.append(_trials_table(e["trials"]))
+                L.append("</details>\n")
+    for kind, v in (result.get("vehicle") or {}).items():
+        L.append(f"## {SENSOR_TITLE[kind][0].upper() + SENSOR_TITLE[kind][1:]}: the vehicle model")
+        L.append("")
+        L.append(f"Residual `v_w - V` with V = {v['reference']}, over moving time. The effects are fitted jointly "
+                 "for all wheels:")
+        L.append("")
+        L.append(_effects_table(v["effects"]))
+        L.append("| wheel | metric (held-out) | nominal | with effects | ratio |")
+        L.append("|---|---|---|---|---|")
+        for w, sens in result["wheels"].items():
+            if kind in sens:
+                for mk in ("speed_rms", "speed_rms_mps", "between_wheels_rms_mps"):
+                    b, a = sens[kind]["error_before"].get(mk), sens[kind]["error_after"].get(mk)
+                    if b is not None:
+                        L.append(f"| {w} | `{mk}` | {_f(b)} | {_f(a)} | {_f(b / a if a else math.nan, 3)}x |")
+        L.append("")
+        for w, sens in result["wheels"].items():
+            if kind in sens:
+                L.append(f"* {w}: {sens[kind]['unexplained']}")
+        L.append("")
+        for p in plots_by_key.get(("vehicle", kind), []):
+            L.append(f"![{p}]({p})")
+        L.append("")
+        L.append("<details><summary>all candidates tried</summary>\n")
+        L.append(_trials_table(v["trials"]))
+        L.append("</details>\n")
+    L.append("## Using the calibration")
+    L.append("")
+    L.append("`calibration.toml` holds the sensor corrections (never the vehicle kinematics):")
+    L.append("`can-gateway replay LOG --out OUT.log --calibration calibration.toml` (or `run --calibration`).")
+    L.append("The tone-wheel tooth table is indexed by the gateway's edge count of this power-up of the sensor ECU; "
+             "the Sin-Cos clock-rate entry needs the pipeline's `wrap_sincos` hook (see docs/analysis.md).")
+    L.append("")
+    L.append(f"_Analysis took {result.get('elapsed_s', 0):.1f} s._")
+    (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+def write_report(out: Path, result, sensor_ctx, vctx, specs, plots=True):
+    out.mkdir(parents=True, exist_ok=True)
+    plots_by_key = {}
+    if plots:
+        for (w, kind), (an, sel, _) in sensor_ctx.items():
+            plots_by_key[(w, kind)] = plot_sensor(out, w, kind, an, sel)
+        for va, vsel, _ in vctx:
+            plots_by_key[("vehicle", va.kind)] = plot_vehicle(out, va, vsel)
+    cal, comments = calibration_dict(result, sensor_ctx, vctx)
+    (out / "calibration.toml").write_text(
+        "# Written by can-gateway analyze: sensor corrections for --calibration.\n" + dump_calibration(cal, comments))
+    result["calibration"] = str(out / "calibration.toml")
+    write_markdown(out, result, plots_by_key, specs)
+    (out / "report.json").write_text(json.dumps(result, indent=1, default=_default))
+
+
+def _default(o):
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)

@@ -1,0 +1,333 @@
+"""``analyze``: one recorded log -> per wheel and sensor, what the nominal model leaves and why.
+
+Steps per sensor (Sin-Cos, tone wheel) and for the wheels against the vehicle:
+fit the nominal model, select effects greedily on held-out gain (``selection.py``),
+refit the selected set on the whole log for the calibration, measure the error
+before/after on held-out time, look for structure left (``structure.py``), then
+write report.md, report.json, PNG plots and calibration.toml (``report.py``).
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..codec import SINCOS_RATE, WHEELS, load_dbc
+from ..config import WheelSpec, parse_wheel_spec
+from ..estimators import ESTIMATORS
+from .common import block_edges, choose_blocks, rms
+from .effects import REGISTRY, ToneWheelEffect, effects_for
+from .io import gateway_inputs, read_frames
+from .mapping import load_map, vehicle_from_map
+from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
+from .selection import select
+from .structure import describe, sensor_structure, vehicle_structure
+from .vehicle import VehicleAnalysis, VehicleData
+
+
+def _specs(wheel_specs, present):
+    specs = {}
+    for text in wheel_specs:
+        s = parse_wheel_spec(text)
+        specs[s.position] = s
+    if not specs:
+        specs = {w: WheelSpec(w) for w in present}
+    return specs
+
+
+def _entry(an, sel, log_name=""):
+    final, ft, fa = sel.active, sel.fit_train, sel.fit_all
+    before = an.metrics([], None, final, ft)
+    after = an.metrics(final, ft, final, ft)
+    effects = []
+    for e in final:
+        p, s = fa.of(e, an)
+        gain, z = sel.gains[e.name]
+        item = {"name": e.name, "params": p, "uncertainty": s, "heldout_gain": gain, "heldout_z": z,
+                "tied_to": e.tied_to, "signature": e.signature, "corrects": e.corrects,
+                "action": e.action, "summary": e.summary(p, s)}
+        if isinstance(e, ToneWheelEffect):
+            B = e.basis(np.arange(an.ppr), an.ppr)
+            names = list(e.param_names(an))
+            idx = [fa.names.index(n) for n in names]
+            C = fa.cov[np.ix_(idx, idx)]
+            item["pattern"] = list(B @ np.array([fa.params[n] for n in names]))
+            item["pattern_sigma"] = list(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", B, C, B), 0)))
+        effects.append(item)
+    inp = an.structure_inputs(final, ft)
+    findings, spectra, stats = sensor_structure(inp, an.kind, getattr(an, "periods", 1), getattr(an, "ppr", 48))
+    if findings:
+        unexplained = ("Structure remains that no catalogued effect explains: " + describe(findings) +
+                       ". It was not forced into an effect; see the spectra.")
+    else:
+        unexplained = ("Nothing left to explain: no spectral line in the angle domain (orders up to "
+                       f"{8 if an.kind == 'sincos' else min(an.ppr // 2, 24)}) or the time domain above the noise "
+                       "floor, and no significant dependence of the residual on speed, acceleration or time.")
+    trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
+               "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
+    return {"effects": effects, "error_before": before, "error_after": after, "unexplained": unexplained,
+            "findings": _jsonable(findings), "trials": trials, "residual_lag1": stats,
+            "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def _sensor_speed(an, sel, calibrated: bool, part="test"):
+    """Speed of a sensor on the bus clock from the gateway's estimator: (t_bus, |speed|) for nominal or
+    calibrated processing, over the held-out pieces (cached with the metrics)."""
+    final, ft = sel.active, sel.fit_train
+    eff = final if calibrated else []
+    fit = ft if calibrated else None
+    ppm = fit.params.get("clock_ppm", 0.0) if (fit is not None and "clock_ppm" in fit.params) else 0.0
+    x, y = an.tb_x, an.tb_y
+    slope, off = np.polyfit(x - x[0], y, 1)
+    if isinstance(an, SinCosAnalysis):
+        corr = an.correction([e for e in eff if e.sensor == "sincos"], fit, ppm)
+        ts, vs = [], []
+        for p in metric_pieces(an.pieces(part), SINCOS_RATE):   # the gateway's estimator (cached with the metrics)
+            t_p = an.t_ecu[p.sel]
+            s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+            b = an.speed_batch(p, corr, t_p, s, c)
+            ok = np.isfinite(b["speed"])
+            ts.append(b["t"][ok])
+            vs.append(np.abs(b["speed"][ok]) * (1 + ppm * 1e-6))
+        t = np.concatenate(ts) if ts else np.zeros(0)
+        v = np.concatenate(vs) if vs else np.zeros(0)
+    else:
+        corr = an.correction(eff, fit, ppm)
+        b = an.corrected_batch(corr)
+        ok = np.isfinite(b["speed"]) & ~b["stale"]
+        if part != "all":
+            edges = an.edges
+            blk = np.clip(np.searchsorted(edges, an.stream.t, side="right") - 1, 0, len(edges) - 2)
+            ok &= (blk % 2 == 1) if part == "test" else (blk % 2 == 0)
+        t = b["t"][ok] * (1 + ppm * 1e-6)
+        v = b["speed"][ok]
+    return off + slope * (t - x[0]), v
+
+
+def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
+    out = {}
+    for label, cal in (("error_before", False), ("error_after", True)):
+        ts, vs = _sensor_speed(sc, sc_sel, cal)
+        te, ve = _sensor_speed(enc, enc_sel, cal)
+        if len(ts) < 10 or len(te) < 10:
+            return None
+        o = np.argsort(ts)
+        vi = np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan)
+        blk = np.clip(np.searchsorted(edges, te, side="right") - 1, 0, len(edges) - 2)
+        held = blk % 2 == 1
+        out[label] = {"speed_rms": rms((ve - vi)[held]), "speed_mean": float(np.nanmean((ve - vi)[held]))}
+    return out
+
+
+class _Sel:
+    def __init__(self, active, fit_train):
+        self.active, self.fit_train = active, fit_train
+
+
+def _disagreement(sc, sc_sel, enc, enc_sel):
+    ts, vs = _sensor_speed(sc, sc_sel, True)
+    te, ve = _sensor_speed(enc, enc_sel, True)
+    if len(ts) < 10 or len(te) < 10:
+        return math.nan
+    o = np.argsort(ts)
+    return rms(ve - np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan))
+
+
+def _veto_true_motion(sc, sc_sel, enc, enc_sel, edges, say):
+    """Never correct true wheel motion: an angle-locked tone-wheel effect must make the wheel's two sensors
+    agree better (held-out). If the calibrated Sin-Cos sensor sees the same once-per-revolution motion,
+    removing it from the tone wheel makes them disagree more: then it is the wheel, and the effect is dropped."""
+    locked = [e for e in enc_sel.active if isinstance(e, ToneWheelEffect)]
+    if not locked:
+        return []
+    rest = [e for e in enc_sel.active if not isinstance(e, ToneWheelEffect)]
+    d_with = _disagreement(sc, sc_sel, enc, enc_sel)
+    d_without = _disagreement(sc, sc_sel, enc, _Sel(rest, enc_sel.fit_train))
+    if not (math.isfinite(d_with) and math.isfinite(d_without)) or d_with <= 1.1 * d_without:
+        return []
+    say(f"  veto: {[e.name for e in locked]} would make the two sensors disagree more "
+        f"({d_without:.4g} -> {d_with:.4g} rad/s): true wheel motion, not corrected")
+    enc_sel.active = rest
+    for e in locked:
+        enc_sel.gains.pop(e.name, None)
+    enc_sel.fit_train = enc.fit(rest, "train")
+    enc_sel.fit_all = enc.fit(rest, "all")
+    return [{"name": e.name, "reason": "the Sin-Cos sensor of the same wheel sees the same motion",
+             "disagreement_with": d_with, "disagreement_without": d_without} for e in locked]
+
+
+def _vehicle_from_gateway(inp, specs, analyses, selections):
+    """Each wheel's calibrated speed (m/s) on the VEHICLE_REF grid, or a 100 Hz grid without a reference."""
+    if inp.ref_t is not None and len(inp.ref_t) > 50:
+        grid, ref = inp.ref_t, inp.ref_speed
+    else:
+        grid, ref = np.arange(inp.t0, inp.t0 + inp.duration, 0.01), None
+    speeds, radius = {}, {}
+    for w, spec in specs.items():
+        an = analyses.get((w, "sincos")) or analyses.get((w, "encoder"))
+        if an is None:
+            continue
+        # the wheel's true speed as best known: the zero-phase motion reference of its calibrated sensor
+        t, v = an.reference_speed(selections[(w, an.kind)].active, selections[(w, an.kind)].fit_train)
+        if len(t) < 10:
+            continue
+        speeds[w] = np.interp(grid, t, v, left=np.nan, right=np.nan) * spec.radius
+        # no value across gaps between pieces
+        gap = np.diff(t) > 0.05
+        if gap.any():
+            idx = np.clip(np.searchsorted(t, grid) - 1, 0, len(t) - 2)
+            speeds[w][gap[idx]] = np.nan
+        radius[w] = spec.radius
+    if not speeds or (ref is None and len(speeds) < 2):
+        return None
+    return VehicleData(grid, speeds, radius, ref, None, None, source="gateway",
+                       ref_name="VEHICLE_REF" if ref is not None else "mean of the wheels")
+
+
+def _vehicle_entry(va, sel):
+    final, ft, fa = sel.active, sel.fit_train, sel.fit_all
+    before = va.metrics_by_wheel([], None)
+    after = va.metrics_by_wheel(final, ft)
+    findings, spectra = vehicle_structure(va.series(final, ft), va.wheels)
+    shared = []
+    for e in final:
+        p, s = fa.of(e, va)
+        gain, z = sel.gains[e.name]
+        shared.append({"name": e.name, "params": p, "uncertainty": s, "heldout_gain": gain, "heldout_z": z,
+                       "tied_to": e.tied_to, "signature": e.signature, "corrects": e.corrects,
+                       "action": e.action, "summary": e.summary(p, s)})
+    per_wheel = {}
+    for w in va.wheels:
+        mine = []
+        for item in shared:
+            keep = {k: v for k, v in item["params"].items() if not k.startswith("scale_") or k == f"scale_{w}"}
+            axle = "front" if w[0] == "F" else "rear"
+            keep = {k: v for k, v in keep.items() if not (k.endswith("_front") or k.endswith("_rear"))
+                    or k.endswith(axle)}
+            mine.append({**item, "params": keep,
+                         "uncertainty": {k: item["uncertainty"][k] for k in keep}})
+        fw = [f for f in findings if f.get("channel", "").startswith(w)]
+        text = ("Structure remains that no catalogued effect explains: " + describe(fw) + "."
+                if fw else "Nothing left to explain: no significant dependence of the residual mean on speed, "
+                "acceleration, yaw rate or time, and no spectral line.")
+        per_wheel[w] = {"effects": mine, "error_before": before[w], "error_after": after[w], "unexplained": text,
+                        "findings": _jsonable(fw)}
+    trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
+               "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
+    return per_wheel, {"effects": shared, "trials": trials, "reference": va.ref_name,
+                       "rows": int(len(va.y)), "wheels": va.wheels}, spectra
+
+
+def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, blocks=None, plots=True,
+            log=None) -> dict:
+    """Analyse ``input_log``; write the report into ``report_dir``; return the report dict."""
+    t_start = time.monotonic()
+    say = log or (lambda *_: None)
+    frames = read_frames(input_log)
+    say(f"read {sum(len(f) for f in frames.values())} frames, {len(frames)} ids "
+        f"({time.monotonic() - t_start:.1f} s)")
+    result = {"input": str(input_log), "wheels": {}, "between_sensors": {}, "vehicle": None}
+    sensor_ctx = {}
+    analyses, selections = {}, {}
+    vd = None
+    if map_file:
+        import cantools
+        m = load_map(map_file)
+        dbc_path = dbc or m.get("dbc")
+        if not dbc_path:
+            raise ValueError("--map needs a DBC: give --dbc or dbc = ... in the map")
+        db = cantools.database.load_file(str(dbc_path), strict=False)
+        vd = vehicle_from_map(frames, db, m)
+        t0, dur = float(vd.t[0]), float(vd.t[-1] - vd.t[0])
+        n_blocks = choose_blocks(dur, blocks)
+        edges = block_edges(t0, t0 + dur, n_blocks)
+        specs = {}
+    else:
+        db = load_dbc(dbc)
+        inp = gateway_inputs(frames, db)
+        present = sorted(set(inp.sincos) | set(inp.encoder), key=WHEELS.index)
+        if not present:
+            raise ValueError(f"{input_log}: no SINCOS_<W> or ENC_<W> frames of the gateway DBC; for another "
+                             f"vehicle's log give --map FILE (and --dbc)")
+        specs = _specs(wheel_specs, present)
+        n_blocks = choose_blocks(inp.duration, blocks)
+        edges = block_edges(inp.t0, inp.t0 + inp.duration, n_blocks)
+        for w, spec in specs.items():
+            for kind, streams, cls in (("sincos", inp.sincos, SinCosAnalysis),
+                                       ("encoder", inp.encoder, EncoderAnalysis)):
+                if w not in streams or not (spec.has_sincos if kind == "sincos" else spec.has_encoder):
+                    continue
+                an = cls(streams[w], spec, edges)
+                if not an.pieces("train") or not an.pieces("test"):
+                    say(f"{w} {kind}: too little data for a train/held-out split; skipped")
+                    continue
+                say(f"{w} {kind}: selecting effects")
+                analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=say)
+            vetoed = []
+            if (w, "sincos") in analyses and (w, "encoder") in analyses:
+                vetoed = _veto_true_motion(analyses[(w, "sincos")], selections[(w, "sincos")],
+                                           analyses[(w, "encoder")], selections[(w, "encoder")], edges, say)
+            for kind in ("sincos", "encoder"):
+                if (w, kind) not in analyses:
+                    continue
+                an, sel = analyses[(w, kind)], selections[(w, kind)]
+                entry, spectra = _entry(an, sel)
+                if kind == "encoder" and vetoed:
+                    entry["vetoed"] = vetoed
+                    entry["unexplained"] = (
+                        "Angle-locked structure the tone-wheel model attributes to "
+                        f"{', '.join(v['name'] for v in vetoed)} was NOT corrected: the Sin-Cos sensor of the same "
+                        "wheel sees the same motion (correcting it made the two sensors disagree more: "
+                        f"{vetoed[0]['disagreement_without']:.3g} -> {vetoed[0]['disagreement_with']:.3g} rad/s), so it is "
+                        "true wheel motion, not a sensor error. " + entry["unexplained"])
+                result["wheels"].setdefault(w, {})[kind] = entry
+                sensor_ctx[(w, kind)] = (an, sel, spectra)
+                say(f"{w} {kind}: {[e['name'] for e in entry['effects']] or 'nothing added'}; speed_rms "
+                    f"{entry['error_before']['speed_rms']:.4g} -> {entry['error_after']['speed_rms']:.4g} rad/s")
+            if (w, "sincos") in analyses and (w, "encoder") in analyses:
+                bs = _between_sensors(analyses[(w, "sincos")], selections[(w, "sincos")],
+                                      analyses[(w, "encoder")], selections[(w, "encoder")], edges)
+                if bs:
+                    result["between_sensors"][w] = bs
+        vd = _vehicle_from_gateway(inp, specs, analyses, selections)
+    vctx = []
+    if vd is not None:
+        modes = [False] + ([True] if vd.ref is not None else [])
+        for against_ref in modes:
+            if not against_ref and len(vd.speed) < 2:
+                continue
+            va = VehicleAnalysis(vd, edges, against_reference=against_ref)
+            if not (va.pieces("train") and va.pieces("test") and len(va.y) > 100):
+                say(f"{va.kind}: not enough moving time for a train/held-out split")
+                continue
+            say(f"{va.kind}: selecting effects (V = {va.ref_name})")
+            vsel = select(va, effects_for("vehicle"), log=say)
+            per_wheel, shared, vspectra = _vehicle_entry(va, vsel)
+            for w, e in per_wheel.items():
+                result["wheels"].setdefault(w, {})[va.kind] = e
+            result.setdefault("vehicle", None)
+            if result["vehicle"] is None:
+                result["vehicle"] = {}
+            result["vehicle"][va.kind] = shared
+            vctx.append((va, vsel, vspectra))
+    result["method"] = {"blocks": int(n_blocks), "train": "even blocks", "heldout": "odd blocks",
+                        "block_edges": [float(x) for x in edges]}
+    result["elapsed_s"] = time.monotonic() - t_start
+    from .report import write_report
+    write_report(Path(report_dir), result, sensor_ctx, vctx, specs, plots=plots)
+    result["elapsed_s"] = time.monotonic() - t_start
+    return result

@@ -1,0 +1,454 @@
+"""Sensor calibration found by ``can-gateway analyze``, applied in the real-time path.
+
+``load_calibration(path)`` reads the ``calibration.toml`` the analysis writes and
+returns ``{POS: WheelCalibration}`` for ``GatewayCore(config, calibration=...)``.
+Every key is validated; errors name the file, the key and what was expected.
+
+What a ``WheelCalibration`` undoes (only sensor imperfections; never true wheel
+motion, which the analysis reports but does not write here):
+
+Sin-Cos channels, ``apply(sin0, cos0, sin1, cos1)`` once per frame, plain float
+arithmetic (a few microseconds per frame), in the reverse order of the sensor
+model ``ideal angle -> electrical harmonic -> channel timing/quadrature -> gains
+-> offsets``:
+
+1. offsets: ``s -= offset_sin``, ``c -= offset_cos`` (V)
+2. unequal gains: ``s /= sqrt(gain_ratio)``, ``c *= sqrt(gain_ratio)`` with
+   ``gain_ratio = gain_sin / gain_cos`` (the amplitude stays in volts, so the
+   gateway's radius checks keep their meaning)
+3. quadrature error ``q`` (rad) and acquisition delay ``channel_delay`` (s, the
+   cosine sampled that long after the sine): the cosine is rotated back by
+   ``q_eff = quadrature + channel_delay * omega_e``,
+   ``c = (c + s sin q_eff) / cos q_eff``; the electrical speed ``omega_e`` is
+   tracked from the corrected angle increments (first-order smoothing, clamped)
+4. electrical harmonics ``z = c + j s``: ``z -= A h exp(j m theta)`` with the
+   angle taken from the corrected signal (two fixed-point passes)
+
+Tone wheel, ``wrap_encoder(est)``: the per-tooth angle error table
+``tooth_error[k]`` (rad, indexed by the gateway's unwrapped edge count modulo
+ppr; eccentricity and pitch errors combined) moves each reported edge time to
+the instant the wheel passed the ideal tooth angle, ``t - e_k / omega``, with
+omega the estimator's previous speed; and ``clock_ppm`` rescales the ECU's 1 MHz
+time base. The table is aligned to the edge count of one power-up of the
+sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md).
+
+Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): ``wrap_sincos(est)``
+scales speed and acceleration by ``1 + clock_ppm 1e-6``; ``gateway/pipeline.py`` applies it.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+WHEELS = ("FL", "FR", "RL", "RR")
+MAX_OMEGA_E = 3000.0       # rad/s electrical: clamp of the tracked speed (a gap or a glitch cannot blow it up)
+OMEGA_SMOOTHING = 0.25     # first-order smoothing of the electrical speed used for the delay correction
+SINCOS_DT = 1e-3
+
+
+class CalibrationError(ValueError):
+    """The calibration file is wrong; the message names the key."""
+
+
+# ---------------------------------------------------------------- Sin-Cos
+@dataclass
+class SinCosCorrection:
+    offset_sin: float = 0.0
+    offset_cos: float = 0.0
+    gain_ratio: float = 1.0
+    quadrature: float = 0.0
+    channel_delay: float = 0.0
+    amplitude: float = 4.5
+    harmonics: list[tuple[int, float, float]] = field(default_factory=list)  # (order, re, im)
+    clock_ppm: float = 0.0
+    sample_dt: float = SINCOS_DT
+
+    def __post_init__(self):
+        self._gs = 1.0 / math.sqrt(self.gain_ratio)
+        self._gc = math.sqrt(self.gain_ratio)
+        self._sq, self._cq = math.sin(self.quadrature), math.cos(self.quadrature)
+        self._harm = [(int(m), self.amplitude * re, self.amplitude * im) for m, re, im in self.harmonics
+                      if re or im]
+        self.reset()
+
+    @property
+    def identity(self) -> bool:
+        return not (self.offset_sin or self.offset_cos or self.gain_ratio != 1.0 or self.quadrature
+                    or self.channel_delay or self._harm)
+
+    def reset(self) -> None:
+        self._prev = None      # corrected angle of the previous sample
+        self._omega = 0.0      # tracked electrical speed, rad/s
+
+    # -- one sample
+    def _one(self, s: float, c: float) -> tuple[float, float]:
+        s = (s - self.offset_sin) * self._gs
+        c = (c - self.offset_cos) * self._gc
+        if self.channel_delay:
+            # electrical speed from the statically corrected angle (the delay part changes it only slightly)
+            c_st = (c + s * self._sq) / self._cq
+            ss, cc = _remove_harmonics(s, c_st, self._harm) if self._harm else (s, c_st)
+            phi = math.atan2(ss, cc)
+            q = self.quadrature + self.channel_delay * self._omega
+            if self._prev is not None:
+                d = phi - self._prev
+                d -= 2 * math.pi * round(d / (2 * math.pi))
+                w = min(MAX_OMEGA_E, max(-MAX_OMEGA_E, d / self.sample_dt))
+                self._omega += OMEGA_SMOOTHING * (w - self._omega)
+            self._prev = phi
+            sq, cq = math.sin(q), math.cos(q)
+        else:
+            sq, cq = self._sq, self._cq
+        if sq:
+            c = (c + s * sq) / cq
+        if self._harm:
+            s, c = _remove_harmonics(s, c, self._harm)
+        return s, c
+
+    def apply(self, sin0, cos0, sin1, cos1):
+        s0, c0 = self._one(sin0, cos0)
+        s1, c1 = self._one(sin1, cos1)
+        return s0, c0, s1, c1
+
+    # -- whole records (the analysis): the same arithmetic, vectorised where it is causal-free
+    def apply_arrays(self, sin: np.ndarray, cos: np.ndarray, segment: np.ndarray | None = None):
+        """Correct whole arrays of samples; equal (to rounding) to calling ``apply`` sample by sample
+        (the delay correction's speed tracker restarts at each new ``segment`` id, where the streaming
+        form cannot know of the gap)."""
+        s = (np.asarray(sin, float) - self.offset_sin) * self._gs
+        c = (np.asarray(cos, float) - self.offset_cos) * self._gc
+        if self.channel_delay:
+            # angle for the speed tracker: the statically corrected angle, exactly as the streaming form uses it
+            q0 = self.quadrature
+            c_static = (c + s * math.sin(q0)) / math.cos(q0)
+            ss, cc = (_remove_harmonics_arr(s, c_static, self._harm) if self._harm else (s, c_static))
+            phi = np.arctan2(ss, cc)
+            d = np.diff(phi, prepend=phi[:1])
+            d -= 2 * np.pi * np.round(d / (2 * np.pi))
+            w = np.clip(d / self.sample_dt, -MAX_OMEGA_E, MAX_OMEGA_E)
+            if segment is not None:
+                w[np.flatnonzero(np.diff(segment, prepend=segment[:1] - 1) != 0)] = 0.0
+            else:
+                w[0] = 0.0
+            omega = _tracker(w, segment)
+            q = self.quadrature + self.channel_delay * omega
+            c = (c + s * np.sin(q)) / np.cos(q)
+        elif self._sq:
+            c = (c + s * self._sq) / self._cq
+        if self._harm:
+            s, c = _remove_harmonics_arr(s, c, self._harm)
+        return s, c
+
+
+def _tracker(w: np.ndarray, segment) -> np.ndarray:
+    """omega used for sample k = smoothed speed up to sample k-1 (as in the streaming form)."""
+    from scipy.signal import lfilter
+    out = np.zeros_like(w)
+    if segment is None:
+        starts = [0]
+    else:
+        starts = list(np.flatnonzero(np.diff(segment, prepend=segment[:1] - 1) != 0))
+    bounds = starts + [len(w)]
+    a = OMEGA_SMOOTHING
+    for i0, i1 in zip(bounds[:-1], bounds[1:]):
+        y = lfilter([a], [1.0, -(1.0 - a)], w[i0:i1])   # state after sample k
+        out[i0:i1] = np.concatenate(([0.0], y[:-1]))
+    return out
+
+
+def _remove_harmonics(s, c, harm):
+    s0, c0 = s, c
+    for _ in range(2):
+        r = math.hypot(s, c) or 1.0
+        u, v = c / r, s / r               # cos, sin of the current angle estimate
+        s, c = s0, c0
+        for m, hr, hi in harm:
+            cm, sm = _cos_sin_m(u, v, m)
+            # z -= A h e^{j m theta}:  (hr + j hi)(cm + j sm) = hr cm - hi sm + j (hr sm + hi cm)
+            c -= hr * cm - hi * sm
+            s -= hr * sm + hi * cm
+    return s, c
+
+
+def _cos_sin_m(u, v, m):
+    """cos(m theta), sin(m theta) from cos and sin by repeated complex multiplication (m may be negative)."""
+    cm, sm = 1.0, 0.0
+    vv = v if m > 0 else -v
+    for _ in range(abs(m)):
+        cm, sm = cm * u - sm * vv, cm * vv + sm * u
+    return cm, sm
+
+
+def _remove_harmonics_arr(s, c, harm):
+    s0, c0 = s, c
+    for _ in range(2):
+        th = np.arctan2(s, c)
+        s, c = s0.copy(), c0.copy()
+        for m, hr, hi in harm:
+            cm, sm = np.cos(m * th), np.sin(m * th)
+            c -= hr * cm - hi * sm
+            s -= hr * sm + hi * cm
+    return s, c
+
+
+class _ScaledSinCos:
+    """A Sin-Cos estimator whose speed and acceleration are rescaled for the ECU's clock error."""
+
+    def __init__(self, inner, factor: float):
+        self._inner, self._factor = inner, factor
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def update(self, t, sin, cos):
+        return self._scaled(self._inner.update(t, sin, cos))
+
+    def push(self, t, sin, cos):
+        self._inner.push(t, sin, cos)
+
+    def estimate(self):
+        return self._scaled(self._inner.estimate())
+
+    def _scaled(self, e):
+        if e is None:
+            return None
+        from .estimators import Estimate
+        return Estimate(e.t, e.speed * self._factor, e.accel * self._factor * self._factor, e.radius,
+                        e.source, e.stale)
+
+    def reset(self):
+        self._inner.reset()
+
+
+# ---------------------------------------------------------------- tone wheel
+@dataclass
+class EncoderCorrection:
+    ppr: int = 48
+    tooth_error: list[float] | None = None   # rad per tooth, index = edge count mod ppr
+    clock_ppm: float = 0.0
+
+    def __post_init__(self):
+        self._err = np.asarray(self.tooth_error, float) if self.tooth_error else None
+        self._scale = 1.0 / (1.0 + self.clock_ppm * 1e-6)
+
+    @property
+    def identity(self) -> bool:
+        return self._err is None and not self.clock_ppm
+
+    def correct_times(self, edge_count, last_edge_time, frame_time, omega):
+        """Vectorised form of what the wrapper does frame by frame (``omega`` = previous speed, NaN = none)."""
+        le = np.asarray(last_edge_time, float) * self._scale
+        ft = np.asarray(frame_time, float) * self._scale
+        if self._err is not None:
+            e = self._err[np.mod(np.asarray(edge_count, np.int64), self.ppr)]
+            w = np.asarray(omega, float)
+            ok = np.isfinite(w) & (np.abs(w) > 1e-3)
+            le = np.where(ok, le - e / np.where(ok, np.abs(w), 1.0), le)
+        return le, ft
+
+    def wrap(self, est):
+        return _CalibratedEncoder(est, self)
+
+
+class _CalibratedEncoder:
+    """Feeds an encoder estimator edge times as an ideal tone wheel on an exact clock would have produced."""
+
+    def __init__(self, inner, corr: EncoderCorrection):
+        self._inner, self._corr = inner, corr
+        self._omega = math.nan
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def reset(self):
+        self._omega = math.nan
+        self._inner.reset()
+
+    def update(self, edge_count, last_edge_time, frame_time):
+        c = self._corr
+        le, ft = last_edge_time * c._scale, frame_time * c._scale
+        if c._err is not None and math.isfinite(self._omega) and abs(self._omega) > 1e-3:
+            le -= float(c._err[int(edge_count) % c.ppr]) / abs(self._omega)
+            le = min(le, ft)
+        e = self._inner.update(edge_count, le, ft)
+        if e is not None and math.isfinite(e.speed):
+            self._omega = e.speed
+        return e
+
+
+# ---------------------------------------------------------------- per wheel
+@dataclass
+class WheelCalibration:
+    position: str
+    sincos: SinCosCorrection | None = None
+    encoder: EncoderCorrection | None = None
+    radius_scale: float = 1.0     # effective rolling radius / configured radius (informational)
+
+    def apply(self, sin0, cos0, sin1, cos1):
+        if self.sincos is None:
+            return sin0, cos0, sin1, cos1
+        return self.sincos.apply(sin0, cos0, sin1, cos1)
+
+    def wrap_encoder(self, est):
+        if self.encoder is None or self.encoder.identity:
+            return est
+        return self.encoder.wrap(est)
+
+    def wrap_sincos(self, est):
+        if self.sincos is None or not self.sincos.clock_ppm:
+            return est
+        return _ScaledSinCos(est, 1.0 + self.sincos.clock_ppm * 1e-6)
+
+
+# ---------------------------------------------------------------- file
+SINCOS_KEYS = {"offset_sin": (-5.0, 5.0), "offset_cos": (-5.0, 5.0), "gain_ratio": (0.5, 2.0),
+               "quadrature": (-0.5, 0.5), "channel_delay": (-1e-3, 1e-3), "amplitude": (0.1, 10.0),
+               "clock_ppm": (-1e5, 1e5)}
+ENCODER_KEYS = {"ppr", "tooth_error", "clock_ppm"}
+WHEEL_KEYS = {"sincos", "encoder", "radius_scale", "note"}
+
+
+def _num(v, where, lo, hi):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        raise CalibrationError(f"{where} = {v!r} is not valid; expected a number from {lo:g} to {hi:g}")
+    return float(v)
+
+
+def calibration_from_dict(data: dict, where: str = "calibration") -> dict[str, WheelCalibration]:
+    if not isinstance(data, dict):
+        raise CalibrationError(f"{where}: expected tables")
+    unknown = set(data) - {"version", "source", "wheels", "vehicle", "generated_by"}
+    if unknown:
+        raise CalibrationError(f"{where}: unknown key {sorted(unknown)[0]!r}; expected version, source, "
+                               f"[wheels.<POS>] or [vehicle]")
+    if data.get("version", 1) != 1:
+        raise CalibrationError(f"{where}: version = {data.get('version')!r} is not supported; expected 1")
+    wheels = data.get("wheels", {})
+    if not isinstance(wheels, dict):
+        raise CalibrationError(f"{where}: [wheels] must contain tables [wheels.FL] ... [wheels.RR]")
+    out = {}
+    for pos, table in wheels.items():
+        w = f"{where}: [wheels.{pos}]"
+        if pos not in WHEELS:
+            raise CalibrationError(f"{w} is not a wheel position; expected one of {', '.join(WHEELS)}")
+        if not isinstance(table, dict):
+            raise CalibrationError(f"{w} must be a table")
+        bad = set(table) - WHEEL_KEYS
+        if bad:
+            raise CalibrationError(f"{w}: unknown key {sorted(bad)[0]!r}; expected one of {', '.join(sorted(WHEEL_KEYS))}")
+        cal = WheelCalibration(pos)
+        if "radius_scale" in table:
+            cal.radius_scale = _num(table["radius_scale"], f"{w} radius_scale", 0.5, 2.0)
+        if "sincos" in table:
+            t = table["sincos"]
+            ws = f"{where}: [wheels.{pos}.sincos]"
+            if not isinstance(t, dict):
+                raise CalibrationError(f"{ws} must be a table")
+            kw = {}
+            for k, v in t.items():
+                if k == "harmonic":
+                    if not isinstance(v, list):
+                        raise CalibrationError(f"{ws} harmonic must be an array of tables {{order, re, im}}")
+                    hs = []
+                    for i, h in enumerate(v):
+                        wh = f"{ws} harmonic[{i}]"
+                        if not isinstance(h, dict) or set(h) - {"order", "re", "im"} or "order" not in h:
+                            raise CalibrationError(f"{wh}: expected a table with order, re, im")
+                        o = h["order"]
+                        if isinstance(o, bool) or not isinstance(o, int) or o in (0, 1) or abs(o) > 16:
+                            raise CalibrationError(f"{wh} order = {o!r} is not valid; expected an integer "
+                                                   f"-16..16 other than 0 and 1")
+                        hs.append((o, _num(h.get("re", 0.0), f"{wh} re", -0.5, 0.5),
+                                   _num(h.get("im", 0.0), f"{wh} im", -0.5, 0.5)))
+                    kw["harmonics"] = hs
+                elif k in SINCOS_KEYS:
+                    kw[k] = _num(v, f"{ws} {k}", *SINCOS_KEYS[k])
+                else:
+                    raise CalibrationError(f"{ws}: unknown key {k!r}; expected one of "
+                                           f"{', '.join(sorted([*SINCOS_KEYS, 'harmonic']))}")
+            cal.sincos = SinCosCorrection(**kw)
+        if "encoder" in table:
+            t = table["encoder"]
+            we = f"{where}: [wheels.{pos}.encoder]"
+            if not isinstance(t, dict):
+                raise CalibrationError(f"{we} must be a table")
+            bad = set(t) - ENCODER_KEYS
+            if bad:
+                raise CalibrationError(f"{we}: unknown key {sorted(bad)[0]!r}; expected one of "
+                                       f"{', '.join(sorted(ENCODER_KEYS))}")
+            ppr = t.get("ppr", 48)
+            if isinstance(ppr, bool) or not isinstance(ppr, int) or ppr < 1:
+                raise CalibrationError(f"{we} ppr = {ppr!r} is not valid; expected an integer >= 1")
+            te = t.get("tooth_error")
+            if te is not None:
+                if not isinstance(te, list) or len(te) != ppr:
+                    raise CalibrationError(f"{we} tooth_error must be an array of ppr = {ppr} numbers (rad), "
+                                           f"got {len(te) if isinstance(te, list) else type(te).__name__}")
+                te = [_num(x, f"{we} tooth_error[{i}]", -0.5, 0.5) for i, x in enumerate(te)]
+            clock = _num(t.get("clock_ppm", 0.0), f"{we} clock_ppm", -1e5, 1e5)
+            cal.encoder = EncoderCorrection(ppr, te, clock)
+        out[pos] = cal
+    return out
+
+
+def load_calibration(path: str | Path) -> dict[str, WheelCalibration]:
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise CalibrationError(f"calibration {p}: cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CalibrationError(f"calibration {p}: not valid TOML: {exc}") from None
+    return calibration_from_dict(data, f"calibration {p}")
+
+
+# ---------------------------------------------------------------- writing (the analysis)
+def _fmt(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(float(v)) if math.isfinite(v) else '"nan"'
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    raise TypeError(type(v))
+
+
+def dump_calibration(data: dict, comments: dict[str, str] | None = None) -> str:
+    """TOML text for the calibration dict (tables of scalars/arrays and arrays of tables)."""
+    comments = comments or {}
+    lines = []
+
+    def table(prefix, d):
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
+        aot = {k: v for k, v in d.items() if isinstance(v, list) and v and isinstance(v[0], dict)}
+        if not d:
+            return
+        if prefix and (scalars or not subs):
+            lines.append("")
+            if prefix in comments:
+                lines.extend("# " + c for c in comments[prefix].splitlines())
+            lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            key = f"{prefix}.{k}" if prefix else k
+            note = f"  # {comments[key]}" if key in comments else ""
+            lines.append(f"{k} = {_fmt(v)}{note}")
+        for k, v in aot.items():
+            for item in v:
+                lines.append(f"[[{prefix}.{k}]]")
+                for kk, vv in item.items():
+                    lines.append(f"{kk} = {_fmt(vv)}")
+        for k, v in subs.items():
+            table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", data)
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -1,0 +1,40 @@
+"""``can-gateway analyze``: residuals of the nominal model in a recorded log, traced to physical effects."""
+from __future__ import annotations
+
+import click
+
+from .common import dbc_option, wheel_option
+
+
+@click.command("analyze")
+@click.argument("input_log", type=click.Path(exists=True, dir_okay=False))
+@click.option("--report", "report_dir", required=True, type=click.Path(file_okay=False),
+              help="Directory for report.md, report.json, PNG plots and calibration.toml.")
+@dbc_option
+@wheel_option
+@click.option("--map", "map_file", type=click.Path(exists=True, dir_okay=False),
+              help="TOML mapping another DBC's signals onto the analysis' roles (wheel speeds, pulse counters, "
+                   "yaw rate, longitudinal acceleration, reference speed); see examples/brz-map.toml.")
+@click.option("--blocks", type=int, help="Number of alternating train/held-out blocks (default: 4..8 by length).")
+@click.option("--no-plots", is_flag=True, help="Skip the PNG plots (faster).")
+@click.option("-q", "--quiet", is_flag=True, help="Only the summary line.")
+def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quiet):
+    """Analyse INPUT_LOG (any python-can format): fit the nominal model, find the effects that explain its
+    residual (validated on held-out time), and write the report and a calibration."""
+    from ..analysis import analyze
+    from ..analysis.mapping import MapError
+    from ..config import ConfigError
+    say = None if quiet else (lambda m: click.echo(m, err=True))
+    try:
+        res = analyze(input_log, report_dir, dbc=dbc, wheel_specs=wheels, map_file=map_file, blocks=blocks,
+                      plots=not no_plots, log=say)
+    except (MapError, ConfigError) as exc:
+        raise click.UsageError(str(exc)) from None
+    except (ValueError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    for w, sensors in res["wheels"].items():
+        for s, e in sensors.items():
+            names = ", ".join(x["name"] for x in e["effects"]) or "nothing added"
+            click.echo(f"{w} {s}: {names}; speed_rms {e['error_before']['speed_rms']:.4g} -> "
+                       f"{e['error_after']['speed_rms']:.4g} rad/s (held-out)")
+    click.echo(f"report -> {report_dir}/report.md ({res['elapsed_s']:.1f} s)")

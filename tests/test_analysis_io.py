@@ -1,0 +1,89 @@
+"""Bulk reading and vectorised decoding used by the analysis agree with python-can and cantools."""
+from __future__ import annotations
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from gateway.analysis.io import decode_signal, gateway_inputs, read_frames, unwrap_counter
+from gateway.codec import InputDecoder, EncoderFrame, SinCosFrame, load_dbc
+from gateway.config import build_config
+from gateway.sim import generate_frames, make_scenario, write_log
+from gateway.sim.ecu import sensors_for
+
+from .conftest import SHARED
+
+
+def test_vectorised_decode_equals_cantools():
+    rng = np.random.default_rng(0)
+    data = rng.integers(0, 256, (300, 8), dtype=np.uint8)
+    dbs = [load_dbc()]
+    p = SHARED / "data" / "vehicle-brz" / "sample_can_spec.dbc"
+    if p.exists():
+        dbs.append(cantools.database.load_file(str(p), strict=False))
+    db = cantools.database.load_string('''VERSION ""
+BS_:
+BU_: X
+BO_ 100 M: 8 X
+ SG_ BE : 7|12@0- (0.5,1) [-1000|1000] "" X
+ SG_ BU : 23|9@0+ (1,0) [0|511] "" X
+''', "dbc", strict=False)
+    dbs.append(db)
+    for d in dbs:
+        for m in d.messages:
+            rows = [m.decode(bytes(r[:m.length]), decode_choices=False, scaling=True) for r in data]
+            for s in m.signals:
+                want = np.array([r[s.name] for r in rows], float)
+                np.testing.assert_allclose(decode_signal(s, data), want, rtol=0, atol=1e-9, err_msg=f"{m.name}.{s.name}")
+
+
+def test_unwrap_counter_follows_arrival_time():
+    t = np.arange(0, 2.0, 0.002)
+    true = 10 + np.arange(len(t)) * 2
+    raw = true % 256
+    np.testing.assert_array_equal(unwrap_counter(raw, t, 256, 1000.0), true)
+    # a 0.5 s silence (250 frames lost) is bridged by the arrival time
+    keep = np.ones(len(t), bool)
+    keep[300:550] = False
+    np.testing.assert_array_equal(unwrap_counter(raw[keep], t[keep], 256, 1000.0), true[keep])
+
+
+def test_bulk_inputs_equal_the_gateway_decoder(tmp_path):
+    cfg = build_config(None, ("FL", "RR"))
+    log = tmp_path / "x.log"
+    write_log(log, generate_frames(make_scenario("constant", 1.0), sensors_for(cfg), seed=4))
+    inp = gateway_inputs(read_frames(log))
+    dec = InputDecoder()
+    sc, enc = [], []
+    for m in can.LogReader(str(log)):
+        r = dec.decode(m)
+        if isinstance(r, SinCosFrame) and r.wheel == "FL":
+            sc.append((r.index, r.sin0, r.cos1))
+        elif isinstance(r, EncoderFrame) and r.wheel == "RR":
+            enc.append((r.edge_count, r.last_edge_time, r.frame_time))
+    s = inp.sincos["FL"]
+    np.testing.assert_array_equal(s.frame_index, [x[0] for x in sc])
+    np.testing.assert_allclose(s.sin[0::2], [x[1] for x in sc])
+    np.testing.assert_allclose(s.cos[1::2], [x[2] for x in sc])
+    e = inp.encoder["RR"]
+    np.testing.assert_array_equal(e.edge_count, [x[0] for x in enc])
+    np.testing.assert_allclose(e.last_edge_time, [x[1] for x in enc], atol=1e-9)
+    np.testing.assert_allclose(e.frame_time, [x[2] for x in enc], atol=1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".csv"])
+def test_other_log_formats_read_the_same(tmp_path, suffix):
+    cfg = build_config(None, ("FL",))
+    frames = generate_frames(make_scenario("constant", 0.3), sensors_for(cfg), seed=4)
+    for m in frames:
+        m.timestamp = float(m.timestamp) + 1000.0   # plain floats (the CSV writer prints numpy's repr)
+    write_log(tmp_path / "a.log", frames)
+    write_log(tmp_path / f"a{suffix}", frames)
+    a, b = read_frames(tmp_path / "a.log"), read_frames(tmp_path / f"a{suffix}")
+    assert sorted(a) == sorted(b)
+    t0a = min(f.t[0] for f in a.values())
+    t0b = min(f.t[0] for f in b.values())          # ASC stores times relative to its start
+    for k in a:
+        np.testing.assert_array_equal(a[k].data, b[k].data)
+        np.testing.assert_allclose(a[k].t - t0a, b[k].t - t0b, atol=2e-5)

@@ -1,0 +1,119 @@
+"""``can-gateway analyze`` end to end: clean data adds nothing, odd structure is reported as unexplained,
+the report's files and JSON layout, the CLI, and the real BRZ log."""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from gateway.analysis import analyze
+from gateway.cli import main
+from gateway.config import build_config
+from gateway.sim import SinCosSensor, generate_frames, make_scenario, write_log
+from gateway.sim.ecu import sensors_for
+
+from .conftest import SHARED
+
+ROOT = Path(__file__).resolve().parent.parent
+BRZ = SHARED / "data" / "vehicle-brz"
+
+
+def sim_log(tmp_path, sensors=None, effects=None, wheels=("FL",), duration=4.0, name="sim", seed=2):
+    cfg = build_config(None, wheels)
+    sens = sensors or sensors_for(cfg, effects or {})
+    p = tmp_path / f"{name}.log"
+    write_log(p, generate_frames(make_scenario("constant", duration, speed=100.0), sens, seed=seed))
+    return p
+
+
+def test_clean_data_adds_nothing_and_says_so(tmp_path):
+    log = sim_log(tmp_path)
+    res = analyze(log, tmp_path / "rep", plots=True)
+    out = tmp_path / "rep"
+    for sensor in ("sincos", "encoder"):
+        e = res["wheels"]["FL"][sensor]
+        assert e["effects"] == [], e["trials"]
+        assert e["unexplained"].startswith("Nothing left to explain")
+        assert set(e["error_before"]) == set(e["error_after"])
+        assert e["error_before"] == e["error_after"]
+    md = (out / "report.md").read_text()
+    assert "No effect earned its place" in md
+    # every plot the report links exists, as a relative link
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert links and all((out / p).is_file() and not Path(p).is_absolute() for p in links)
+    data = json.loads((out / "report.json").read_text())
+    fl = data["wheels"]["FL"]["sincos"]
+    assert {"effects", "error_before", "error_after", "unexplained"} <= set(fl)
+    assert {"speed_rms", "radius_rms"} <= set(fl["error_before"])
+    assert "speed_rms" in data["wheels"]["FL"]["encoder"]["error_before"]
+    cal = (out / "calibration.toml").read_text()
+    assert "[wheels." not in cal          # nothing to correct
+
+
+@dataclass
+class HalfOrderSensor(SinCosSensor):
+    """Something no catalogued effect is: a disturbance at 1.5 x the electrical angle on the sine channel."""
+
+    odd: float = 0.04
+
+    def sample(self, motion, t, rng):
+        rs, rc, over = super().sample(motion, t, rng)
+        th = self.periods * motion.at(t)[0]
+        return rs + np.rint(self.odd * np.sin(1.5 * th) / 0.0025).astype(np.int64), rc, over
+
+
+def test_unmatched_structure_is_reported_not_forced(tmp_path):
+    cfg = build_config(None, ("FL",))
+    sens = sensors_for(cfg)
+    sens["FL"].sincos = HalfOrderSensor()
+    res = analyze(sim_log(tmp_path, sensors=sens), tmp_path / "rep", plots=False)
+    e = res["wheels"]["FL"]["sincos"]
+    assert e["effects"] == [], [x["name"] for x in e["effects"]]
+    assert e["unexplained"].startswith("Structure remains that no catalogued effect explains")
+    orders = {f["order"] for f in e["findings"] if f["kind"] == "order_line"}
+    assert orders & {0.5, 2.5}
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Structure remains" in md
+
+
+def test_cli_analyze_writes_the_report(tmp_path):
+    log = sim_log(tmp_path, effects={"sincos.offset_sin": 0.1}, duration=3.0)
+    r = CliRunner().invoke(main, ["analyze", str(log), "--report", str(tmp_path / "out"), "--no-plots", "-q"])
+    assert r.exit_code == 0, r.output
+    assert "sincos_offset" in r.output
+    for f in ("report.md", "report.json", "calibration.toml"):
+        assert (tmp_path / "out" / f).is_file()
+    r = CliRunner().invoke(main, ["analyze", str(log), "--report", str(tmp_path / "o2"), "--map",
+                                  str(tmp_path / "missing.toml")])
+    assert r.exit_code != 0
+
+
+def test_foreign_log_without_map_is_a_clear_error(tmp_path):
+    if not (BRZ / "can_sample.log").exists():
+        pytest.skip("BRZ data not found")
+    r = CliRunner().invoke(main, ["analyze", str(BRZ / "can_sample.log"), "--report", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "--map" in r.output
+
+
+@pytest.mark.skipif(not (BRZ / "can_sample.log").exists(), reason="BRZ data not found (set GATEWAY_SHARED)")
+def test_brz_between_wheel_residual_explained_on_heldout_time(tmp_path):
+    res = analyze(BRZ / "can_sample.log", tmp_path / "brz", dbc=BRZ / "sample_can_spec.dbc",
+                  map_file=ROOT / "examples" / "brz-map.toml", plots=True)
+    between = res["vehicle"]["wheel_speed"]
+    names = [e["name"] for e in between["effects"]]
+    assert "cornering" in names
+    corner = next(e for e in between["effects"] if e["name"] == "cornering")
+    assert 1.0 < corner["params"]["track_rear"] < 1.8           # a car's track, from yaw rate alone
+    assert not corner["corrects"]
+    for w in ("FL", "FR", "RL", "RR"):
+        for kind in ("wheel_speed", "wheel_speed_vs_ref"):
+            e = res["wheels"][w][kind]
+            assert e["error_after"]["speed_rms"] < e["error_before"]["speed_rms"], (w, kind)
+    assert res["method"]["heldout"] == "odd blocks"
+    md = (tmp_path / "brz" / "report.md").read_text()
+    assert "between the wheels" in md and "cornering" in md
