@@ -121,10 +121,26 @@ def ticks_of(times, period):
     return np.floor(t0 / period + 1e-6) * period + k * period
 
 
+def record_frames(rig, since):
+    """The gateway's own --record: inputs with their kernel timestamps, outputs stamped with the arrival
+    time of the input frame that produced them (the data's time, however late the emulated CPU sent it)."""
+    return [m for f in sorted((rig.tmp / "record").glob("*.log")) for m in can.LogReader(str(f))
+            if m.timestamp >= since]
+
+
+def key(m):
+    """A frame's content without its rolling counter."""
+    if m.arbitration_id < 0x090:
+        return m.arbitration_id, bytes(m.data)
+    d = DB.decode_message(m.arbitration_id, bytes(m.data), decode_choices=False)
+    d.pop("Counter", None)
+    return m.arbitration_id, d
+
+
 def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     """Simulated ECUs process -> vcan -> gateway process -> vcan -> candump -L; decoded with cantools."""
     phase_start = time.time()
-    frames = [f for f in generate_frames(make_scenario("lock"), sensors_for(config()), seed=SEED)]
+    frames = generate_frames(make_scenario("lock"), sensors_for(config()), seed=SEED)
     ecu = subprocess.run([CLI, "simulate", "--scenario", "lock", "--interface", "socketcan", "--channel",
                           rig.channel, *WHEEL_ARGS, "--seed", str(SEED)], capture_output=True, text=True,
                          timeout=600)
@@ -135,43 +151,40 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     seen = [m for m in rig.frames() if m.timestamp >= phase_start]
     inputs = [m for m in seen if m.arbitration_id < 0x090]
     assert len(inputs) == sent                                   # the logger saw every ECU frame
-    # simulator time of each bus instant, from the ECU frames as the logger saw them
-    bus_t = np.array([m.timestamp for m in inputs])
+    rec = record_frames(rig, phase_start)
+    rec_in = [m for m in rec if m.arbitration_id < 0x090]
+    rec_out = [m for m in rec if m.arbitration_id >= 0x090]
+    assert len(rec_in) == sent                                   # the gateway received every one
+    # what the independent logger decoded is exactly what the gateway says it sent
+    logged_out = [m for m in seen if m.arbitration_id >= 0x090]
+    assert [key(m) for m in logged_out][-len(rec_out):] == [key(m) for m in rec_out]
+    # truth: simulator time of each bus instant from the ECU frames as received
+    bus_t = np.array([m.timestamp for m in rec_in])
     sim_t = np.array([f.timestamp for f in frames])
-    t_first, t_last = bus_t[0], bus_t[-1]
-    outs = [m for m in seen if m.arbitration_id >= 0x090]
-    dec = decode_outputs(outs, DB)
     sc = make_scenario("lock")
+    dec = decode_outputs(rec_out, DB)
     for w in WHEELS:
         c = dec[w]
-        ticks = ticks_of(c["t"], 0.01)
-        live = (ticks >= t_first + 0.05) & (ticks <= t_last)
-        # rate: one WHEEL_SPEED per 10 ms of input time, none omitted
-        assert abs(live.sum() - (t_last - t_first - 0.05) / 0.01) <= 3, w
+        live = (c["t"] >= bus_t[0] + 0.05) & (c["t"] <= bus_t[-1])
+        assert abs(live.sum() - (bus_t[-1] - bus_t[0] - 0.05) / 0.01) <= 3, w   # 100 Hz, none omitted
         valid = live & (c["quality"] == 0)
         assert valid.sum() >= 0.9 * live.sum(), w
-        truth = sc.wheels[w].at(np.interp(ticks[valid], bus_t, sim_t) - 0.005)[1]
+        truth = sc.wheels[w].at(np.interp(c["t"][valid], bus_t, sim_t) - 0.005)[1]
         rmse = float(np.sqrt(np.mean((c["speed"][valid] - truth) ** 2)))
         vcan_report(f"{w}: {valid.sum()} valid outputs, speed RMSE {rmse:.3f} rad/s")
         assert rmse < 1.0, w
-    # lock of FL, in input time: the gateway's own record stamps each output with the arrival time of the
-    # input frame that produced it (candump shows when a lagging emulated gateway got to send it)
-    rec = [m for f in sorted((rig.tmp / "record").glob("*.log")) for m in can.LogReader(str(f))
-           if m.timestamp >= phase_start]
-    rec_in = [m for m in rec if m.arbitration_id < 0x090]
-    rec_t = np.array([m.timestamp for m in rec_in])
-    assert len(rec_in) == sent
-    fl = decode_outputs([m for m in rec if m.arbitration_id >= 0x090], DB)["FL"]
-    t_lock = float(np.interp(sc.lock_time["FL"], sim_t, rec_t))
+        lt = c["lock_t"][(c["lock_t"] > bus_t[0] + 0.2) & (c["lock_t"] < bus_t[-1])]
+        assert 0.09 <= np.median(np.diff(lt)) <= 0.101, w                        # WHEEL_LOCK every 100 ms
+    fl = dec["FL"]
+    t_lock = float(np.interp(sc.lock_time["FL"], sim_t, bus_t))
     locked_at = fl["lock_t"][fl["locked"] == 1]
     assert len(locked_at) and t_lock - 0.005 <= locked_at[0] <= t_lock + 0.030
     vcan_report(f"FL lock reported {1000 * (locked_at[0] - t_lock):.1f} ms after the true lock (input time)")
-    # status frames: nothing lost, the gateway's own counters agree
     status = [DB.decode_message(m.arbitration_id, m.data) for m in seen if m.arbitration_id == ID["GATEWAY_STATUS"]]
     assert status and all(s["FramesLost"] == 0 for s in status)
     assert sum(s["FramesReceived"] for s in status) == sent
-    vcan_report(f"frames sent by the ECU process {sent}, seen by candump {len(inputs)}, "
-                f"received by the gateway {sum(s['FramesReceived'] for s in status)}, lost 0")
+    vcan_report(f"frames sent by the ECU process {sent}, seen by candump {len(inputs)}, received by the gateway "
+                f"{len(rec_in)} (status says {sum(s['FramesReceived'] for s in status)}), lost 0")
 
 
 def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, require_tool, vcan_report):
@@ -182,26 +195,23 @@ def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, r
     p = subprocess.run(["canplayer", "-I", str(log), f"{rig.channel}=can0"], capture_output=True, timeout=300)
     assert p.returncode == 0, p.stderr
     rig.quiesce()
-    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
-    inputs = [m for m in seen if m.arbitration_id < 0x090]
-    assert len(inputs) == sum(1 for _ in can.LogReader(str(log)))
-    # replay of the frames as the rig received them (kernel timestamps) must give the gateway's outputs
+    rec = record_frames(rig, phase_start)
+    inputs = [m for m in rec if m.arbitration_id < 0x090]
+    original = list(can.LogReader(str(log)))
+    assert [key(m) for m in inputs] == [key(m) for m in original]     # every injected frame, in order
+    # replay of that log, as the rig received it (kernel arrival times), gives the gateway's estimates
     received = tmp_path / "received.log"
     with can.Logger(str(received)) as w:
         for m in inputs:
             w.on_message_received(m)
     out = tmp_path / "replayed.log"
     subprocess.run([CLI, "replay", str(received), "--out", str(out), *WHEEL_ARGS], check=True, timeout=600)
-    live = decode_outputs([m for m in seen if m.arbitration_id >= 0x090], DB)
-    rep = decode_outputs(list(can.LogReader(str(out))), DB)
-    t0 = inputs[0].timestamp + 0.3       # past the live gateway's memory of the previous phase
-    for w in WHEELS:
-        lt, rt = ticks_of(live[w]["t"], 0.01), ticks_of(rep[w]["t"], 0.01)
-        lsel = (lt >= max(t0, rt[0])) & (lt <= min(inputs[-1].timestamp - 0.05, rt[-1]))
-        rs = rep[w]["speed"][np.searchsorted(np.round(rt / 0.01), np.round(lt[lsel] / 0.01))]
-        diff = np.abs(live[w]["speed"][lsel] - rs)
-        vcan_report(f"{w}: {lsel.sum()} outputs compared, max |live - replay| {np.nanmax(diff):.3f} rad/s")
-        assert np.nanmax(diff) <= 0.011      # one LSB: the replay sees the same frames at the same times
+    lo, hi = inputs[0].timestamp + 0.3, inputs[-1].timestamp   # past the live gateway's previous phase
+    status = ID["GATEWAY_STATUS"]
+    live = [key(m) for m in rec if m.arbitration_id >= 0x090 and m.arbitration_id != status and lo <= m.timestamp <= hi]
+    rep = [key(m) for m in can.LogReader(str(out)) if m.arbitration_id != status and lo <= m.timestamp <= hi]
+    vcan_report(f"{len(original)} frames injected by canplayer, {len(live)} outputs compared with the replay")
+    assert len(live) > 200 and live == rep
 
 
 def _send_error_frames(channel: str, n: int) -> int:
