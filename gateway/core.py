@@ -59,6 +59,8 @@ class Stats:
     rejected: Counter = field(default_factory=Counter)
     sent: Counter = field(default_factory=Counter)
     skipped_ticks: int = 0
+    timer_outputs: int = 0            # outputs the quiet-bus timer sent (not triggered by a frame)
+    last_timer_output: float = float("-inf")
 
 
 class GatewayCore:
@@ -133,7 +135,11 @@ class GatewayCore:
     def on_time(self, now: float) -> list[can.Message]:
         if self.start is None or not math.isfinite(now):
             return []
-        return self._due(to_microseconds(now) - GRACE, GRACE)
+        out = self._due(to_microseconds(now) - GRACE, GRACE)
+        if out:
+            self.stats.timer_outputs += len(out)
+            self.stats.last_timer_output = out[-1].timestamp
+        return out
 
     def start_clock(self, t: float) -> None:
         """Start the output grid at bus time ``t`` before the first frame (the daemon, at start-up)."""

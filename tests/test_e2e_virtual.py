@@ -21,9 +21,12 @@ async def test_outputs_track_the_truth(lock_run):
     assert run.exit_code == 0
     out = decode_outputs(run.monitor, DB)
     assert set(out) == {"FL", "FR", "RL", "RR"}
+    first_in = min(m.timestamp for m in run.gateway_inputs)
+    last_in = max(m.timestamp for m in run.gateway_inputs)
     for w, c in out.items():
+        window = (c["t"] > first_in + 0.02) & (c["t"] <= last_in)    # while inputs flow
         valid = c["quality"] == 0
-        assert valid.mean() > 0.9, w
+        assert valid[window].mean() > 0.9, w
         # truth at the instant each output describes: output time minus the SG's declared 5 ms
         sim_t = run.sim_time(c["t"][valid]) - 0.005
         true = run.scenario.wheels[w].at(sim_t)[1]
