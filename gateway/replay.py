@@ -59,7 +59,7 @@ def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *
         except NotEligible as exc:
             info["fallback_reason"] = str(exc)
             log.info("fast replay not applicable (%s): streaming path", exc)
-        except (FileNotFoundError, UnicodeDecodeError):
+        except FileNotFoundError:
             raise
         except Exception as exc:   # a defect of the fast path must never cost a result: the reference runs
             info["fallback_reason"] = f"fast path failed: {type(exc).__name__}: {exc}"

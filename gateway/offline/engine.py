@@ -21,7 +21,12 @@ the reason):
   disagreement (conservative bound of the 50 ms / 4-update persistence rule);
 * configuration: no calibration, primary estimator not the fused one, each
   estimator has an adapter (``estimators.py``) and passes its run-time spot check;
-* lock and slip decisions not within a hair of a threshold.
+* lock and slip decisions not within a hair of a threshold;
+* a silence that would start a new epoch in the decoder (``codec.SILENCE_RESYNC``);
+* the self-check: the first ``SELF_CHECK_S`` seconds of the log also run through
+  ``GatewayCore`` itself and must give exactly the fast outputs (catches a change
+  of the streaming path that is not mirrored here), and probes of the pure scalar
+  helpers mirrored (``to_microseconds``, ``frame_bits``).
 
 With those, every fault latch of every wheel stays empty, and each output is a
 pure function of the latest estimates, arrival times and counters - which is
@@ -41,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import codec as C
 from .. import core as core_mod
 from .. import faults as F
 from .. import pipeline as P
@@ -55,6 +61,7 @@ from .frames import FrameTable
 log = logging.getLogger("gateway")
 
 MARGIN = 1e-9          # relative/absolute margin around thresholds compared on estimated values
+SELF_CHECK_S = 0.5     # s of every log also run through the streaming path and compared
 LAG_MARGIN = 1e-9      # s, around DISAGREE_MAX_LAG
 
 
@@ -190,7 +197,29 @@ class FastGateway:
         self._stage("estimating")
         res = self._outputs()
         self._stage("outputs")
+        self._self_check(tab, res)
+        self._stage("self_check")
         return res
+
+    def _self_check(self, tab: FrameTable, res: FastResult) -> None:
+        """The streaming path itself (a fresh ``GatewayCore`` and ``replay_frames``) on the first
+        ``SELF_CHECK_S`` seconds of the log, against the fast outputs of those frames: any difference
+        (a change in the streaming path not mirrored here) -> NotEligible -> the streaming path runs."""
+        from ..replay import replay_frames
+        k = int(np.searchsorted(self.tus, self.tus[0] + SELF_CHECK_S, side="left"))
+        if k == 0:
+            return
+        core = GatewayCore(self.config, db=self.db)
+        ref: list = []
+        replay_frames(core, tab.take(slice(0, k)).to_messages(), ref.append)
+        # fast outputs produced by frames 0 .. k-1 are those stamped before the k-th frame's time
+        m = int(np.searchsorted(res.ts, self.tus[k - 1], side="right")) if k < self.n else len(res.ts)
+        got = [(float(res.ts[i]), int(res.arb_id[i]), bytes(res.data[i, :res.dlen[i]])) for i in range(m)]
+        want = [(x.timestamp, x.arbitration_id, bytes(x.data)) for x in ref]
+        if got != want:
+            raise NotEligible(f"self-check: the streaming path gives different outputs on the first {SELF_CHECK_S} s "
+                              f"(the fast path no longer mirrors it)")
+        self.info["self_check"] = {"seconds": SELF_CHECK_S, "frames": k, "outputs_compared": len(got)}
 
     def _check_mirrors(self) -> None:
         rng = np.random.default_rng(0)
@@ -292,7 +321,9 @@ class FastGateway:
         idx = ctr[0] + 2 * np.arange(len(gi), dtype=np.int64)
         if len(gi) > 1:
             prev, dt = idx[:-1], np.maximum(0.0, np.diff(t))
-            expected = (prev + 2).astype(float) + dt * SINCOS_RATE - 2
+            if np.any(np.diff(t) > C.SILENCE_RESYNC):
+                raise NotEligible(f"SINCOS_{w}: silence longer than {C.SILENCE_RESYNC} s (a new epoch)")
+            expected = prev.astype(float) + dt * SINCOS_RATE
             got = ctr[1:] + 256 * np.rint((expected - ctr[1:]) / 256).astype(np.int64)
             if not np.array_equal(got, idx[1:]):
                 k = int(np.flatnonzero(got != idx[1:])[0])
@@ -321,6 +352,8 @@ class FastGateway:
         M24 = 1 << 24
         fus = fr[0] + np.concatenate(([0], np.cumsum(np.mod(np.diff(fr), M24))))
         if len(gi) > 1:
+            if np.any(np.diff(t) > C.SILENCE_RESYNC):
+                raise NotEligible(f"ENC_{w}: silence longer than {C.SILENCE_RESYNC} s (a new epoch)")
             expected = fus[:-1].astype(float) + np.maximum(0.0, np.diff(t)) * 1e6
             got = fr[1:] + M24 * np.rint((expected - fr[1:]) / M24).astype(np.int64)
             if not np.array_equal(got, fus[1:]) or np.any(np.diff(fus) <= 0):
@@ -575,15 +608,13 @@ class FastGateway:
         t0, t_last = tus[0], tus[-1]
         cfg_wheels = list(self.pipes)
         rank = {w: i for i, w in enumerate(sorted(cfg_wheels))}       # mirror: sort key str(pos)
-        ev_trig, ev_sub, ev_T, ev_kind, ev_rank, ev_payload = [], [], [], [], [], []
         # --------------------------------------------------------- lock state per wheel
         locks = {w: self._lock(w) for w in cfg_wheels}
         self._stage("estimating")
         codec = self.codec
         sent = Counter()
         saturated = 0
-        frames = []          # (trigger, sub, T, kind, rank, msgname, raw dict, n) blocks
-        order_keys = []
+        frames = []          # blocks: (trigger, sub, T, kind, rank, frame id, (codec, raws, stamps), name)
 
         def add(trig, sub, T, kind, rk, arb, data, name):
             frames.append((np.asarray(trig, np.int64), np.broadcast_to(np.int64(sub), (len(trig),)),

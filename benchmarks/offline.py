@@ -1,0 +1,194 @@
+"""Offline benchmark: ``can-gateway replay`` (fast path vs the streaming path) and ``can-gateway analyze``.
+
+    .venv/bin/python benchmarks/offline.py --json PATH [--quick] [--no-analyze] [--no-baseline]
+
+Logs: the ``drive`` scenario of ``benchlogs.py`` (four wheels, both sensors, VEHICLE_REF,
+about 2,900 frames/s, a healthy recording), generated once with the simulator into
+``$GATEWAY_BENCH_CACHE`` (default ``~/.cache/can-gateway-bench``): 10 minutes = about
+1.74 million frames; linearity at 1, 10 and 30 minutes (``--quick``: 0.5, 1, 2 minutes,
+main log 1 minute).
+
+Measured in the same run (ratios hold on a noisy machine):
+
+replay (fast)     ``gateway.replay.replay_log`` (the default path of ``can-gateway replay``)
+                  on the main log, candump in, candump out; best of ``REPEAT`` runs, wall clock
+                  end to end (read, decode, estimate, schedule/encode outputs, write) and CPU
+                  (``time.process_time``), plus the stages as the fast path times them.
+baseline          the streaming path: ``replay_log(..., streaming=True)`` = python-can's
+                  ``LogReader`` -> ``replay_frames`` through ``GatewayCore`` -> python-can's
+                  writer, on the same log; its output file must be byte-identical to the fast one.
+linearity         fast replay at each length: seconds per million frames; a least-squares
+                  fit time = fixed + per_frame * frames.
+analyze           ``can-gateway analyze LOG --report DIR`` as a subprocess (default options, plots
+                  included), wall clock; a failure is recorded as such (exit code, last lines).
+"""
+from __future__ import annotations
+
+import argparse
+import filecmp
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+import benchlogs  # noqa: E402
+from realtime import machine  # noqa: E402
+
+REPEAT = 3
+GOALS = {"replay_frames_per_s": 300_000, "analyze_s": 60.0}
+
+
+def timed_replay(log, out, streaming=False):
+    from gateway.config import GatewayConfig
+    from gateway.replay import replay_log
+    info: dict = {}
+    t0, c0 = time.perf_counter(), time.process_time()
+    counters = replay_log(log, out, GatewayConfig(), streaming=streaming, info=info)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"wall_s": wall, "cpu_s": cpu, "frames": counters["received"], "outputs": sum(counters["sent"].values()),
+            "path": info.get("path"), "fallback_reason": info.get("fallback_reason"),
+            "stages_s": info.get("stages"), "stages_cpu_s": info.get("stages_cpu")}, counters
+
+
+def best_of(log, out, n):
+    runs = [timed_replay(log, out)[0] for _ in range(n)]
+    best = min(runs, key=lambda r: r["wall_s"])
+    return best, runs
+
+
+def fps(r):
+    return r["frames"] / r["wall_s"]
+
+
+def run_analyze(log: Path, timeout: float, log_fn=print) -> dict:
+    cli = Path(sys.executable).parent / "can-gateway"
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "report"
+        t0 = time.perf_counter()
+        try:
+            p = subprocess.run([str(cli), "analyze", str(log), "--report", str(report), "-q"], capture_output=True,
+                               text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return {"ok": False, "error": f"timed out after {timeout:.0f} s", "analyze_s": None}
+        wall = time.perf_counter() - t0
+        if p.returncode:
+            return {"ok": False, "exit_code": p.returncode, "analyze_s": None, "wall_s": wall,
+                    "error": (p.stderr or p.stdout).strip().splitlines()[-5:]}
+        return {"ok": True, "analyze_s": wall, "files": sorted(x.name for x in report.iterdir()),
+                "summary": p.stdout.strip().splitlines()[-1:]}
+
+
+def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
+    lengths = (0.5, 1.0, 2.0) if quick else (1.0, 10.0, 30.0)
+    main_minutes = 1.0 if quick else 10.0
+    m = machine()
+    m["loadavg_start"] = os.getloadavg()
+    logs = {mins: benchlogs.cached_log(mins, log=log) for mins in sorted(set(lengths) | {main_minutes})}
+    res: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # ---------------------------------------------------------------- fast replay, main log
+        main_log = logs[main_minutes]
+        log(f"fast replay of the {main_minutes:g}-minute log ({main_log.stat().st_size / 1e6:.0f} MB) x{REPEAT} ...")
+        best, runs = best_of(main_log, tmp / "fast.log", REPEAT)
+        log(f"  {fps(best):,.0f} frames/s end to end (wall), {best['frames'] / best['cpu_s']:,.0f} per CPU s; "
+            f"path {best['path']}")
+        res["replay"] = {**best, "frames_per_s": fps(best), "frames_per_cpu_s": best["frames"] / best["cpu_s"],
+                         "runs_wall_s": [r["wall_s"] for r in runs]}
+        st, stc = best["stages_s"] or {}, best["stages_cpu_s"] or {}
+        res["stages"] = {k: {"wall_s": st[k], "cpu_s": stc.get(k), "frames_per_s": best["frames"] / st[k]}
+                         for k in st}
+        # ---------------------------------------------------------------- baseline: the streaming path
+        if baseline:
+            log("streaming replay (baseline) of the same log ...")
+            b, _ = timed_replay(main_log, tmp / "stream.log", streaming=True)
+            b["frames_per_s"] = fps(b)
+            b["frames_per_cpu_s"] = b["frames"] / b["cpu_s"]
+            b["outputs_identical_to_fast"] = filecmp.cmp(tmp / "fast.log", tmp / "stream.log", shallow=False)
+            log(f"  {b['frames_per_s']:,.0f} frames/s; outputs identical: {b['outputs_identical_to_fast']}")
+            res["baseline"] = b
+        # ---------------------------------------------------------------- linearity
+        lin = {}
+        for mins in lengths:
+            if mins == main_minutes:
+                r = best
+            else:
+                log(f"fast replay of the {mins:g}-minute log ...")
+                r, _ = best_of(logs[mins], tmp / "lin.log", 2)
+            lin[f"{mins:g}"] = {"frames": r["frames"], "wall_s": r["wall_s"], "cpu_s": r["cpu_s"], "path": r["path"],
+                                "wall_s_per_million_frames": r["wall_s"] / r["frames"] * 1e6,
+                                "cpu_s_per_million_frames": r["cpu_s"] / r["frames"] * 1e6}
+        import numpy as np
+        points = list(lin.values())
+        n = np.array([v["frames"] for v in points], float)
+        for key in ("wall_s", "cpu_s"):
+            y = np.array([v[key] for v in points])
+            A = np.vstack([np.ones_like(n), n]).T
+            (fixed, per), *_ = np.linalg.lstsq(A, y, rcond=None)
+            lin[f"fit_{key}"] = {"fixed_s": float(fixed), "per_million_frames_s": float(per * 1e6)}
+        mid, last = lin[f"{lengths[1]:g}"], lin[f"{lengths[-1]:g}"]
+        # per-frame cost of the longest log against the middle one (the shortest carries the fixed costs:
+        # set-up, run-time spot checks and the 0.5 s self-check), and how well fixed + per-frame fits all three
+        lin["cpu_per_frame_ratio_longest_to_middle"] = last["cpu_s_per_million_frames"] / mid["cpu_s_per_million_frames"]
+        fit = lin["fit_cpu_s"]
+        lin["fit_cpu_max_relative_residual"] = max(
+            abs(v["cpu_s"] - (fit["fixed_s"] + fit["per_million_frames_s"] * v["frames"] / 1e6)) / v["cpu_s"]
+            for v in points)
+        res["linearity"] = lin
+    # -------------------------------------------------------------------- analyze
+    if analyze:
+        log(f"can-gateway analyze of the {main_minutes:g}-minute log ...")
+        res["analyze"] = run_analyze(main_log, timeout=1800)
+        a = res["analyze"]
+        log(f"  {'%.1f s' % a['analyze_s'] if a.get('ok') else 'FAILED: ' + str(a.get('error'))}")
+    m["loadavg_end"] = os.getloadavg()
+    out = {
+        "replay_frames_per_s": res["replay"]["frames_per_s"],
+        "replay_frames_per_cpu_s": res["replay"]["frames_per_cpu_s"],
+        "replay_path": res["replay"]["path"],
+        "analyze_s": res.get("analyze", {}).get("analyze_s"),
+        "log_minutes": main_minutes,
+        "frames": res["replay"]["frames"],
+        "stages": res["stages"],
+        "baseline": res.get("baseline"),
+        "ratio_vs_baseline": {
+            "wall": res["replay"]["frames_per_s"] / res["baseline"]["frames_per_s"],
+            "cpu": res["replay"]["frames_per_cpu_s"] / res["baseline"]["frames_per_cpu_s"]} if baseline else None,
+        "linearity": res["linearity"],
+        "replay": res["replay"],
+        "analyze": res.get("analyze"),
+        "goals": {
+            "replay_ge_300k_frames_per_s": res["replay"]["frames_per_s"] >= GOALS["replay_frames_per_s"],
+            "analyze_10min_under_60s": (res.get("analyze") or {}).get("analyze_s") is not None and
+            res["analyze"]["analyze_s"] < GOALS["analyze_s"] if analyze else None,
+            "linear_within_25pct": abs(res["linearity"]["cpu_per_frame_ratio_longest_to_middle"] - 1) <= 0.25,
+        },
+        "settings": {"quick": quick, "lengths_min": list(lengths), "repeat": REPEAT, "scenario": "drive",
+                     "cache": str(benchlogs.cache_dir())},
+        "machine": m,
+    }
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, required=True)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-analyze", action="store_true")
+    ap.add_argument("--no-baseline", action="store_true")
+    a = ap.parse_args(argv)
+    out = run(quick=a.quick, analyze=not a.no_analyze, baseline=not a.no_baseline)
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(out, indent=2, default=float))
+    print(f"-> {a.json}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,451 @@
+"""Real-time benchmark: the daemon at full load, fed by simulated ECUs in another process.
+
+    .venv/bin/python benchmarks/realtime.py --json PATH [--seconds S] [--quick] [--interface virtual|socketcan]
+
+Set-up (per measured daemon, gateway and naive baseline, in the same run):
+
+    ECU process                       daemon process
+    -----------                       --------------
+    generate_frames (4 wheels, both   bridge thread: reads the socket, puts each frame on
+    sensors, VEHICLE_REF: ~2,900/s)   python-can's virtual bus as its own bus node (the
+    paced in real time  --socket-->   arrival time stamp is set there, by python-can)
+                                      daemon: gateway.daemon.serve(core, bus, ...) on its own
+                                      virtual-bus handle with the acceptance filter, asyncio
+                                      loop + python-can's Notifier, exactly as ``run``
+
+python-can's ``virtual`` interface only connects handles inside one process, hence the
+bridge. With ``--interface socketcan`` (channel from ``$GATEWAY_VCAN``, e.g. vcan0) the ECU
+process sends on the kernel interface directly and there is no bridge.
+
+The core is ``GatewayCore(GatewayConfig())`` (defaults: Sin-Cos + encoder on four wheels,
+all outputs at default rates); the baseline is ``naive_gateway.NaiveGateway`` under the
+same ``serve``. Each runs in a fresh process, after a warm-up of ``WARMUP`` s of traffic,
+over ``--seconds`` (default 60, ``--quick`` 10) of traffic.
+
+What is counted
+---------------
+cpu_fraction        CPU seconds per second of traffic of the daemon's own threads: the
+                    asyncio loop thread (decode, pipeline, outputs, send) plus python-can's
+                    Notifier receive thread (``recv`` from the bus, hand-off to the loop),
+                    from per-thread CPU clocks (``pthread_getcpuclockid``). Not counted: the
+                    bridge thread (test harness standing in for the kernel), the ECU process.
+cpu_fraction_core   only the time inside ``core.on_message`` / ``core.on_time``
+                    (``time.thread_time`` around each call; its own cost, ~1 us per call, is in
+                    cpu_fraction).
+cpu_fraction_process  getrusage of the whole daemon process (incl. the bridge thread).
+latency_*_ms        per output frame, in ``on_outputs`` (called right after the batch was sent):
+                    ``time.time() - msg.timestamp``; msg.timestamp is the arrival time of the
+                    input frame that produced the output (set by the bus when the bridge put it
+                    on), so this is arrival -> Notifier thread -> loop -> core -> sent.
+processing_latency_*_ms  from entering ``core.on_message`` to ``on_outputs`` (the gateway's
+                    processing and sending alone, without the hand-off between threads), wall clock:
+                    on a loaded machine it includes the time the thread was preempted.
+processing_cpu_*_ms  CPU time (``time.thread_time``) of the core call that produced the output:
+                    the processing cost itself, immune to preemption by other processes.
+frames_lost         sent by the ECU process - received by the daemon's core (``stats.received``).
+rss_mb              the daemon process's resident set at the end (rss_peak_mb: VmHWM).
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import resource
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+WARMUP = 2.0
+REC = struct.Struct("<BBHI8sd")      # kind, dlc, pad, id (or count), data, value
+FRAME, HEADER, END = 1, 2, 3
+
+
+# ================================================================ ECU process
+def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed: int) -> None:
+    import benchlogs
+    import can
+    sock = socket.socket(fileno=fd)
+    frames = benchlogs.frames_for(seconds + WARMUP, seed=seed)
+    rel = np.array([m.timestamp for m in frames]) - frames[0].timestamp
+    n = len(frames)
+    n_warm = int(np.searchsorted(rel, WARMUP))
+    recs = [REC.pack(FRAME, len(m.data), 0, m.arbitration_id, bytes(m.data), 0.0) for m in frames]
+    bus = None
+    if interface == "socketcan":
+        bus = can.Bus(interface="socketcan", channel=channel)
+    if sock.recv(1) != b"G":          # the daemon is serving
+        raise SystemExit("daemon did not start")
+    start = time.time() + 0.2
+    sock.sendall(REC.pack(HEADER, 0, 0, n, struct.pack("<d", rel[n_warm] if n_warm < n else rel[-1]), start))
+    t_mono0 = time.monotonic() + (start - time.time())
+    i = 0
+    sent = 0
+    GROUP = 0.00025      # frames due within 0.25 ms go out together (one write)
+    while i < n:
+        delay = t_mono0 + rel[i] - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        now = time.monotonic() - t_mono0
+        j = int(np.searchsorted(rel, now + GROUP, side="right"))
+        j = max(j, i + 1)
+        if bus is None:
+            sock.sendall(b"".join(recs[i:j]))
+        else:
+            for m in frames[i:j]:
+                bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+        sent += j - i
+        i = j
+    sock.sendall(REC.pack(END, 0, 0, sent, bytes(8), time.time()))
+    if bus is not None:
+        bus.shutdown()
+    sock.close()
+
+
+# ================================================================ daemon process
+class Metered:
+    """The core, with CPU time and the entry time of each call recorded (everything else delegated)."""
+
+    def __init__(self, core):
+        self._core = core
+        self.cpu = 0.0
+        self.entry = 0.0
+        self.last_cpu = 0.0
+        self.calls = 0
+
+    def on_message(self, msg):
+        self.entry = time.perf_counter()
+        c0 = time.thread_time()
+        out = self._core.on_message(msg)
+        self.last_cpu = time.thread_time() - c0
+        self.cpu += self.last_cpu
+        self.calls += 1
+        return out
+
+    def on_time(self, now):
+        self.entry = time.perf_counter()
+        c0 = time.thread_time()
+        out = self._core.on_time(now)
+        self.last_cpu = time.thread_time() - c0
+        self.cpu += self.last_cpu
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self._core, name)
+
+
+def thread_clock(ident: int) -> float:
+    try:
+        return time.clock_gettime(time.pthread_getcpuclockid(ident))
+    except OSError:          # the thread has ended
+        return float("nan")
+
+
+def rss(field="VmRSS") -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: str, result: str) -> None:
+    import logging
+
+    import can
+    from gateway.config import GatewayConfig
+    from gateway.core import GatewayCore
+    from gateway.daemon import acceptance_filters, serve
+
+    logging.getLogger("gateway").setLevel(logging.ERROR)   # start-up STALE_INPUT before the ECUs send
+    if target == "gateway":
+        core = GatewayCore(GatewayConfig())
+    else:
+        from naive_gateway import NaiveGateway
+        core = NaiveGateway()
+    metered = Metered(core)
+    sock = socket.socket(fileno=fd)
+    filters = acceptance_filters(core.db)
+    if interface == "virtual":
+        bus = can.Bus(interface="virtual", channel=channel, can_filters=filters)
+        bridge_bus = can.Bus(interface="virtual", channel=channel)
+    else:
+        bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
+        bridge_bus = None
+    lat_t: list[float] = []     # arrival time stamps of the inputs behind each output
+    lat: list[float] = []
+    proc: list[float] = []
+    proc_cpu: list[float] = []
+    info = {"bridged": 0, "outputs_seen_by_bridge": 0}
+
+    def on_outputs(msgs):
+        now = time.time()
+        pc = time.perf_counter() - metered.entry
+        cpu = metered.last_cpu
+        for m in msgs:
+            lat_t.append(m.timestamp)
+            lat.append(now - m.timestamp)
+            proc.append(pc)
+            proc_cpu.append(cpu)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        snaps = {}
+        loop_ident = threading.get_ident()
+
+        def snapshot(name):
+            threads = {t.name: t.ident for t in threading.enumerate()}
+            notifier = [i for n, i in threads.items() if "notifier" in n.lower() or "can.notifier" in n.lower()]
+            snaps[name] = {"time": time.time(), "loop": thread_clock(loop_ident),
+                           "notifier": sum(thread_clock(i) for i in notifier), "n_notifier": len(notifier),
+                           "bridge": thread_clock(bridge_ident[0]) if bridge_ident else 0.0,
+                           "core": metered.cpu, "process": _rusage(), "received": core.stats.received,
+                           "calls": metered.calls}
+
+        bridge_ident: list[int] = []
+        header = {}
+        done = threading.Event()
+        serving = threading.Event()
+        finished = threading.Event()
+
+        def meter():
+            # the measured window: [start + WARMUP, start + WARMUP + seconds] of the ECU's schedule
+            while "start" not in header:
+                time.sleep(0.01)
+            t0 = header["start"] + header["warm_rel"]
+            time.sleep(max(0.0, t0 - time.time()))
+            loop.call_soon_threadsafe(snapshot, "begin")
+            time.sleep(max(0.0, t0 + seconds - time.time()))
+            loop.call_soon_threadsafe(snapshot, "end")
+
+        def bridge():
+            bridge_ident.append(threading.get_ident())
+            serving.wait()
+            sock.sendall(b"G")
+            buf = b""
+            size = REC.size
+            while True:
+                chunk = sock.recv(65536)
+                if not chunk:
+                    break
+                buf += chunk
+                k = len(buf) // size * size
+                recs, buf = buf[:k], buf[k:]
+                for off in range(0, k, size):
+                    kind, dlc, _, ident, data, value = REC.unpack_from(recs, off)
+                    if kind == FRAME:
+                        if bridge_bus is not None:
+                            bridge_bus.send(can.Message(arbitration_id=ident, data=data[:dlc], is_extended_id=False))
+                        info["bridged"] += 1
+                    elif kind == HEADER:
+                        header["n"] = ident
+                        header["warm_rel"] = struct.unpack("<d", data)[0]
+                        header["start"] = value
+                    elif kind == END:
+                        header["sent"] = ident
+                        done.set()
+                if bridge_bus is not None:     # the bridge node also receives the daemon's outputs: drain
+                    while bridge_bus.recv(timeout=0) is not None:
+                        info["outputs_seen_by_bridge"] += 1
+                if done.is_set():
+                    break
+            while not finished.is_set():       # stay alive (its CPU clock readable) until the end snapshot
+                if bridge_bus is not None:
+                    while bridge_bus.recv(timeout=0) is not None:
+                        info["outputs_seen_by_bridge"] += 1
+                finished.wait(0.01)
+
+        threading.Thread(target=bridge, name="bridge", daemon=True).start()
+        threading.Thread(target=meter, name="meter", daemon=True).start()
+
+        async def stopper():
+            await asyncio.sleep(0.2)
+            serving.set()
+            while not done.is_set():
+                await asyncio.sleep(0.1)
+            t_end = time.time() + 3.0      # let the daemon drain what is in flight
+            while core.stats.received < header.get("sent", 0) and time.time() < t_end:
+                await asyncio.sleep(0.05)
+            while "end" not in snaps and time.time() < t_end + 5:
+                await asyncio.sleep(0.05)
+            stop.set()
+
+        task = asyncio.ensure_future(stopper())
+        code = await serve(metered, bus, stop, on_outputs=on_outputs)
+        await task
+        finished.set()
+        return code, snaps, header
+
+    code, snaps, header = asyncio.run(main())
+    bus.shutdown()
+    if bridge_bus is not None:
+        bridge_bus.shutdown()
+    b, e = snaps["begin"], snaps["end"]
+    dt = e["time"] - b["time"]
+    lt, la, pr, pc = np.array(lat_t), np.array(lat), np.array(proc), np.array(proc_cpu)
+    sel = (lt >= b["time"]) & (lt < e["time"])
+    pct = lambda a, q: float(np.percentile(a, q) * 1e3) if len(a) else float("nan")
+    counters = core.counters()
+    res = {
+        "target": target, "interface": interface, "exit_code": code,
+        "seconds": dt,
+        "cpu_fraction": (e["loop"] - b["loop"] + e["notifier"] - b["notifier"]) / dt,
+        "cpu_fraction_loop": (e["loop"] - b["loop"]) / dt,
+        "cpu_fraction_notifier": (e["notifier"] - b["notifier"]) / dt,
+        "cpu_fraction_core": (e["core"] - b["core"]) / dt,
+        "cpu_fraction_bridge": (e["bridge"] - b["bridge"]) / dt,
+        "cpu_fraction_process": (e["process"] - b["process"]) / dt,
+        "notifier_threads": b["n_notifier"],
+        "latency_p50_ms": pct(la[sel], 50), "latency_p99_ms": pct(la[sel], 99),
+        "latency_max_ms": float(la[sel].max() * 1e3) if sel.any() else float("nan"),
+        "processing_latency_p50_ms": pct(pr[sel], 50), "processing_latency_p99_ms": pct(pr[sel], 99),
+        "processing_latency_max_ms": float(pr[sel].max() * 1e3) if sel.any() else float("nan"),
+        "processing_cpu_p50_ms": pct(pc[sel], 50), "processing_cpu_p99_ms": pct(pc[sel], 99),
+        "processing_cpu_max_ms": float(pc[sel].max() * 1e3) if sel.any() else float("nan"),
+        "outputs_measured": int(sel.sum()),
+        "frames_in_window": e["received"] - b["received"],
+        "input_rate_hz": (e["received"] - b["received"]) / dt,
+        "frames_sent_by_ecu": header.get("sent"),
+        "frames_bridged": info["bridged"] if interface == "virtual" else None,
+        "frames_in": counters["received"],
+        "frames_out": sum(counters["sent"].values()),
+        "frames_lost": (header.get("sent") or 0) - counters["received"],
+        "lost_input_frames_counted_by_gateway": counters.get("lost_input_frames"),
+        "rejected": counters.get("rejected"),
+        "rss_mb": rss("VmRSS"), "rss_peak_mb": rss("VmHWM"),
+    }
+    Path(result).write_text(json.dumps(res, indent=2))
+
+
+def _rusage() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+# ================================================================ orchestration
+def run_one(target: str, seconds: float, interface: str, channel: str, seed: int, tmp: Path) -> dict:
+    a, b = socket.socketpair()
+    result = tmp / f"{target}.json"
+    py = sys.executable
+    me = str(Path(__file__).resolve())
+    d = subprocess.Popen([py, me, "--role", "daemon", "--fd", str(a.fileno()), "--target", target, "--seconds",
+                          str(seconds), "--interface", interface, "--channel", channel, "--result", str(result)],
+                         pass_fds=[a.fileno()])
+    e = subprocess.Popen([py, me, "--role", "ecu", "--fd", str(b.fileno()), "--seconds", str(seconds),
+                          "--interface", interface, "--channel", channel, "--seed", str(seed)], pass_fds=[b.fileno()])
+    a.close()
+    b.close()
+    e.wait(timeout=seconds + 600)
+    d.wait(timeout=120)
+    if d.returncode or e.returncode:
+        raise RuntimeError(f"{target}: daemon exit {d.returncode}, ECU exit {e.returncode}")
+    return json.loads(result.read_text())
+
+
+def machine() -> dict:
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "cores_usable": len(os.sched_getaffinity(0)),
+            "python": platform.python_version(), "platform": platform.platform()}
+
+
+KEYS = ("cpu_fraction", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "frames_in", "frames_out",
+        "frames_lost", "rss_mb")
+GOALS = {"cpu_fraction": 0.10, "processing_latency_p99_ms": 1.0, "frames_lost": 0}
+
+
+def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None = None, seed: int = 1,
+        order=("gateway", "naive"), log=print) -> dict:
+    import tempfile
+    if interface == "socketcan":
+        channel = channel or os.environ.get("GATEWAY_VCAN")
+        if not channel:
+            raise SystemExit("--interface socketcan needs a channel: set GATEWAY_VCAN (e.g. vcan0)")
+    else:
+        channel = channel or f"bench-{os.getpid()}"
+    m = machine()
+    m["loadavg_start"] = os.getloadavg()
+    res = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for target in order:
+            log(f"{target}: {seconds:g} s of traffic after {WARMUP:g} s warm-up ...")
+            res[target] = run_one(target, seconds, interface, channel + f"-{target}", seed, Path(tmp))
+            r = res[target]
+            log(f"  cpu {100 * r['cpu_fraction']:.1f} % of a core (core calls {100 * r['cpu_fraction_core']:.1f} %), "
+                f"latency p50 {r['latency_p50_ms']:.3f} p99 {r['latency_p99_ms']:.3f} max {r['latency_max_ms']:.2f} ms, "
+                f"processing p99 {r['processing_latency_p99_ms']:.3f} ms (CPU {r['processing_cpu_p99_ms']:.3f}), "
+                f"in {r['frames_in']} out {r['frames_out']} "
+                f"lost {r['frames_lost']}, rss {r['rss_mb']:.0f} MB")
+    m["loadavg_end"] = os.getloadavg()
+    g, n = res["gateway"], res["naive"]
+    out = {k: g[k] for k in KEYS}
+    out.update({k: v for k, v in g.items() if k not in KEYS})
+    out["baseline"] = {**{k: n[k] for k in KEYS}, **{k: v for k, v in n.items() if k not in KEYS}}
+    out["ratios"] = {
+        "cpu_fraction": g["cpu_fraction"] / n["cpu_fraction"],
+        "cpu_fraction_core": g["cpu_fraction_core"] / n["cpu_fraction_core"],
+        "latency_p99_ms": g["latency_p99_ms"] / n["latency_p99_ms"],
+        "processing_latency_p99_ms": g["processing_latency_p99_ms"] / n["processing_latency_p99_ms"],
+        "processing_cpu_p99_ms": g["processing_cpu_p99_ms"] / n["processing_cpu_p99_ms"],
+        "rss_mb": g["rss_mb"] / n["rss_mb"],
+    }
+    out["goals"] = {
+        "cpu_fraction_le_0.10": g["cpu_fraction"] <= GOALS["cpu_fraction"],
+        "processing_latency_p99_le_1ms": g["processing_latency_p99_ms"] <= GOALS["processing_latency_p99_ms"],
+        "processing_cpu_p99_le_1ms": g["processing_cpu_p99_ms"] <= GOALS["processing_latency_p99_ms"],
+        "latency_p99_le_1ms": g["latency_p99_ms"] <= 1.0,
+        "zero_frames_lost": g["frames_lost"] == 0,
+    }
+    out["settings"] = {"seconds": seconds, "warmup_s": WARMUP, "interface": interface, "scenario": "drive",
+                       "config": "GatewayConfig() defaults: 4 wheels, sincos+encoder, all outputs at default rates",
+                       "note": "see the module docstring for what is counted"}
+    out["machine"] = m
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--seconds", type=float)
+    ap.add_argument("--quick", action="store_true", help="10 s of traffic instead of 60")
+    ap.add_argument("--interface", choices=("virtual", "socketcan"), default="virtual")
+    ap.add_argument("--channel")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--role", choices=("main", "ecu", "daemon"), default="main", help=argparse.SUPPRESS)
+    ap.add_argument("--fd", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--target", help=argparse.SUPPRESS)
+    ap.add_argument("--result", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    seconds = a.seconds or (10.0 if a.quick else 60.0)
+    if a.role == "ecu":
+        return ecu_main(a.fd, seconds, a.interface, a.channel, a.seed)
+    if a.role == "daemon":
+        return daemon_main(a.fd, a.target, seconds, a.interface, a.channel, a.result)
+    if not a.json:
+        ap.error("--json PATH is required")
+    out = run(seconds, a.interface, a.channel, a.seed)
+    a.json.parent.mkdir(parents=True, exist_ok=True)
+    a.json.write_text(json.dumps(out, indent=2))
+    print(f"-> {a.json}")
+
+
+if __name__ == "__main__":
+    main()

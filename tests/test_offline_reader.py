@@ -1,0 +1,175 @@
+"""The fast candump reader gives exactly python-can's messages (python-can's CanutilsLogReader is the reference),
+and the fast writer exactly python-can's text."""
+import io
+import random
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from gateway.offline.candump import format_candump, read_candump
+from gateway.offline.frames import FrameTable, message_key
+
+
+def python_can(path):
+    return [message_key(m) for m in can.LogReader(str(path))]
+
+
+def fast(path):
+    return [message_key(m) for m in read_candump(path).to_messages()]
+
+
+def check(tmp_path, text: str | bytes, name="x.log"):
+    p = tmp_path / name
+    p.write_bytes(text.encode() if isinstance(text, str) else text)
+    ref = python_can(p)
+    got = fast(p)
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref):
+        assert a == b
+    return ref
+
+
+VARIETY = """\
+(0.000000) can0 081#26128070C1B06F00 R
+(0.000100) can0 123#R
+(0.000200) can0 123#R5 T
+(0.000300) can0 1234ABCD#DEADBEEF T
+(0.000400) can0 00000123#R8
+(0.000500) vcan1 7FF# R
+(0.000600) 0 1#01
+(0.000700) 12 2#0102 t
+(0.000800) my-bus_1 3#010203 r
+(0.000900) can0 20000080#0000000000000000
+(0.001000) can0 20000004#0000000000000000 R
+(0.001100) can0 080#00112233445566778899 R
+(10.001200) can0 088#0011223344556677 R
+(1700000000.123456) can0 089#00 R
+(0.5) can0 08A#AA
+(12.000000000) can0 08B#BBBB T
+(0.001300) can0 123##1001122 R
+(0.001400) can0 124##3 T
+(0.001500) can0 1aB#aabbCCdd R
+
+(0.001600) can0 08C#0A0B0C0D0E0F1011 R
+"""
+
+
+def test_variety_of_lines(tmp_path):
+    ref = check(tmp_path, VARIETY)
+    kinds = {(m[1], m[2], m[3], m[4], m[5], m[8], m[9]) for m in ref}
+    assert len(kinds) > 12          # really different frames: ext/std, remote, error, FD, rx/tx, DLCs
+
+
+def test_crlf_tabs_spaces_and_odd_lines(tmp_path):
+    text = VARIETY.replace("\n", "\r\n")
+    check(tmp_path, text, "crlf.log")
+    check(tmp_path, "(0.1)\tcan0\t123#11 R\n(0.2)  can0 124#22\n   \n(0.3) can0 125#33 R   \n", "tabs.log")
+    check(tmp_path, "(0.1) can0 123#11 R\n(0.2) can0 124#22 R", "no_final_newline.log")
+    check(tmp_path, "", "empty.log")
+    check(tmp_path, "\n\n\n", "blank.log")
+    check(tmp_path, "(0.1) can0 12#1 R\n(0.2) can0 13#123 R\n", "odd_hex.log")
+    check(tmp_path, "(-0.5) can0 12#11 R\n(+1.5) can0 13#22 R\n(1e-3) can0 14#33\n", "signs.log")
+    check(tmp_path, "(0.1) kanal\u00e4 12#11 R\n".encode(), "utf8.log")
+
+
+def test_malformed_lines_raise_like_python_can(tmp_path):
+    for i, bad in enumerate(["(0.1) can0 123#11 R extra\n", "(0.1) can0\n", "(x) can0 123#11\n",
+                             "(0.1) can0 123#GG R\n", "(0.1) can0 123#R5x\n"]):
+        p = tmp_path / f"bad{i}.log"
+        p.write_text("(0.0) can0 100#00 R\n" * 100 + bad)
+        try:
+            ref = python_can(p)
+        except Exception as exc:          # python-can raises: so must the fast reader, with the same type
+            with pytest.raises(type(exc)):
+                read_candump(p)
+        else:
+            assert fast(p) == ref
+
+
+def test_simulated_log(tmp_path):
+    from gateway.config import GatewayConfig
+    from gateway.sim import generate_frames, make_scenario, write_log
+    from gateway.sim.ecu import sensors_for
+    frames = generate_frames(make_scenario("abs", 1.0), sensors_for(GatewayConfig()), seed=4, t0=12345.678)
+    p = tmp_path / "sim.log"
+    write_log(p, frames, channel="vcan0")
+    assert fast(p) == python_can(p)
+
+
+def _line(r: random.Random) -> str:
+    ts = r.choice([f"{r.uniform(0, 99999):.6f}", f"{r.uniform(0, 2e9):.6f}", f"{r.uniform(0, 10):.{r.randint(0, 9)}f}"])
+    chan = r.choice(["can0", "vcan0", "can1", "0", "3", "c", "bus-A_2"])
+    ext = r.random() < 0.3
+    cid = r.randrange(1 << 29) if ext else r.randrange(1 << 11)
+    ids = f"{cid:08X}" if ext else f"{cid:03X}"
+    if r.random() < 0.05:
+        ids = "20000080"
+    kind = r.random()
+    if kind < 0.1:
+        data = "R" + (str(r.randint(0, 8)) if r.random() < 0.5 else "")
+    elif kind < 0.15:
+        data = f"#{r.randint(0, 3)}" + "".join(f"{r.randrange(256):02X}" for _ in range(r.choice([8, 12, 16, 64])))
+    else:
+        n = r.choice([8, 8, 8, 0, 1, 2, 3, 4, 5, 6, 7])
+        data = "".join(f"{r.randrange(256):02x}" if r.random() < 0.2 else f"{r.randrange(256):02X}" for _ in range(n))
+    tail = r.choice(["", " R", " T", " r", " t"])
+    return f"({ts}) {chan} {ids}#{data}{tail}"
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1))
+def test_random_logs(tmp_path_factory, seed):
+    r = random.Random(seed)
+    lines = []
+    for _ in range(r.randint(1, 300)):
+        if r.random() < 0.7 and lines:
+            lines.append(lines[-1][:1] + lines[-1][1:])   # runs of equal layout (the in-place path)
+        lines.append(_line(r))
+    p = tmp_path_factory.mktemp("rnd") / "r.log"
+    p.write_text("\n".join(lines) + "\n")
+    assert fast(p) == python_can(p)
+
+
+def test_long_runs_use_the_vectorised_path(tmp_path):
+    line = "(1.000000) can0 081#26128070C1B06F00 R\n"
+    p = tmp_path / "run.log"
+    p.write_text(line * 5000 + "(2.5) can0 082#01 T\n" + line * 70)
+    assert fast(p) == python_can(p)
+
+
+# ---------------------------------------------------------------- writer
+def python_can_text(msgs, channel):
+    buf = io.StringIO()
+    w = can.io.CanutilsLogWriter(buf, channel=channel)
+    for m in msgs:
+        w.on_message_received(m)
+    return buf.getvalue().encode()
+
+
+@pytest.mark.parametrize("t0", [0.0, 9.9995, 123456.7, 1_700_000_000.0])
+def test_writer_matches_python_can(t0):
+    rng = np.random.default_rng(int(t0))
+    n = 3000
+    us = np.sort(rng.integers(0, 30_000_000, n)) + int(round(t0 * 1e6))
+    ts = us / 1e6
+    ids = rng.integers(0, 0x800, n)
+    dlen = rng.choice([8, 8, 8, 4, 0, 1], n)
+    data = rng.integers(0, 256, (n, 8), dtype=np.uint8)
+    for i in range(n):
+        data[i, dlen[i]:] = 0
+    text = format_candump(ts, ids, data, dlen, "can0")
+    msgs = [can.Message(timestamp=float(ts[i]), arbitration_id=int(ids[i]), is_extended_id=False, is_rx=False,
+                        data=bytes(data[i, :dlen[i]]), channel="can0") for i in range(n)]
+    assert text == python_can_text(msgs, "can0")
+
+
+def test_frame_table_round_trip():
+    msgs = [can.Message(timestamp=1.5, arbitration_id=0x123, data=b"\x01\x02", channel="a", is_rx=False),
+            can.Message(timestamp=2.5, arbitration_id=0x1234567, is_extended_id=True, is_remote_frame=True, dlc=5,
+                        channel=3),
+            can.Message(timestamp=3.5, is_error_frame=True),
+            can.Message(timestamp=4.5, arbitration_id=0x10, is_fd=True, bitrate_switch=True, data=bytes(range(12)),
+                        channel="a")]
+    assert [message_key(m) for m in FrameTable.from_messages(msgs).to_messages()] == [message_key(m) for m in msgs]
