@@ -51,6 +51,9 @@ def frame_bits(dlc: int) -> int:
     return 8 * dlc + 44 + (34 + 8 * dlc - 1) // 4 + 3
 
 
+FRAME_BITS = [frame_bits(d) for d in range(9)]   # per DLC: a table lookup on the per-frame hot path
+
+
 @dataclass
 class Stats:
     received: int = 0
@@ -101,7 +104,7 @@ class GatewayCore:
         self._last_time = t
         self.stats.received += 1
         self._period["received"] += 1
-        self._period_bits += frame_bits(min(msg.dlc, 8))
+        self._period_bits += FRAME_BITS[min(msg.dlc, 8)]
         r = self.decoder.decode(msg, t)
         out: list[can.Message] = []
         if r is None:
