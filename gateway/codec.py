@@ -134,6 +134,7 @@ class InputDecoder:
                     raise ValueError(f"SINCOS_{w}.{name}: all Sin-Cos samples must share one scaling")
         self._enc_state = {w: _EncUnwrap() for w in WHEELS}
         self._ref_counter = None
+        self._ref_t = 0.0
         self.rejected: Counter[str] = Counter()
         self.flagged: Counter[str] = Counter()
         self.accepted = 0
@@ -250,12 +251,12 @@ class InputDecoder:
         s = self._ref.decode(data, decode_choices=False)
         raw = self._ref.get_signal_by_name("RefSpeed")
         counter = int(s["Counter"])
-        if self._ref_counter is not None:
+        if self._ref_counter is not None and t - self._ref_t <= SILENCE_RESYNC:
             step = (counter - self._ref_counter) % 16
             if step == 0:
                 return self._reject("duplicate")
             self.lost_frames += step - 1 if step < 8 else 0
-        self._ref_counter = counter
+        self._ref_counter, self._ref_t = counter, t
         self.accepted += 1
         speed = s["RefSpeed"]
         na = round(speed / raw.scale) == 0xFFFF

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import select
 import time
 from dataclasses import dataclass
 
@@ -150,6 +151,21 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     wd_interval = sd.watchdog_interval()
     watchdog = WatchdogPolicy(wd_interval) if wd_interval else None
     next_status = time.monotonic() + 1.0
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        fd = -1
+
+    def pending() -> bool:
+        """Frames waiting in the kernel socket: then the bus is not quiet, however late we got here
+        (a descheduled daemon must not let its timer overtake frames it has not read yet)."""
+        if fd < 0:
+            return False
+        try:
+            return bool(select.select([fd], [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
+
     waits = {asyncio.ensure_future(stop.wait()), asyncio.ensure_future(failed.wait())}
     code = EXIT_OK
     try:
@@ -166,7 +182,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             # The timer speaks only for a quiet bus: while frames are being handled (even late, from a
             # backlog in the socket buffer) they emit the ticks themselves, with their own timestamps.
             handled = state["last_handled"]
-            quiet = handled is None or time.monotonic() - handled >= GRACE
+            quiet = (handled is None or time.monotonic() - handled >= GRACE) and not pending()
             outs = core.on_time(time.time()) if quiet else None
             if outs:
                 send(outs)
