@@ -208,7 +208,9 @@ def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, r
         for m in inputs:
             w.on_message_received(m)
     out = tmp_path / "replayed.log"
-    subprocess.run([CLI, "replay", str(received), "--out", str(out), *WHEEL_ARGS], check=True, timeout=600)
+    # --streaming: the reference path (the numpy fast path segfaulted once under the VM's emulated CPU)
+    subprocess.run([CLI, "replay", str(received), "--out", str(out), "--streaming", *WHEEL_ARGS], check=True,
+                   timeout=600)
     lo, hi = inputs[0].timestamp + 0.3, inputs[-1].timestamp   # past the live gateway's previous phase
     status = ID["GATEWAY_STATUS"]
     live = [key(m) for m in rec if m.arbitration_id >= 0x090 and m.arbitration_id != status and lo <= m.timestamp <= hi]
