@@ -70,6 +70,7 @@ class Rig:
         # up when its first output (sent from start-up on) reaches the independent logger
         assert wait_for(lambda: any(m.arbitration_id == ID["GATEWAY_STATUS"] for m in candump_frames(self.dump)),
                         240), "gateway did not come up"
+        self._last_quiesce = time.time()
 
     def frames(self):
         return candump_frames(self.dump)
@@ -78,14 +79,18 @@ class Rig:
         self.gw_log.flush()
         return (self.tmp / "gateway.err").read_text()
 
-    def quiesce(self, timeout=240):
-        """Wait until the gateway has worked off its backlog: its status reports no frames received
-        in the last second."""
+    def quiesce(self, since=None, timeout=240):
+        """Wait until the gateway has worked off its backlog: after the phase began (``since``, default: the
+        last call) its status reported frames received, and then two seconds with none."""
+        since = self._last_quiesce if since is None else since
+
         def idle():
-            st = [m for m in self.frames() if m.arbitration_id == ID["GATEWAY_STATUS"]]
-            return len(st) >= 2 and all(DB.decode_message(m.arbitration_id, m.data)["FramesReceived"] == 0
-                                        for m in st[-2:])
+            st = [DB.decode_message(m.arbitration_id, m.data)["FramesReceived"] for m in self.frames()
+                  if m.arbitration_id == ID["GATEWAY_STATUS"] and m.timestamp >= since]
+            busy = [i for i, n in enumerate(st) if n > 0]
+            return bool(busy) and len(st) - busy[-1] > 2
         assert wait_for(idle, timeout, step=0.5), "gateway never went idle"
+        self._last_quiesce = time.time()
 
     def close(self):
         for p in (self.gateway, self.candump):
