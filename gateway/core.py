@@ -34,11 +34,26 @@ log = logging.getLogger("gateway")
 
 GRACE = 0.05          # s: a tick is emitted by the timer only after this long without frames (a quiet bus);
                       # long enough that a loaded machine delivering frames late does not race it
-LOCK_PERIOD = 0.1     # s, WHEEL_LOCK periodic repeat
-DIAG_PERIOD = 0.1     # s, WHEEL_DIAG
-STATUS_PERIOD = 1.0   # s, GATEWAY_STATUS
+LOCK_RATE = 10.0      # Hz, WHEEL_LOCK periodic repeat
+DIAG_RATE = 10.0      # Hz, WHEEL_DIAG
+STATUS_RATE = 1.0     # Hz, GATEWAY_STATUS
+LOCK_PERIOD, DIAG_PERIOD, STATUS_PERIOD = 1 / LOCK_RATE, 1 / DIAG_RATE, 1 / STATUS_RATE   # s
 REF_TIMEOUT = 0.1     # s: VEHICLE_REF older than this is not used
 MAX_CATCH_UP = 10.0   # s: longer silences (a pause in a log) skip ticks instead of filling them
+
+
+def tick_time(k: int, rate: float) -> float:
+    """Instant of tick ``k`` of a ``rate`` Hz grid on the bus clock: ``k / rate``, one rounding.
+
+    A running sum of periods drifts (at 1.8e9 s since 1970 a double resolves 0.24 us, and each addition of
+    0.01 s rounds the same way: ~20 us in a minute), so a daemon started at another instant than its replay
+    would put ticks on either side of a frame. An integer index keeps every run on the same grid."""
+    return k / rate
+
+
+def first_tick(t: float, rate: float) -> int:
+    """Index of the first tick after bus time ``t``."""
+    return math.floor(t * rate) + 1
 
 
 def to_microseconds(t: float) -> float:
@@ -64,6 +79,7 @@ class Stats:
     skipped_ticks: int = 0
     timer_outputs: int = 0            # outputs the quiet-bus timer sent (not triggered by a frame)
     last_timer_output: float = float("-inf")
+    late_frames: int = 0              # frames that arrived after the timer had emitted a tick they belong to
 
 
 class GatewayCore:
@@ -76,9 +92,10 @@ class GatewayCore:
         self.wheels = {pos: WheelPipeline(spec, calibration=cal.get(pos)) for pos, spec in config.wheels.items()}
         self.stats = Stats()
         self.start: float | None = None
-        self._next_tick: dict[str, float] = {}
-        self._next_lock: dict[str, float] = {}
-        self._next_diag = self._next_status = None
+        # next tick of each grid, as an integer index (see tick_time)
+        self._next_tick: dict[str, int] = {}
+        self._next_lock: dict[str, int] = {}
+        self._next_diag = self._next_status = 0
         self._ref: tuple[float, float | None] | None = None
         self._period_bits = 0
         self._period = Counter()
@@ -101,6 +118,14 @@ class GatewayCore:
         t = to_microseconds(t)
         if self.start is None:
             self._begin(t)
+        if t < self.stats.last_timer_output - 1e-7:
+            # delivered after the quiet-bus timer spoke for its tick (a frame held up between its kernel time
+            # stamp and the socket): that tick went out without it, where a replay would include it
+            self.stats.late_frames += 1
+            n = self.stats.late_frames
+            if n <= 10 or n % 1000 == 0:
+                log.warning("late frame %d: arrival t=%.6f, but the timer already sent the outputs up to "
+                            "t=%.6f without it", n, t, self.stats.last_timer_output)
         self._last_time = t
         self.stats.received += 1
         self._period["received"] += 1
@@ -167,13 +192,17 @@ class GatewayCore:
         self.start = t
         for pos, pipe in self.wheels.items():
             pipe.start_time = t
-            period = 1.0 / pipe.spec.output_rate
-            self._next_tick[pos] = (math.floor(t / period) + 1) * period
-            self._next_lock[pos] = (math.floor(t / LOCK_PERIOD) + 1) * LOCK_PERIOD
-        self._next_diag = (math.floor(t / DIAG_PERIOD) + 1) * DIAG_PERIOD
-        self._next_status = (math.floor(t / STATUS_PERIOD) + 1) * STATUS_PERIOD
-        self._due_at = min([*self._next_tick.values(), *self._next_lock.values(), self._next_diag,
-                            self._next_status])
+            self._next_tick[pos] = first_tick(t, pipe.spec.output_rate)
+            self._next_lock[pos] = first_tick(t, LOCK_RATE)
+        self._next_diag = first_tick(t, DIAG_RATE)
+        self._next_status = first_tick(t, STATUS_RATE)
+        self._set_due_at()
+
+    def _set_due_at(self) -> None:
+        self._due_at = min([*(tick_time(k, p.spec.output_rate) for k, p in zip(self._next_tick.values(),
+                                                                                 self.wheels.values())),
+                            *(tick_time(k, LOCK_RATE) for k in self._next_lock.values()),
+                            tick_time(self._next_diag, DIAG_RATE), tick_time(self._next_status, STATUS_RATE)])
 
     # ------------------------------------------------------------ reference and lock
     def reference_speed(self, now: float, exclude: str | None = None) -> float | None:
@@ -201,36 +230,28 @@ class GatewayCore:
         if limit < self._due_at:
             return []   # the common case on the per-frame hot path: nothing due yet
         events: list[tuple[float, int, object]] = []
-        for pos, pipe in self.wheels.items():
-            period = 1.0 / pipe.spec.output_rate
-            T = self._next_tick[pos]
-            if limit - T > MAX_CATCH_UP:
-                skipped = int((limit - T) / period)
-                self.stats.skipped_ticks += skipped
-                T += skipped * period
+
+        def collect(k: int, rate: float, kind: int, pos, count_skipped: bool = False) -> int:
+            """Append every tick of the grid from index k up to limit; return the next index."""
+            behind = limit - tick_time(k, rate)
+            if behind > MAX_CATCH_UP:
+                skipped = int(behind * rate)
+                if count_skipped:
+                    self.stats.skipped_ticks += skipped
+                k += skipped
+            T = tick_time(k, rate)
             while T <= limit:
-                events.append((T, 0, pos))
-                T += period
-            self._next_tick[pos] = T
-            L = self._next_lock[pos]
-            if limit - L > MAX_CATCH_UP:
-                L += int((limit - L) / LOCK_PERIOD) * LOCK_PERIOD
-            while L <= limit:
-                events.append((L, 1, pos))
-                L += LOCK_PERIOD
-            self._next_lock[pos] = L
-        if limit - self._next_diag > MAX_CATCH_UP:
-            self._next_diag += int((limit - self._next_diag) / DIAG_PERIOD) * DIAG_PERIOD
-        while self._next_diag <= limit:
-            events.append((self._next_diag, 2, None))
-            self._next_diag += DIAG_PERIOD
-        if limit - self._next_status > MAX_CATCH_UP:
-            self._next_status += int((limit - self._next_status) / STATUS_PERIOD) * STATUS_PERIOD
-        while self._next_status <= limit:
-            events.append((self._next_status, 3, None))
-            self._next_status += STATUS_PERIOD
-        self._due_at = min([*self._next_tick.values(), *self._next_lock.values(), self._next_diag,
-                            self._next_status])
+                events.append((T, kind, pos))
+                k += 1
+                T = tick_time(k, rate)
+            return k
+
+        for pos, pipe in self.wheels.items():
+            self._next_tick[pos] = collect(self._next_tick[pos], pipe.spec.output_rate, 0, pos, True)
+            self._next_lock[pos] = collect(self._next_lock[pos], LOCK_RATE, 1, pos)
+        self._next_diag = collect(self._next_diag, DIAG_RATE, 2, None)
+        self._next_status = collect(self._next_status, STATUS_RATE, 3, None)
+        self._set_due_at()
         if not events:
             return []
         events.sort(key=lambda e: (e[0], e[1], str(e[2])))
@@ -298,6 +319,7 @@ class GatewayCore:
             "lost_input_frames": self.decoder.lost_frames + self.kernel_drops,
             "kernel_drops": self.kernel_drops, "tx_dropped": self.tx_dropped,
             "sent": dict(self.stats.sent), "skipped_ticks": self.stats.skipped_ticks,
+            "late_frames": self.stats.late_frames,
             "saturated": sum(self.encoder.saturated.values()),
             "wheels": {pos: dict(p.counters, faults_raised={f.name: n for f, n in p.faults.raised.items() if n})
                        for pos, p in self.wheels.items()},

@@ -37,7 +37,6 @@ paths frame by frame on simulated logs.
 """
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import time
@@ -103,13 +102,13 @@ def _ffill_index(valid: np.ndarray) -> np.ndarray:
     return np.maximum.accumulate(idx) if len(idx) else idx
 
 
-def _ticks(t0: float, period: float, t_last: float) -> np.ndarray:
-    """mirror: GatewayCore._begin / _due: first tick (floor(t0/p)+1)*p, then T += p (sequential float sums)."""
-    first = (math.floor(t0 / period) + 1) * period
-    if first > t_last:
+def _ticks(t0: float, rate: float, t_last: float) -> np.ndarray:
+    """mirror: GatewayCore._begin / _due: tick k at tick_time(k, rate) = k / rate from first_tick(t0, rate)."""
+    k0 = core_mod.first_tick(t0, rate)
+    if core_mod.tick_time(k0, rate) > t_last:
         return np.zeros(0)
-    n = int((t_last - first) / period) + 3
-    T = np.fromiter(itertools.accumulate(itertools.repeat(period, n), initial=first), np.float64, n + 1)
+    n = int((t_last - core_mod.tick_time(k0, rate)) * rate) + 3
+    T = np.arange(k0, k0 + n + 1, dtype=np.int64) / rate      # the same single IEEE division per tick
     return T[T <= t_last]
 
 
@@ -227,6 +226,9 @@ class FastGateway:
         _probe("core.to_microseconds", core_mod.to_microseconds, lambda v: np.floor(v * 1e6 + 0.5) / 1e6, xs)
         _probe("core.frame_bits", core_mod.frame_bits, lambda d: 8 * d + 44 + (34 + 8 * d - 1) // 4 + 3,
                list(range(9)))
+        ks = rng.integers(0, 2 * 10**11, 200)
+        for rate in {100.0, 10.0, 1.0, *(float(p.spec.output_rate) for p in self.pipes.values())}:
+            _probe("core.tick_time", lambda k, r=rate: core_mod.tick_time(int(k), r), lambda v, r=rate: v.astype(np.int64) / r, ks)
 
     # ================================================================ inputs
     def _classify(self, tab: FrameTable) -> None:
@@ -634,7 +636,7 @@ class FastGateway:
         # --------------------------------------------------------- speed and accel
         for w in cfg_wheels:
             pipe = self.pipes[w]
-            T, i = trigger(_ticks(t0, 1.0 / pipe.spec.output_rate, t_last), "WHEEL_SPEED")
+            T, i = trigger(_ticks(t0, pipe.spec.output_rate, t_last), "WHEEL_SPEED")
             speed, accel, quality, held = self._output(w, i, T)
             ms, ma = codec[f"WHEEL_SPEED_{w}"], codec[f"WHEEL_ACCEL_{w}"]
             raws_s, raws_a, nsat = self._encode_speed(ms, ma, speed, accel, quality, pipe.spec.radius)
@@ -646,7 +648,7 @@ class FastGateway:
             add(i, 1, T, 0, rank[w], ms.frame_id, (ms, raws_s, stamp), "WHEEL_SPEED")
             add(i, 1, T, 0, rank[w], ma.frame_id, (ma, raws_a, stamp), "WHEEL_ACCEL")
             # lock: periodic ticks
-            L, il = trigger(_ticks(t0, core_mod.LOCK_PERIOD, t_last), "WHEEL_LOCK")
+            L, il = trigger(_ticks(t0, core_mod.LOCK_RATE, t_last), "WHEEL_LOCK")
             lk = locks[w]
             j = self._latest(lk["q"], il)
             jj = np.maximum(j, 0)
@@ -670,7 +672,7 @@ class FastGateway:
                 saturated += nsat
                 add(trig, sub, T, 1, rank[w], ml.frame_id, (ml, raws, stamp), "WHEEL_LOCK")
         # --------------------------------------------------------- diagnostics
-        Td, idg = trigger(_ticks(t0, core_mod.DIAG_PERIOD, t_last), "WHEEL_DIAG")
+        Td, idg = trigger(_ticks(t0, core_mod.DIAG_RATE, t_last), "WHEEL_DIAG")
         n_exact = 0
         for w in cfg_wheels:
             md = codec[f"WHEEL_DIAG_{w}"]
@@ -682,7 +684,7 @@ class FastGateway:
             add(idg, 1, Td, 2, cfg_wheels.index(w), md.frame_id, (md, raws, tus[idg]), "WHEEL_DIAG")
         self.info["diag_windows_exact"] = n_exact
         # --------------------------------------------------------- status
-        Ts, ist = trigger(_ticks(t0, core_mod.STATUS_PERIOD, t_last), "GATEWAY_STATUS")
+        Ts, ist = trigger(_ticks(t0, core_mod.STATUS_RATE, t_last), "GATEWAY_STATUS")
         mst = codec["GATEWAY_STATUS"]
         raws = self._encode_status(mst, Ts, ist)
         add(ist, 1, Ts, 3, 0, mst.frame_id, (mst, raws, tus[ist]), "GATEWAY_STATUS")
