@@ -109,7 +109,9 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
         try:
             if recorder is not None:
                 recorder(msg)
-            outs = core.on_message(msg)
+            # the timer's rule in arrival time first, exactly as a replay applies it (gateway.replay), so a
+            # daemon working off a backlog takes the same decisions as the replay of its record
+            outs = core.on_time(msg.timestamp) + core.on_message(msg)
             if outs:
                 send(outs)
                 if on_outputs is not None:
@@ -233,4 +235,5 @@ def status_line(core: GatewayCore, send: Sender | None = None) -> str:
     t = core.last_time()
     faults = ",".join(f"{w}:{p.faults.code(t).name}" for w, p in core.wheels.items() if p.faults.active(t)) or "none"
     return (f"rx {c['received']} rejected {sum(c['rejected'].values())} lost {c['lost_input_frames']} "
-            f"tx {send.sent if send else sum(c['sent'].values())} faults {faults}")
+            f"tx {send.sent if send else sum(c['sent'].values())} faults {faults}"
+            + (f" late {c['late_frames']}" if c["late_frames"] else ""))

@@ -71,10 +71,9 @@ async def test_replay_reproduces_the_live_run(tmp_path):
                 and first_input <= m.timestamp <= last_input]
     live = [m for m in run.gateway_outputs
             if first_input <= m.timestamp <= last_input and m.arbitration_id != status_id]
-    from gateway.core import GRACE   # the quiet-bus timer stamps its outputs at tick + GRACE, on the grid
-    raced = [m for m in live if abs((m.timestamp - GRACE) / 0.01 - round((m.timestamp - GRACE) / 0.01)) < 1e-4]
-    if raced:   # a frame was delivered > 50 ms late, so the quiet-bus timer spoke: not a replayable run
-        pytest.skip(f"machine too loaded: the quiet-bus timer sent {len(raced)} outputs while frames were flowing")
+    late = run.core.counters()["late_frames"]
+    if late:   # a frame reached the daemon after the quiet-bus timer had spoken for its tick
+        pytest.skip(f"machine too loaded: {late} frame(s) delivered after the timer sent their tick")
     assert len(live) > 700
 
     def key(m):  # rolling counters start where each run started: everything else must be identical
