@@ -70,3 +70,18 @@ def rmse_against_truth(t, value, truth_fn, delay: float, mask=None) -> float:
         return math.nan
     err = value[ok] - truth_fn(t[ok] - delay)
     return float(np.sqrt(np.mean(err * err)))
+
+
+def after_input_silence(t_out, t_in, silence: float = 0.02, hold: float = 0.12) -> np.ndarray:
+    """Mask of outputs (times ``t_out``) that fall in a silence of the inputs (arrival times ``t_in``)
+    longer than ``silence`` or within ``hold`` after it: where the gateway must say STALE_INPUT (default:
+    the 20 ms stale timeout) and keeps the fault for its 100 ms hold. Outputs there are rightly not valid."""
+    t_out = np.asarray(t_out, float)
+    t_in = np.sort(np.asarray(t_in, float))
+    mask = np.zeros(len(t_out), bool)
+    if len(t_in) < 2:
+        return mask
+    gaps = np.flatnonzero(np.diff(t_in) > silence)
+    for g in gaps:
+        mask |= (t_out > t_in[g] + silence) & (t_out <= t_in[g + 1] + hold)
+    return mask

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gateway.codec import load_dbc
-from gateway.outputs import decode_outputs
+from gateway.outputs import after_input_silence, decode_outputs
 
 from .live import run_live
 
@@ -26,7 +26,10 @@ async def test_outputs_track_the_truth(lock_run):
     for w, c in out.items():
         window = (c["t"] > first_in + 0.02) & (c["t"] <= last_in)    # while inputs flow
         valid = c["quality"] == 0
-        assert valid[window].mean() > 0.9, w
+        # a loaded machine can stall the ECU task itself: the gateway must flag that silence, not hide it
+        silent = after_input_silence(c["t"], [m.timestamp for m in run.gateway_inputs])
+        assert silent[window].mean() < 0.5, "the ECUs hardly ran"
+        assert valid[window & ~silent].mean() > 0.97, w
         # truth at the instant each output describes: output time minus the SG's declared 5 ms
         sim_t = run.sim_time(c["t"][valid]) - 0.005
         true = run.scenario.wheels[w].at(sim_t)[1]

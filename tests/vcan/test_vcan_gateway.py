@@ -26,7 +26,7 @@ import pytest
 
 from gateway.codec import load_dbc
 from gateway.config import GatewayConfig, WheelSpec
-from gateway.outputs import decode_outputs
+from gateway.outputs import after_input_silence, decode_outputs
 from gateway.sim import generate_frames, make_scenario, write_log
 from gateway.sim.ecu import sensors_for
 
@@ -79,13 +79,15 @@ class Rig:
         self.gw_log.flush()
         return (self.tmp / "gateway.err").read_text()
 
-    def quiesce(self, since=None, timeout=240):
+    def quiesce(self, since=None, timeout=240, frames=None):
         """Wait until the gateway has worked off its backlog: after the phase began (``since``, default: the
-        last call) its status reported frames received, and then two seconds with none."""
+        last call) its status reported frames received, and then two seconds with none. ``frames``: where
+        to read its status (default: the rig's logger)."""
         since = self._last_quiesce if since is None else since
+        frames = frames or self.frames
 
         def idle():
-            st = [DB.decode_message(m.arbitration_id, m.data)["FramesReceived"] for m in self.frames()
+            st = [DB.decode_message(m.arbitration_id, m.data)["FramesReceived"] for m in frames()
                   if m.arbitration_id == ID["GATEWAY_STATUS"] and m.timestamp >= since]
             busy = [i for i, n in enumerate(st) if n > 0]
             return bool(busy) and len(st) - busy[-1] > 2
@@ -133,6 +135,27 @@ def record_frames(rig, since):
             if m.timestamp >= since]
 
 
+def softnet_drops() -> int:
+    """Frames the kernel dropped from its per-CPU receive backlogs (all receivers, all interfaces)."""
+    try:
+        return sum(int(line.split()[1], 16) for line in Path("/proc/net/softnet_stat").read_text().splitlines())
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def late_windows(rec, grace=0.05):
+    """From the gateway's record (in its processing order): each input that arrived after outputs stamped
+    later than it had gone out (the quiet-bus timer spoke for a tick before this frame reached the socket).
+    Returns (arrival, newest output stamp) pairs: the ticks between them went out without that frame."""
+    windows, newest = [], float("-inf")
+    for m in rec:
+        if m.arbitration_id >= 0x090 and not m.is_error_frame:
+            newest = max(newest, m.timestamp)
+        elif m.timestamp < newest - 1e-6:
+            windows.append((m.timestamp - grace, newest + grace))
+    return windows
+
+
 def key(m):
     """A frame's content without its rolling counter."""
     if m.arbitration_id < 0x090:
@@ -145,6 +168,7 @@ def key(m):
 def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     """Simulated ECUs process -> vcan -> gateway process -> vcan -> candump -L; decoded with cantools."""
     phase_start = time.time()
+    drops0 = softnet_drops()
     frames = generate_frames(make_scenario("lock"), sensors_for(config()), seed=SEED)
     ecu = subprocess.run([CLI, "simulate", "--scenario", "lock", "--interface", "socketcan", "--channel",
                           rig.channel, *WHEEL_ARGS, "--seed", str(SEED)], capture_output=True, text=True,
@@ -153,19 +177,34 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     sent = int(re.search(r"sent (\d+) frames", ecu.stdout).group(1))
     assert sent == len(frames)
     rig.quiesce()
-    seen = [m for m in rig.frames() if m.timestamp >= phase_start]
+    rec = record_frames(rig, phase_start)
+    time.sleep(1.5)     # the logger's stdio buffer reaches the file: then it holds all the record holds
+    everything = rig.frames()
+    seen = [m for m in everything if m.timestamp >= phase_start]
     inputs = [m for m in seen if m.arbitration_id < 0x090]
     assert len(inputs) == sent                                   # the logger saw every ECU frame
-    rec = record_frames(rig, phase_start)
     rec_in = [m for m in rec if m.arbitration_id < 0x090]
     rec_out = [m for m in rec if m.arbitration_id >= 0x090]
     assert len(rec_in) == sent                                   # the gateway received every one
-    # the independent logger decodes the gateway's frames by ICD name, as many as the gateway says it sent
-    logged_out = [m for m in seen if m.arbitration_id >= 0x090]
+    # the independent logger saw every output the gateway recorded as sent, in the same order
+    kernel_dropped = softnet_drops() - drops0
+    rec_keys = [(m.arbitration_id, bytes(m.data)) for m in rec_out]
+    dump_out = [m for m in everything if m.arbitration_id >= 0x090]
+    dump_keys = [(m.arbitration_id, bytes(m.data)) for m in dump_out]
+    # where the record's first outputs are in the logger's (idle outputs repeat with the rolling counter,
+    # so the first match sent no earlier than the record's stamp, which is never after the send)
+    starts = [j for j in range(len(dump_keys) - 16) if dump_out[j].timestamp >= rec_out[0].timestamp - 0.01
+              and dump_keys[j:j + 16] == rec_keys[:16]]
+    vcan_report(f"outputs: gateway record {len(rec_out)}, candump {len(dump_keys)} in all; kernel backlog "
+                f"drops {kernel_dropped}")
+    assert starts, "the gateway's first outputs of the phase are not in the independent logger's recording"
+    j = starts[0]
+    got = dump_keys[j:j + len(rec_keys)]
+    missing = sum(a != b for a, b in zip(got, rec_keys)) + len(rec_keys) - len(got)
+    assert got == rec_keys, f"the logger's outputs differ from the gateway's record at {missing} frames"
+    logged_out = dump_out[j:j + len(rec_keys)]
     logged = decode_outputs(logged_out, DB)
     assert set(logged) == set(WHEELS)
-    vcan_report(f"outputs: gateway record {len(rec_out)}, candump {len(logged_out)} (sent after the phase began)")
-    assert len(logged_out) >= 0.9 * len(rec_out)   # candump itself may miss some on the emulated CPU
     # truth: simulator time of each bus instant from the ECU frames as received
     bus_t = np.array([m.timestamp for m in rec_in])
     sim_t = np.array([f.timestamp for f in frames])
@@ -220,13 +259,21 @@ def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, r
     status = ID["GATEWAY_STATUS"]
     live = [key(m) for m in rec if m.arbitration_id >= 0x090 and m.arbitration_id != status and lo <= m.timestamp <= hi]
     rep = [key(m) for m in can.LogReader(str(out)) if m.arbitration_id != status and lo <= m.timestamp <= hi]
-    same = sum(a == b for a, b in zip(live, rep))
-    speeds = [(a[1]["Speed"], b[1]["Speed"]) for a, b in zip(live, rep) if a[0] == b[0] and "Speed" in a[1]]
+    rep_t = [m.timestamp for m in can.LogReader(str(out)) if m.arbitration_id != status and lo <= m.timestamp <= hi]
+    # a frame held up in the kernel after its time stamp, past the quiet-bus timer of its tick, makes that
+    # tick differ from the replay by design; the gateway's record shows each such frame, so excuse those
+    late = late_windows(rec)
+    excused = [any(a < t <= b for a, b in late) for t in rep_t]
+    pairs = [(a, b) for a, b, x in zip(live, rep, excused) if not x]
+    same = sum(a == b for a, b in pairs)
+    speeds = [(a[1]["Speed"], b[1]["Speed"]) for a, b in pairs if a[0] == b[0] and "Speed" in a[1]]
     worst = max(abs(a - b) for a, b in speeds) if speeds else float("nan")
     vcan_report(f"{len(original)} frames injected by canplayer; {len(live)} outputs compared with the replay: "
-                f"{same} identical, worst speed difference {worst:.3f} rad/s")
+                f"{sum(excused)} excused after {len(late)} late frame(s); of the other {len(pairs)}: {same} "
+                f"identical, worst speed difference {worst:.3f} rad/s")
     assert len(live) > 200 and len(rep) == len(live)
-    assert same >= 0.95 * len(live) and worst <= 0.2
+    assert len(pairs) >= 0.8 * len(live), "too many late frames to compare"
+    assert same == len(pairs), [(a, b) for a, b in pairs if a != b][:3]
 
 
 def _send_error_frames(channel: str, n: int) -> int:
@@ -280,7 +327,13 @@ def test_flood_of_foreign_and_error_frames(rig, require_tool, vcan_report):
         c = dec[w]
         sel = (c["t"] > inputs[0] + 0.1) & (c["t"] < inputs[-1])
         assert sel.sum() > 100, w
-        assert (c["quality"][sel] == 0).mean() > 0.95, w    # the wheels never noticed
+        # the flood may starve the ECU process of CPU (its frames then really are late, and must be flagged
+        # stale); where the inputs flowed, the wheels never noticed the flood
+        silent = after_input_silence(c["t"], inputs)
+        vcan_report(f"{w}: {int(sel.sum())} outputs during the flood, {int((sel & silent).sum())} in input "
+                    f"silences, valid elsewhere {(c['quality'][sel & ~silent] == 0).mean():.3f}")
+        assert (sel & silent).sum() < 0.5 * sel.sum(), "the ECU hardly ran"
+        assert (c["quality"][sel & ~silent] == 0).mean() > 0.97, w
         assert np.all(np.abs(c["speed"][sel][c["quality"][sel] == 0] - 60.0) < 1.5), w
 
 
@@ -289,8 +342,9 @@ def test_burst_larger_than_the_default_socket_buffer(rig, tmp_path, require_tool
     smoke test); the gateway's own buffer keeps all, and says it lost nothing."""
     require_tool("canplayer")
     log = tmp_path / "burst.log"
-    frames = generate_frames(make_scenario("constant", 3.0), sensors_for(config()), seed=SEED + 3)
-    burst = [f for f in frames if f.timestamp < 3.0][:5000]
+    frames = generate_frames(make_scenario("constant", 7.0), sensors_for(config()), seed=SEED + 3)
+    burst = frames[:5000]
+    assert len(burst) == 5000
     for i, f in enumerate(burst):
         f.timestamp = i * 1e-5                      # as one back-to-back burst
     write_log(log, burst, channel="can0")
@@ -329,7 +383,7 @@ def test_interface_down_and_up_resumes_by_itself_and_gone_exits(rig, vcan_channe
     assert ecu.returncode == 0, err
     assert wait_for(lambda: len(candump_frames(dump)) > 100, 120)
     assert rig.gateway.poll() is None, "the gateway died when the link went down"
-    rig.quiesce()
+    rig.quiesce(frames=lambda: candump_frames(dump))
     after = candump_frames(dump)
     inputs = [m.timestamp for m in after if m.arbitration_id < 0x090]
     dec = decode_outputs([m for m in after if m.arbitration_id >= 0x090], DB)["FL"]
