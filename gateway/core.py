@@ -38,22 +38,25 @@ LOCK_RATE = 10.0      # Hz, WHEEL_LOCK periodic repeat
 DIAG_RATE = 10.0      # Hz, WHEEL_DIAG
 STATUS_RATE = 1.0     # Hz, GATEWAY_STATUS
 LOCK_PERIOD, DIAG_PERIOD, STATUS_PERIOD = 1 / LOCK_RATE, 1 / DIAG_RATE, 1 / STATUS_RATE   # s
+DIAG_PHASE = {w: 0.002 * (1 + i) for i, w in enumerate(WHEELS)}
+                      # s: each wheel's WHEEL_DIAG ticks sit between the 100 Hz speed ticks, one wheel at a
+                      # time, so an ellipse fit (0.1-0.3 ms) never delays speed frames or another wheel's fit
 REF_TIMEOUT = 0.1     # s: VEHICLE_REF older than this is not used
 MAX_CATCH_UP = 10.0   # s: longer silences (a pause in a log) skip ticks instead of filling them
 
 
-def tick_time(k: int, rate: float) -> float:
-    """Instant of tick ``k`` of a ``rate`` Hz grid on the bus clock: ``k / rate``, one rounding.
+def tick_time(k: int, rate: float, phase: float = 0.0) -> float:
+    """Instant of tick ``k`` of a ``rate`` Hz grid on the bus clock: ``k / rate + phase``, a fixed expression.
 
     A running sum of periods drifts (at 1.8e9 s since 1970 a double resolves 0.24 us, and each addition of
     0.01 s rounds the same way: ~20 us in a minute), so a daemon started at another instant than its replay
     would put ticks on either side of a frame. An integer index keeps every run on the same grid."""
-    return k / rate
+    return k / rate + phase
 
 
-def first_tick(t: float, rate: float) -> int:
-    """Index of the first tick after bus time ``t``."""
-    return math.floor(t * rate) + 1
+def first_tick(t: float, rate: float, phase: float = 0.0) -> int:
+    """Index of the first tick after bus time ``t`` (the grid's first tick at or before ``t`` is skipped)."""
+    return math.floor((t - phase) * rate) + 1
 
 
 def to_microseconds(t: float) -> float:
@@ -95,7 +98,8 @@ class GatewayCore:
         # next tick of each grid, as an integer index (see tick_time)
         self._next_tick: dict[str, int] = {}
         self._next_lock: dict[str, int] = {}
-        self._next_diag = self._next_status = 0
+        self._next_diag: dict[str, int] = {}
+        self._next_status = 0
         self._ref: tuple[float, float | None] | None = None
         self._period_bits = 0
         self._period = Counter()
@@ -194,7 +198,7 @@ class GatewayCore:
             pipe.start_time = t
             self._next_tick[pos] = first_tick(t, pipe.spec.output_rate)
             self._next_lock[pos] = first_tick(t, LOCK_RATE)
-        self._next_diag = first_tick(t, DIAG_RATE)
+            self._next_diag[pos] = first_tick(t, DIAG_RATE, DIAG_PHASE[pos])
         self._next_status = first_tick(t, STATUS_RATE)
         self._set_due_at()
 
@@ -202,7 +206,8 @@ class GatewayCore:
         self._due_at = min([*(tick_time(k, p.spec.output_rate) for k, p in zip(self._next_tick.values(),
                                                                                  self.wheels.values())),
                             *(tick_time(k, LOCK_RATE) for k in self._next_lock.values()),
-                            tick_time(self._next_diag, DIAG_RATE), tick_time(self._next_status, STATUS_RATE)])
+                            *(tick_time(k, DIAG_RATE, DIAG_PHASE[w]) for w, k in self._next_diag.items()),
+                            tick_time(self._next_status, STATUS_RATE)])
 
     # ------------------------------------------------------------ reference and lock
     def reference_speed(self, now: float, exclude: str | None = None) -> float | None:
@@ -231,25 +236,25 @@ class GatewayCore:
             return []   # the common case on the per-frame hot path: nothing due yet
         events: list[tuple[float, int, object]] = []
 
-        def collect(k: int, rate: float, kind: int, pos, count_skipped: bool = False) -> int:
+        def collect(k: int, rate: float, kind: int, pos, count_skipped: bool = False, phase: float = 0.0) -> int:
             """Append every tick of the grid from index k up to limit; return the next index."""
-            behind = limit - tick_time(k, rate)
+            behind = limit - tick_time(k, rate, phase)
             if behind > MAX_CATCH_UP:
                 skipped = int(behind * rate)
                 if count_skipped:
                     self.stats.skipped_ticks += skipped
                 k += skipped
-            T = tick_time(k, rate)
+            T = tick_time(k, rate, phase)
             while T <= limit:
                 events.append((T, kind, pos))
                 k += 1
-                T = tick_time(k, rate)
+                T = tick_time(k, rate, phase)
             return k
 
         for pos, pipe in self.wheels.items():
             self._next_tick[pos] = collect(self._next_tick[pos], pipe.spec.output_rate, 0, pos, True)
             self._next_lock[pos] = collect(self._next_lock[pos], LOCK_RATE, 1, pos)
-        self._next_diag = collect(self._next_diag, DIAG_RATE, 2, None)
+            self._next_diag[pos] = collect(self._next_diag[pos], DIAG_RATE, 2, pos, phase=DIAG_PHASE[pos])
         self._next_status = collect(self._next_status, STATUS_RATE, 3, None)
         self._set_due_at()
         if not events:
@@ -263,7 +268,7 @@ class GatewayCore:
             elif kind == 1:
                 out.append(self._lock_frame(self.wheels[pos], T, stamp))
             elif kind == 2:
-                out += self._diag_frames(T, stamp)
+                out.append(self._diag_frame(self.wheels[pos], T, stamp))
             else:
                 out.append(self._status_frame(T, stamp))
         return out
@@ -277,17 +282,15 @@ class GatewayCore:
         self.stats.sent["WHEEL_ACCEL"] += 1
         return [ms, ma]
 
-    def _diag_frames(self, T: float, stamp: float) -> list[can.Message]:
-        out = []
-        for pos, pipe in self.wheels.items():
-            code = pipe.faults.code(T)
-            if code != self._last_faults[pos]:
-                (log.warning if code else log.info)("%s fault %s -> %s at t=%.3f", pos,
-                                                      self._last_faults[pos].name, code.name, T)
-                self._last_faults[pos] = code
-            out.append(self.encoder.diag(pos, stamp, pipe.sensor_model(), int(code)))
-            self.stats.sent["WHEEL_DIAG"] += 1
-        return out
+    def _diag_frame(self, pipe: WheelPipeline, T: float, stamp: float) -> can.Message:
+        pos = pipe.position
+        code = pipe.faults.code(T)
+        if code != self._last_faults[pos]:
+            (log.warning if code else log.info)("%s fault %s -> %s at t=%.3f", pos,
+                                                  self._last_faults[pos].name, code.name, T)
+            self._last_faults[pos] = code
+        self.stats.sent["WHEEL_DIAG"] += 1
+        return self.encoder.diag(pos, stamp, pipe.sensor_model(), int(code))
 
     def _status_frame(self, T: float, stamp: float) -> can.Message:
         faults = {pos: pipe.fault_class(T) for pos, pipe in self.wheels.items()}

@@ -236,4 +236,4 @@ def status_line(core: GatewayCore, send: Sender | None = None) -> str:
     faults = ",".join(f"{w}:{p.faults.code(t).name}" for w, p in core.wheels.items() if p.faults.active(t)) or "none"
     return (f"rx {c['received']} rejected {sum(c['rejected'].values())} lost {c['lost_input_frames']} "
             f"tx {send.sent if send else sum(c['sent'].values())} faults {faults}"
-            + (f" late {c['late_frames']}" if c["late_frames"] else ""))
+            + (f" late {c['late_frames']}" if c.get("late_frames") else ""))

@@ -88,7 +88,9 @@ class WheelPipeline:
         self.fused_est: Estimate | None = None
         self.sc_arrival = self.enc_arrival = None
         self.start_time = start_time
-        self._diag = deque(maxlen=DIAG_WINDOW)
+        # sin and cos apart: two arrays from float deques cost 11 us, one from a deque of pairs 41 us
+        self._diag_sin: deque[float] = deque(maxlen=DIAG_WINDOW)
+        self._diag_cos: deque[float] = deque(maxlen=DIAG_WINDOW)
         self._disagree_since = None
         self._disagree_n, self._disagree_last = 0, None
         self._prev_enc = None
@@ -111,7 +113,8 @@ class WheelPipeline:
             self.sc_est = None
             if self.fused is not None:
                 self.fused.reset_sincos()
-            self._diag.clear()
+            self._diag_sin.clear()
+            self._diag_cos.clear()
         s0, c0, s1, c1 = f.sin0, f.cos0, f.sin1, f.cos1
         if f.status & 0x01 or max(abs(s0), abs(c0), abs(s1), abs(c1)) >= ADC_RAIL:
             self.faults.raise_(Fault.CLIPPING, t)
@@ -133,8 +136,8 @@ class WheelPipeline:
             fe = self.fused.update_sincos(t0 + 1.0 / SINCOS_RATE, s1, c1)
             if fe is not None:
                 self.fused_est = fe
-        self._diag.append((s0, c0))
-        self._diag.append((s1, c1))
+        self._diag_sin.extend((s0, s1))
+        self._diag_cos.extend((c0, c1))
         self.sc_arrival = t
         e = self.sc_est
         if e is not None:
@@ -286,10 +289,10 @@ class WheelPipeline:
         return None
 
     def sensor_model(self) -> dict[str, float]:
-        if not self._diag:
+        n = len(self._diag_sin)
+        if not n:
             return {}
-        a = np.asarray(self._diag)
-        return fit_sincos_ellipse(a[:, 0], a[:, 1])
+        return fit_sincos_ellipse(np.fromiter(self._diag_sin, float, n), np.fromiter(self._diag_cos, float, n))
 
     def fault_class(self, now: float) -> int:
         active = self.faults.active(now)

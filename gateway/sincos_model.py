@@ -16,6 +16,19 @@ import numpy as np
 MIN_COVERAGE = math.pi  # rad of electrical angle the window must sweep for the full fit
 
 
+def _phase_range(angle: np.ndarray) -> float:
+    """``np.ptp(np.unwrap(angle))``, the same operations without np.unwrap's generality (3x cheaper on
+    the 100 samples of a WHEEL_DIAG window, which the daemon fits on its real-time path)."""
+    dd = np.diff(angle)
+    ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
+    ddmod[(ddmod == -math.pi) & (dd > 0)] = math.pi
+    correct = ddmod - dd
+    correct[np.abs(dd) < math.pi] = 0.0
+    up = angle[1:] + np.cumsum(correct)
+    a0 = float(angle[0])
+    return max(a0, float(up.max())) - min(a0, float(up.min()))
+
+
 def fit_sincos_ellipse(sin: np.ndarray, cos: np.ndarray) -> dict[str, float]:
     """Physical parameters of the Sin-Cos ellipse (V, relative gains in %, quadrature in deg).
 
@@ -26,15 +39,23 @@ def fit_sincos_ellipse(sin: np.ndarray, cos: np.ndarray) -> dict[str, float]:
     if len(x) < 8:
         return out
     r = np.hypot(x, y)
-    out["Amplitude"] = float(r.mean())
-    out["ResidualRms"] = float(1000.0 * r.std())  # mV; replaced by the ellipse residual when it fits
-    phase = np.unwrap(np.arctan2(y, x))
-    if np.ptp(phase) < MIN_COVERAGE or out["Amplitude"] < 0.1:
+    mean = float(r.mean())
+    dev = r - mean
+    out["Amplitude"] = mean
+    out["ResidualRms"] = 1000.0 * math.sqrt(float(np.dot(dev, dev)) / len(r))  # mV, r.std(); replaced by
+    if _phase_range(np.arctan2(y, x)) < MIN_COVERAGE or mean < 0.1:          # the ellipse residual if it fits
         return out
     s = out["Amplitude"]  # scale to O(1) for conditioning
     xs, ys = x / s, y / s
     m = np.column_stack([xs * xs, xs * ys, ys * ys, xs, ys])
-    coef, *_ = np.linalg.lstsq(m, np.ones_like(xs), rcond=None)
+    # normal equations of m coef = 1: half the cost of lstsq's SVD, and O(1) data keeps them well
+    # conditioned; the offline path solves the very same 5x5 systems in one batch (offline/diag.py)
+    try:
+        coef = np.linalg.solve(m.T @ m, m.sum(axis=0))
+    except np.linalg.LinAlgError:
+        return out
+    if not np.isfinite(coef).all():
+        return out
     a, b, c, d, e = coef
     det = 4 * a * c - b * b
     if det <= 0 or a <= 0 or c <= 0:

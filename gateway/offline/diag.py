@@ -1,9 +1,9 @@
 """``sincos_model.fit_sincos_ellipse`` for many windows at once (the WHEEL_DIAG model at 10 Hz per wheel).
 
-The streaming path calls the fit once per WHEEL_DIAG frame (about 190 us each:
+The streaming path calls the fit once per WHEEL_DIAG frame (about 100 us each:
 24,000 calls for a 10-minute four-wheel log). Here the same formulas run over a
-stack of windows; the least-squares conic fit is solved by its normal equations
-instead of ``np.linalg.lstsq`` (equal to rounding). Every window whose result
+stack of windows; the conic fit solves the same normal equations, batched (equal
+to rounding: the batched products may sum in another order). Every window whose result
 could differ after quantisation - a value within ``TIE_EPS`` LSB of a rounding
 tie or of a saturation limit, or a decision (coverage, degenerate conic) within
 a hair of its threshold - is recomputed with the real ``fit_sincos_ellipse``, so
@@ -20,7 +20,7 @@ from ..sincos_model import fit_sincos_ellipse
 
 KEYS = ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms")
 DECISION_EPS = 1e-9
-TIE_EPS = 1e-5   # LSB; the batched values agree with lstsq to ~1e-10 LSB (tests/test_offline_engine.py)
+TIE_EPS = 1e-5   # LSB; the batched values agree with the streaming fit to ~1e-10 LSB (tests/test_offline_engine.py)
 
 
 def fit_windows(S: np.ndarray, C: np.ndarray, codecs: dict | None = None) -> tuple[dict, int]:

@@ -102,13 +102,13 @@ def _ffill_index(valid: np.ndarray) -> np.ndarray:
     return np.maximum.accumulate(idx) if len(idx) else idx
 
 
-def _ticks(t0: float, rate: float, t_last: float) -> np.ndarray:
-    """mirror: GatewayCore._begin / _due: tick k at tick_time(k, rate) = k / rate from first_tick(t0, rate)."""
-    k0 = core_mod.first_tick(t0, rate)
-    if core_mod.tick_time(k0, rate) > t_last:
+def _ticks(t0: float, rate: float, t_last: float, phase: float = 0.0) -> np.ndarray:
+    """mirror: GatewayCore._begin / _due: tick k at tick_time(k, rate, phase) from first_tick(t0, rate, phase)."""
+    k0 = core_mod.first_tick(t0, rate, phase)
+    if core_mod.tick_time(k0, rate, phase) > t_last:
         return np.zeros(0)
-    n = int((t_last - core_mod.tick_time(k0, rate)) * rate) + 3
-    T = np.arange(k0, k0 + n + 1, dtype=np.int64) / rate      # the same single IEEE division per tick
+    n = int((t_last - core_mod.tick_time(k0, rate, phase)) * rate) + 3
+    T = np.arange(k0, k0 + n + 1, dtype=np.int64) / rate + phase    # the same IEEE operations per tick
     return T[T <= t_last]
 
 
@@ -228,7 +228,9 @@ class FastGateway:
                list(range(9)))
         ks = rng.integers(0, 2 * 10**11, 200)
         for rate in {100.0, 10.0, 1.0, *(float(p.spec.output_rate) for p in self.pipes.values())}:
-            _probe("core.tick_time", lambda k, r=rate: core_mod.tick_time(int(k), r), lambda v, r=rate: v.astype(np.int64) / r, ks)
+            for ph in {0.0, *core_mod.DIAG_PHASE.values()}:
+                _probe("core.tick_time", lambda k, r=rate, f=ph: core_mod.tick_time(int(k), r, f),
+                       lambda v, r=rate, f=ph: v.astype(np.int64) / r + f, ks)
 
     # ================================================================ inputs
     def _classify(self, tab: FrameTable) -> None:
@@ -672,16 +674,16 @@ class FastGateway:
                 saturated += nsat
                 add(trig, sub, T, 1, rank[w], ml.frame_id, (ml, raws, stamp), "WHEEL_LOCK")
         # --------------------------------------------------------- diagnostics
-        Td, idg = trigger(_ticks(t0, core_mod.DIAG_RATE, t_last), "WHEEL_DIAG")
         n_exact = 0
         for w in cfg_wheels:
+            # mirror: each wheel on its own DIAG grid (core.DIAG_PHASE)
+            Td, idg = trigger(_ticks(t0, core_mod.DIAG_RATE, t_last, core_mod.DIAG_PHASE[w]), "WHEEL_DIAG")
             md = codec[f"WHEEL_DIAG_{w}"]
             model, nx = self._diag_models(w, idg)
             n_exact += nx
             raws, nsat = self._encode_diag(md, model)
             saturated += nsat
-            # all wheels' DIAG frames of one tick go out together, in configuration order
-            add(idg, 1, Td, 2, cfg_wheels.index(w), md.frame_id, (md, raws, tus[idg]), "WHEEL_DIAG")
+            add(idg, 1, Td, 2, rank[w], md.frame_id, (md, raws, tus[idg]), "WHEEL_DIAG")
         self.info["diag_windows_exact"] = n_exact
         # --------------------------------------------------------- status
         Ts, ist = trigger(_ticks(t0, core_mod.STATUS_RATE, t_last), "GATEWAY_STATUS")
