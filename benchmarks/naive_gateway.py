@@ -193,3 +193,22 @@ class NaiveGateway:
     def counters(self) -> dict:
         return {"received": self.stats.received, "accepted": self.stats.accepted, "ignored": self.stats.ignored,
                 "rejected": {}, "lost_input_frames": 0, "sent": dict(self.stats.sent)}
+
+
+class FloorGateway(NaiveGateway):
+    """Does nothing with a frame but count it: what the daemon shell itself costs (python-can's receive,
+    the hand-off to the asyncio loop, ``serve``'s bookkeeping) - the floor under any core."""
+
+    def on_message(self, msg: can.Message) -> list[can.Message]:
+        if self.start is None:
+            self.start = msg.timestamp
+        self._last = msg.timestamp
+        self.stats.received += 1
+        self.stats.accepted += 1
+        return []
+
+    def on_time(self, now: float) -> list[can.Message]:
+        return []
+
+    def next_due(self):
+        return None

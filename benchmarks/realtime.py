@@ -171,6 +171,9 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
     logging.getLogger("gateway").setLevel(logging.ERROR)   # start-up STALE_INPUT before the ECUs send
     if target == "gateway":
         core = GatewayCore(GatewayConfig())
+    elif target == "floor":
+        from naive_gateway import FloorGateway
+        core = FloorGateway()
     else:
         from naive_gateway import NaiveGateway
         core = NaiveGateway()
@@ -373,7 +376,7 @@ GOALS = {"cpu_fraction": 0.10, "processing_latency_p99_ms": 1.0, "frames_lost": 
 
 
 def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None = None, seed: int = 1,
-        order=("gateway", "naive"), log=print) -> dict:
+        order=("gateway", "naive", "floor"), log=print) -> dict:
     import tempfile
     if interface == "socketcan":
         channel = channel or os.environ.get("GATEWAY_VCAN")
@@ -399,6 +402,9 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
     out = {k: g[k] for k in KEYS}
     out.update({k: v for k, v in g.items() if k not in KEYS})
     out["baseline"] = {**{k: n[k] for k in KEYS}, **{k: v for k, v in n.items() if k not in KEYS}}
+    if "floor" in res:   # the shell alone: receive + hand-off + serve, a core that only counts frames
+        f = res["floor"]
+        out["floor"] = {**{k: f[k] for k in KEYS}, **{k: v for k, v in f.items() if k not in KEYS}}
     out["ratios"] = {
         "cpu_fraction": g["cpu_fraction"] / n["cpu_fraction"],
         "cpu_fraction_core": g["cpu_fraction_core"] / n["cpu_fraction_core"],
