@@ -72,16 +72,25 @@ def rmse_against_truth(t, value, truth_fn, delay: float, mask=None) -> float:
     return float(np.sqrt(np.mean(err * err)))
 
 
-def after_input_silence(t_out, t_in, silence: float = 0.02, hold: float = 0.12) -> np.ndarray:
-    """Mask of outputs (times ``t_out``) that fall in a silence of the inputs (arrival times ``t_in``)
-    longer than ``silence`` or within ``hold`` after it: where the gateway must say STALE_INPUT (default:
-    the 20 ms stale timeout) and keeps the fault for its 100 ms hold. Outputs there are rightly not valid."""
+def after_input_silence(t_out, streams, silence: float = 0.02, hold: float = 0.12) -> np.ndarray:
+    """Mask of outputs (times ``t_out``) that fall in a silence of any one input stream longer than
+    ``silence``, or within ``hold`` after it: where the gateway must say STALE_INPUT (default: the 20 ms
+    stale timeout, judged per sensor) and keeps the fault for its 100 ms hold. Outputs there are rightly
+    not valid. ``streams``: the arrival times of each sensor's frames (one array per sensor)."""
     t_out = np.asarray(t_out, float)
-    t_in = np.sort(np.asarray(t_in, float))
     mask = np.zeros(len(t_out), bool)
-    if len(t_in) < 2:
-        return mask
-    gaps = np.flatnonzero(np.diff(t_in) > silence)
-    for g in gaps:
-        mask |= (t_out > t_in[g] + silence) & (t_out <= t_in[g + 1] + hold)
+    for t_in in streams:
+        t_in = np.sort(np.asarray(t_in, float))
+        if len(t_in) < 2:
+            continue
+        for g in np.flatnonzero(np.diff(t_in) > silence):
+            mask |= (t_out > t_in[g] + silence) & (t_out <= t_in[g + 1] + hold)
     return mask
+
+
+def sensor_streams(frames, wheel: str, db=None) -> list[np.ndarray]:
+    """Arrival times of the wheel's SINCOS and ENC frames (the two streams its stale rule watches)."""
+    db = db or load_dbc()
+    ids = [db.get_message_by_name(f"{kind}_{wheel}").frame_id for kind in ("SINCOS", "ENC")]
+    return [np.array([m.timestamp for m in frames if m.arbitration_id == i and not m.is_error_frame])
+            for i in ids]

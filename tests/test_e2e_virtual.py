@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gateway.codec import load_dbc
-from gateway.outputs import after_input_silence, decode_outputs
+from gateway.outputs import after_input_silence, decode_outputs, sensor_streams
 
 from .live import run_live
 
@@ -27,7 +27,7 @@ async def test_outputs_track_the_truth(lock_run):
         window = (c["t"] > first_in + 0.02) & (c["t"] <= last_in)    # while inputs flow
         valid = c["quality"] == 0
         # a loaded machine can stall the ECU task itself: the gateway must flag that silence, not hide it
-        silent = after_input_silence(c["t"], [m.timestamp for m in run.gateway_inputs])
+        silent = after_input_silence(c["t"], sensor_streams(run.gateway_inputs, w, DB))
         assert silent[window].mean() < 0.5, "the ECUs hardly ran"
         assert valid[window & ~silent].mean() > 0.97, w
         # truth at the instant each output describes: output time minus the SG's declared 5 ms

@@ -26,7 +26,7 @@ import pytest
 
 from gateway.codec import load_dbc
 from gateway.config import GatewayConfig, WheelSpec
-from gateway.outputs import after_input_silence, decode_outputs
+from gateway.outputs import after_input_silence, decode_outputs, sensor_streams
 from gateway.sim import generate_frames, make_scenario, write_log
 from gateway.sim.ecu import sensors_for
 
@@ -215,7 +215,9 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
         live = (c["t"] >= bus_t[0] + 0.05) & (c["t"] <= bus_t[-1])
         assert abs(live.sum() - (bus_t[-1] - bus_t[0] - 0.05) / 0.01) <= 3, w   # 100 Hz, none omitted
         valid = live & (c["quality"] == 0)
-        assert valid.sum() >= 0.9 * live.sum(), w
+        silent = after_input_silence(c["t"], sensor_streams(rec_in, w, DB))   # the ECU process starved
+        assert (live & silent).sum() < 0.5 * live.sum(), "the ECU hardly ran"
+        assert valid[live & ~silent].mean() >= 0.97, w
         truth = sc.wheels[w].at(np.interp(c["t"][valid], bus_t, sim_t) - 0.005)[1]
         rmse = float(np.sqrt(np.mean((c["speed"][valid] - truth) ** 2)))
         vcan_report(f"{w}: {valid.sum()} valid outputs, speed RMSE {rmse:.3f} rad/s")
@@ -329,7 +331,7 @@ def test_flood_of_foreign_and_error_frames(rig, require_tool, vcan_report):
         assert sel.sum() > 100, w
         # the flood may starve the ECU process of CPU (its frames then really are late, and must be flagged
         # stale); where the inputs flowed, the wheels never noticed the flood
-        silent = after_input_silence(c["t"], inputs)
+        silent = after_input_silence(c["t"], sensor_streams(rec, w, DB))
         vcan_report(f"{w}: {int(sel.sum())} outputs during the flood, {int((sel & silent).sum())} in input "
                     f"silences, valid elsewhere {(c['quality'][sel & ~silent] == 0).mean():.3f}")
         assert (sel & silent).sum() < 0.5 * sel.sum(), "the ECU hardly ran"
