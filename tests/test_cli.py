@@ -91,3 +91,24 @@ def test_bad_wheel_spec_is_a_clear_error(tmp_path):
     assert p.returncode == 2 and "ppr = 'zero'" in p.stderr and "integer" in p.stderr
     p = cli("replay", tmp_path / "x.log", "--out", tmp_path / "y.log", "--wheel", "XX", check=False)
     assert p.returncode == 2 and "'XX'" in p.stderr
+
+
+def test_one_process_per_ecu_gives_the_same_vehicle(tmp_path):
+    """`simulate --ecu` (one process per sensor ECU, as on a rig): with one seed, the ECUs' frames together
+    are exactly the frames of the whole vehicle simulated at once."""
+    common = ["--scenario", "abs", "--duration", "0.4", "--wheel", "FL", "--wheel", "RR", "--seed", "3"]
+    cli("simulate", *common, "--out", tmp_path / "all.log")
+    parts = []
+    for ecu in ("FL.sincos", "FL.encoder", "RR.sincos", "RR.encoder", "ref"):
+        out = tmp_path / f"{ecu}.log"
+        cli("simulate", *common, "--ecu", ecu, "--out", out)
+        frames = list(can.LogReader(str(out)))
+        assert frames, ecu
+        parts.append(frames)
+    ids = [{m.arbitration_id for m in p} for p in parts]
+    assert all(len(i) == 1 for i in ids) and len(set.union(*ids)) == 5      # each process one ECU's id
+
+    def key(m):
+        return round(m.timestamp, 6), m.arbitration_id, bytes(m.data)
+    whole = sorted(key(m) for m in can.LogReader(str(tmp_path / "all.log")))
+    assert sorted(key(m) for p in parts for m in p) == whole

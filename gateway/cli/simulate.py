@@ -44,9 +44,10 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
         sensors = sensors_for(cfg, parsed)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
+    keep = _ecu_ids(ecus) if ecus else None     # validated before the (long) generation; the DBC read once
     frames = generate_frames(sc, sensors, seed=seed, vehicle_ref=not no_ref)
-    if ecus:
-        frames = [f for f in frames if f.arbitration_id in _ecu_ids(ecus)]
+    if keep is not None:
+        frames = [f for f in frames if f.arbitration_id in keep]
     if out:
         write_log(out, frames, channel=channel or "can0")
         click.echo(f"{len(frames)} frames, {sc.duration:g} s of '{scenario}' -> {out}")
