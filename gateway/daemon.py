@@ -51,8 +51,20 @@ class GatewayListener(can.Listener):
 
 
 def acceptance_filters(db) -> list[dict]:
-    """One filter for all gateway inputs (the DBC groups them in 0x080-0x08F)."""
+    """One kernel filter for all gateway inputs (the DBC groups them in 0x080-0x08F).
+
+    A DBC (``--dbc``) that puts an input outside that range would have the kernel drop its frames
+    silently: that is refused here, naming the message."""
     from .codec import INPUT_ID_BASE, INPUT_ID_MASK
+    names = [f"{k}_{w}" for k in ("SINCOS", "ENC") for w in ("FL", "FR", "RL", "RR")] + ["VEHICLE_REF"]
+    for name in names:
+        try:
+            m = db.get_message_by_name(name)
+        except KeyError:
+            continue
+        if m.is_extended_frame or (m.frame_id & INPUT_ID_MASK) != INPUT_ID_BASE:
+            raise ValueError(f"DBC input {name} has id 0x{m.frame_id:X}, outside the gateway's input filter "
+                             f"0x{INPUT_ID_BASE:03X}/0x{INPUT_ID_MASK:03X}")
     return [{"can_id": INPUT_ID_BASE, "can_mask": INPUT_ID_MASK, "extended": False}]
 
 

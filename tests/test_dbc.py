@@ -1,5 +1,6 @@
 """The DBC implements ../shared/ICD.md: names, units, scaling, ranges, DLC, ids, one input filter, bus load."""
 import re
+from pathlib import Path
 
 import pytest
 
@@ -143,3 +144,14 @@ def test_cycle_times_match_icd_rates(db):
             assert db.get_message_by_name(f"{base}_{w}").cycle_time == ms
     assert db.get_message_by_name("VEHICLE_REF").cycle_time == 10
     assert db.get_message_by_name("GATEWAY_STATUS").cycle_time == 1000
+
+
+def test_a_dbc_with_an_input_outside_the_kernel_filter_is_refused(tmp_path):
+    from gateway.codec import default_dbc_path, load_dbc
+    from gateway.daemon import acceptance_filters
+    assert acceptance_filters(load_dbc()) == [{"can_id": 0x080, "can_mask": 0x7F0, "extended": False}]
+    text = Path(default_dbc_path()).read_text().replace("BO_ 132 ENC_FL", "BO_ 400 ENC_FL")
+    bad = tmp_path / "moved.dbc"
+    bad.write_text(text)
+    with pytest.raises(ValueError, match="ENC_FL has id 0x190"):
+        acceptance_filters(load_dbc(str(bad)))

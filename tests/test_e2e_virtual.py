@@ -2,6 +2,7 @@
 outputs decoded with cantools by ICD names (by an independent node on the bus) and compared with the truth."""
 import numpy as np
 import pytest
+import pytest_asyncio
 
 from gateway.codec import load_dbc
 from gateway.outputs import after_input_silence, decode_outputs, sensor_streams
@@ -11,7 +12,7 @@ from .live import run_live
 DB = load_dbc()
 
 
-@pytest.fixture(scope="module")
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
 async def lock_run():
     return await run_live("lock", seed=4)
 

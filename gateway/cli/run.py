@@ -57,7 +57,11 @@ def command(interface, channel, dbc, wheels, config_file, calibration, record_di
         except ValueError as exc:
             raise click.UsageError(str(exc)) from None
     try:
-        bus = open_bus(cfg, can_filters=acceptance_filters(core.db))
+        filters = acceptance_filters(core.db)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    try:
+        bus = open_bus(cfg, can_filters=filters)
     except Exception as exc:  # python-can raises many kinds here; all mean "cannot open"
         raise click.ClickException(f"cannot open {cfg.bus.interface} channel {cfg.bus.channel}: {exc}") from None
     log.info("gateway on %s/%s, wheels %s", cfg.bus.interface, cfg.bus.channel,
