@@ -94,3 +94,15 @@ def sensor_streams(frames, wheel: str, db=None) -> list[np.ndarray]:
     ids = [db.get_message_by_name(f"{kind}_{wheel}").frame_id for kind in ("SINCOS", "ENC")]
     return [np.array([m.timestamp for m in frames if m.arbitration_id == i and not m.is_error_frame])
             for i in ids]
+
+
+def tick_instants(times, period: float) -> np.ndarray:
+    """Tick instants of a gap-free sequence of periodic outputs (the gateway never omits one), from their
+    send times alone: the k-th frame belongs to tick T0 + k period, T0 the latest grid point not after any
+    frame's send time. For judging a value at the instant it describes, however late a loaded machine sent it."""
+    times = np.asarray(times, float)
+    k = np.arange(len(times))
+    if not len(times):
+        return times
+    t0 = np.min(times - k * period)
+    return np.floor(t0 / period + 1e-6) * period + k * period

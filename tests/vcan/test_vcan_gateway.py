@@ -26,7 +26,7 @@ import pytest
 
 from gateway.codec import load_dbc
 from gateway.config import GatewayConfig, WheelSpec
-from gateway.outputs import after_input_silence, decode_outputs, sensor_streams
+from gateway.outputs import after_input_silence, decode_outputs, sensor_streams, tick_instants
 from gateway.sim import generate_frames, make_scenario, write_log
 from gateway.sim.ecu import sensors_for
 
@@ -118,14 +118,6 @@ def rig(vcan_channel, tmp_path_factory):
 
 def config():
     return GatewayConfig(wheels={w: WheelSpec(w) for w in WHEELS})
-
-
-def ticks_of(times, period):
-    """Tick instants of a gap-free sequence of periodic outputs, from their send times alone: the k-th
-    frame belongs to tick T0 + k period, T0 the latest grid point not after any frame's send time."""
-    k = np.arange(len(times))
-    t0 = np.min(np.asarray(times) - k * period)
-    return np.floor(t0 / period + 1e-6) * period + k * period
 
 
 def record_frames(rig, since):
@@ -389,7 +381,7 @@ def test_interface_down_and_up_resumes_by_itself_and_gone_exits(rig, vcan_channe
     after = candump_frames(dump)
     inputs = [m.timestamp for m in after if m.arbitration_id < 0x090]
     dec = decode_outputs([m for m in after if m.arbitration_id >= 0x090], DB)["FL"]
-    ticks = ticks_of(dec["t"], 0.01)
+    ticks = tick_instants(dec["t"], 0.01)
     valid = ticks[(dec["quality"] == 0) & (ticks >= inputs[0])]
     resumed = valid[0] - inputs[0]
     vcan_report(f"link down 0.5 s, up: first valid output {1000 * resumed:.0f} ms of input time after the "
