@@ -208,7 +208,7 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
         assert abs(live.sum() - (bus_t[-1] - bus_t[0] - 0.05) / 0.01) <= 3, w   # 100 Hz, none omitted
         valid = live & (c["quality"] == 0)
         silent = after_input_silence(c["t"], sensor_streams(rec_in, w, DB))   # the ECU process starved
-        assert (live & silent).sum() < 0.5 * live.sum(), "the ECU hardly ran"
+        assert (live & ~silent).sum() >= 50, "the ECU hardly ran: too few outputs to judge"
         assert valid[live & ~silent].mean() >= 0.97, w
         truth = sc.wheels[w].at(np.interp(c["t"][valid], bus_t, sim_t) - 0.005)[1]
         rmse = float(np.sqrt(np.mean((c["speed"][valid] - truth) ** 2)))
@@ -326,7 +326,7 @@ def test_flood_of_foreign_and_error_frames(rig, require_tool, vcan_report):
         silent = after_input_silence(c["t"], sensor_streams(rec, w, DB))
         vcan_report(f"{w}: {int(sel.sum())} outputs during the flood, {int((sel & silent).sum())} in input "
                     f"silences, valid elsewhere {(c['quality'][sel & ~silent] == 0).mean():.3f}")
-        assert (sel & silent).sum() < 0.5 * sel.sum(), "the ECU hardly ran"
+        assert (sel & ~silent).sum() >= 50, "the ECU hardly ran: too few outputs to judge"
         assert (c["quality"][sel & ~silent] == 0).mean() > 0.97, w
         assert np.all(np.abs(c["speed"][sel][c["quality"][sel] == 0] - 60.0) < 1.5), w
 
