@@ -379,13 +379,19 @@ def test_interface_down_and_up_resumes_by_itself_and_gone_exits(rig, vcan_channe
     assert rig.gateway.poll() is None, "the gateway died when the link went down"
     rig.quiesce(frames=lambda: candump_frames(dump))
     after = candump_frames(dump)
-    inputs = [m.timestamp for m in after if m.arbitration_id < 0x090]
-    dec = decode_outputs([m for m in after if m.arbitration_id >= 0x090], DB)["FL"]
-    ticks = tick_instants(dec["t"], 0.01)
-    valid = ticks[(dec["quality"] == 0) & (ticks >= inputs[0])]
-    resumed = valid[0] - inputs[0]
-    vcan_report(f"link down 0.5 s, up: first valid output {1000 * resumed:.0f} ms of input time after the "
-                f"first frame after the link came up; ECU: {out.strip()}")
+    assert any(m.arbitration_id >= 0x090 for m in after), "no output reached the logger after the link came up"
+    # resumption in input time, from the gateway's record (however far the emulated CPU let it lag behind):
+    # from the first tick at which the ECU's streams flowed again without a silence of their own
+    rec = record_frames(rig, up_at - 1.0)
+    rin = [m for m in rec if m.arbitration_id < 0x090 and m.timestamp >= up_at]
+    dec = decode_outputs([m for m in rec if m.arbitration_id >= 0x090], DB)["FL"]
+    t = dec["t"]
+    flowing = t[(t >= rin[0].timestamp) & ~after_input_silence(t, sensor_streams(rin, "FL", DB))]
+    valid = t[(dec["quality"] == 0) & (t >= rin[0].timestamp)]
+    assert len(flowing) and len(valid), "no valid output after the link came up"
+    resumed = max(0.0, valid[0] - flowing[0])
+    vcan_report(f"link down 0.5 s, up: first valid output {1000 * resumed:.0f} ms of input time after the inputs "
+                f"flowed again ({1000 * (valid[0] - rin[0].timestamp):.0f} ms after the first frame); ECU: {out.strip()}")
     assert resumed < 1.0
     assert "interface vcan0 is down" in rig.log_text() or f"interface {vcan_channel} is down" in rig.log_text()
     # now the interface disappears and comes back with a new index
