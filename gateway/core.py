@@ -60,8 +60,17 @@ def first_tick(t: float, rate: float, phase: float = 0.0) -> int:
 
 
 def to_microseconds(t: float) -> float:
-    """Bus time at 1 us, as a candump log stores it (n / 1e6 is the double nearest to the decimal)."""
-    return math.floor(t * 1e6 + 0.5) / 1e6
+    """Bus time at 1 us, exactly as a log writer stores it (``f"{t:f}"``, correctly rounded) and reads it back.
+
+    SocketCAN stamps in ns; ``floor(t * 1e6 + 0.5)`` rounds the product first and disagrees with the log's
+    decimal on 1 frame in 8 near a half microsecond, so the live core and the replay of its own record would
+    see different times. The fast product is used only where its rounding error (<= 0.125 us below 4e9 s)
+    cannot change the result; otherwise ``round`` (correctly rounded, as the writer's format)."""
+    x = t * 1e6
+    n = math.floor(x + 0.5)
+    if -0.25 < x - n < 0.25 and -4e9 < t < 4e9:
+        return n / 1e6
+    return round(t, 6)
 
 
 def frame_bits(dlc: int) -> int:

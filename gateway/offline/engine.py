@@ -112,6 +112,18 @@ def _ticks(t0: float, rate: float, t_last: float, phase: float = 0.0) -> np.ndar
     return T[T <= t_last]
 
 
+def to_microseconds_array(ts: np.ndarray) -> np.ndarray:
+    """Mirror of ``core.to_microseconds`` over an array: the fast product where it is exact, else ``round``."""
+    ts = np.asarray(ts, dtype=float)
+    x = ts * 1e6
+    n = np.floor(x + 0.5)
+    out = n / 1e6
+    near_half = ~((np.abs(x - n) < 0.25) & (np.abs(ts) < 4e9))
+    for i in np.flatnonzero(near_half):   # rare in a log (its decimals are exact); ~half of ns stamps
+        out[i] = round(float(ts[i]), 6)
+    return out
+
+
 def _probe(name, real, mine, samples) -> None:
     """Runtime guard: a pure scalar function of the streaming path against its vectorised mirror."""
     a = np.asarray([real(x) for x in samples], dtype=float)
@@ -184,7 +196,7 @@ class FastGateway:
         ts = tab.ts
         if not np.all(np.isfinite(ts)):
             raise NotEligible("non-finite time stamp")
-        tus = np.floor(ts * 1e6 + 0.5) / 1e6        # mirror: core.to_microseconds
+        tus = to_microseconds_array(ts)                # mirror: core.to_microseconds
         if np.any(np.diff(tus) < 0):
             raise NotEligible("time stamps not in order")
         self.tus = tus
@@ -222,8 +234,9 @@ class FastGateway:
 
     def _check_mirrors(self) -> None:
         rng = np.random.default_rng(0)
-        xs = np.concatenate([rng.uniform(0, 1e4, 200), rng.uniform(0, 2e9, 200), np.arange(0, 2e-5, 1e-7)])
-        _probe("core.to_microseconds", core_mod.to_microseconds, lambda v: np.floor(v * 1e6 + 0.5) / 1e6, xs)
+        xs = np.concatenate([rng.uniform(0, 1e4, 200), rng.uniform(0, 2e9, 200), np.arange(0, 2e-5, 1e-7),
+                             1.8e9 + rng.integers(0, 10**9, 200) * 1e-9])   # SocketCAN's ns stamps
+        _probe("core.to_microseconds", core_mod.to_microseconds, to_microseconds_array, xs)
         _probe("core.frame_bits", core_mod.frame_bits, lambda d: 8 * d + 44 + (34 + 8 * d - 1) // 4 + 3,
                list(range(9)))
         ks = rng.integers(0, 2 * 10**11, 200)
