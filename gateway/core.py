@@ -70,7 +70,7 @@ def to_microseconds(t: float) -> float:
     n = math.floor(x + 0.5)
     if -0.25 < x - n < 0.25 and -4e9 < t < 4e9:
         return n / 1e6
-    return round(t, 6)
+    return round(float(t), 6)   # float(): numpy scalars round by a product, not correctly
 
 
 def frame_bits(dlc: int) -> int:

@@ -45,5 +45,6 @@ def test_arrival_times_are_rounded_as_the_record_stores_them(sec, ns, small):
     for t in (sec + ns * 1e-9, small):
         stored = float(f"{t:f}")
         assert to_microseconds(t) == stored
+        assert to_microseconds(np.float64(t)) == stored   # numpy's round() is not correctly rounded
         assert to_microseconds(stored) == stored               # idempotent on what a log holds
         assert to_microseconds_array(np.array([t]))[0] == stored
