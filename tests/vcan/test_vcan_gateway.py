@@ -251,23 +251,31 @@ def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, r
                    timeout=600)
     lo, hi = inputs[0].timestamp + 0.3, inputs[-1].timestamp   # past the live gateway's previous phase
     status = ID["GATEWAY_STATUS"]
-    live = [key(m) for m in rec if m.arbitration_id >= 0x090 and m.arbitration_id != status and lo <= m.timestamp <= hi]
-    rep = [key(m) for m in can.LogReader(str(out)) if m.arbitration_id != status and lo <= m.timestamp <= hi]
-    rep_t = [m.timestamp for m in can.LogReader(str(out)) if m.arbitration_id != status and lo <= m.timestamp <= hi]
+
+    def outputs(frames):
+        """Output frames in the window by (id, stamp): both runs stamp a tick with the same input time."""
+        return {(m.arbitration_id, round(m.timestamp, 6)): key(m)[1] for m in frames
+                if m.arbitration_id >= 0x090 and m.arbitration_id != status and lo <= m.timestamp <= hi}
+    live, rep = outputs(rec), outputs(can.LogReader(str(out)))
     # a frame held up in the kernel after its time stamp, past the quiet-bus timer of its tick, makes that
     # tick differ from the replay by design; the gateway's record shows each such frame, so excuse those
     late = late_windows(rec)
-    excused = [any(a < t <= b for a, b in late) for t in rep_t]
-    pairs = [(a, b) for a, b, x in zip(live, rep, excused) if not x]
-    same = sum(a == b for a, b in pairs)
-    speeds = [(a[1]["Speed"], b[1]["Speed"]) for a, b in pairs if a[0] == b[0] and "Speed" in a[1]]
-    worst = max(abs(a - b) for a, b in speeds) if speeds else float("nan")
-    vcan_report(f"{len(original)} frames injected by canplayer; {len(live)} outputs compared with the replay: "
-                f"{sum(excused)} excused after {len(late)} late frame(s); of the other {len(pairs)}: {same} "
-                f"identical, worst speed difference {worst:.3f} rad/s")
-    assert len(live) > 200 and len(rep) == len(live)
-    assert len(pairs) >= 0.8 * len(live), "too many late frames to compare"
-    assert same == len(pairs), [(a, b) for a, b in pairs if a != b][:3]
+    excused = {k for k in live.keys() | rep.keys() if any(a < k[1] <= b for a, b in late)}
+    judged = (live.keys() | rep.keys()) - excused
+    only_live = sorted(judged - rep.keys(), key=lambda k: k[1])
+    only_rep = sorted(judged - live.keys(), key=lambda k: k[1])
+    both = judged & live.keys() & rep.keys()
+    differ = sorted((k for k in both if live[k] != rep[k]), key=lambda k: k[1])
+    speeds = [abs(live[k]["Speed"] - rep[k]["Speed"]) for k in both if "Speed" in live[k]]
+    worst = max(speeds) if speeds else float("nan")
+    vcan_report(f"{len(original)} frames injected by canplayer; outputs in the window: live {len(live)}, replay "
+                f"{len(rep)}; {len(excused)} excused after {len(late)} late frame(s); of the other {len(judged)}: "
+                f"{len(both) - len(differ)} identical, {len(only_live)} only live, {len(only_rep)} only in the "
+                f"replay, worst speed difference {worst:.3f} rad/s")
+    assert len(live) > 200
+    assert len(judged) >= 0.8 * len(live | rep), "too many late frames to compare"
+    assert not only_live and not only_rep, (only_live[:3], only_rep[:3])
+    assert not differ, [(k, live[k], rep[k]) for k in differ[:3]]
 
 
 def _send_error_frames(channel: str, n: int) -> int:
