@@ -53,6 +53,27 @@ def test_replay_of_the_abs_braking_locks_and_reports_it(tmp_path):
         assert len(locked) and locked[0] >= sc.lock_time[w] - 0.005 and locked[0] - sc.lock_time[w] < 0.03
 
 
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv"])
+def test_every_python_can_log_format_round_trips_through_simulate_and_replay(tmp_path, suffix):
+    """The same frames in any format python-can writes give the same estimates as the candump log; ASC and
+    TRC store times relative to their start, which moves the output grid, so there only accuracy is compared."""
+    args = ["--scenario", "constant", "--duration", 1.5, "--wheel", "FL", "--seed", 4]
+    cli("simulate", *args, "--out", tmp_path / "in.log")
+    cli("simulate", *args, "--out", tmp_path / f"in{suffix}")
+    for name in ("in.log", f"in{suffix}"):
+        cli("replay", tmp_path / name, "--out", tmp_path / f"{name}.out.log", "--wheel", "FL")
+    ref, got = (list(can.LogReader(str(tmp_path / f"{n}.out.log"))) for n in ("in.log", f"in{suffix}"))
+    assert len(got) >= 0.95 * len(ref)
+    first = list(can.LogReader(str(tmp_path / f"in{suffix}")))[0].timestamp
+    if abs(first - list(can.LogReader(str(tmp_path / "in.log")))[0].timestamp) < 1e-6:   # absolute times kept
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in ref]
+    c = decode_outputs(got, DB)["FL"]
+    valid = c["quality"] == 0
+    t0 = first - list(can.LogReader(str(tmp_path / "in.log")))[0].timestamp
+    truth = make_scenario("constant").wheels["FL"].at(c["t"][valid] - t0 - 0.005)[1]
+    assert valid.sum() > 100 and np.sqrt(np.mean((c["speed"][valid] - truth) ** 2)) < 0.5
+
+
 async def test_replay_reproduces_the_live_run(tmp_path):
     run = await run_live("abs", duration=2.0, seed=9)
     log = tmp_path / "live_inputs.log"

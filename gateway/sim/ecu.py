@@ -52,7 +52,7 @@ def generate_frames(scenario: Scenario, wheels: dict[str, WheelSensors], seed: i
     if vehicle_ref:
         frames += _ref_frames(db, scenario, rng)
     frames.sort(key=lambda f: f[0])
-    return [can.Message(timestamp=t0 + t, arbitration_id=i, data=d, is_extended_id=False, channel=None)
+    return [can.Message(timestamp=float(t0 + t), arbitration_id=i, data=d, is_extended_id=False, channel=None)
             for t, i, d in frames]
 
 
