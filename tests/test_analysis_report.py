@@ -53,6 +53,26 @@ def test_clean_data_adds_nothing_and_says_so(tmp_path):
     assert "speed_rms" in data["wheels"]["FL"]["encoder"]["error_before"]
     cal = (out / "calibration.toml").read_text()
     assert "[wheels." not in cal          # nothing to correct
+    common = fl["common_with_other_sensor"]          # the two sensors' residuals: independent noise
+    assert not common["common"] and abs(common["correlation"]) < 0.3
+
+
+def test_abs_cycling_is_reported_as_wheel_motion_not_as_sensor_structure(tmp_path):
+    """A clean ABS stop: the wheel's motion changes faster than the one-revolution reference follows, so
+    both sensors keep a large residual. It is the same signal in both (the wheel), so the report must say
+    so instead of claiming structure a sensor effect should explain, and add no effect."""
+    cfg = build_config(None, ("FL",))
+    p = tmp_path / "abs.log"
+    write_log(p, generate_frames(make_scenario("abs"), sensors_for(cfg), seed=5))
+    res = analyze(p, tmp_path / "rep", plots=False)
+    for sensor in ("sincos", "encoder"):
+        e = res["wheels"]["FL"][sensor]
+        assert e["effects"] == [], e["trials"]
+        c = e["common_with_other_sensor"]
+        assert c["common"] and c["correlation"] > 0.9 and 0.8 < c["slope"] < 1.25, c
+        assert e["unexplained"].startswith("Structure remains, but it is wheel motion")
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "wheel motion (seen by both sensors)" in md
 
 
 @dataclass

@@ -14,6 +14,14 @@ SENSOR_TITLE = {"sincos": "Sin-Cos encoder", "encoder": "tone wheel (ABS encoder
                 "wheel_speed": "wheel speeds between the wheels", "wheel_speed_vs_ref": "wheel speeds against the reference speed"}
 
 
+def _structure_verdict(e) -> str:
+    if not e["unexplained"].startswith("Structure"):
+        return "no"
+    if (e.get("common_with_other_sensor") or {}).get("common"):
+        return "wheel motion (seen by both sensors)"
+    return "yes"
+
+
 def _f(v, nd=4):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
@@ -296,7 +304,7 @@ def write_markdown(out: Path, result, plots_by_key, specs):
             unit = "rad/s"
             L.append(f"| {w} | {s} | {names} | {_f(e['error_before'].get('speed_rms'))} {unit} | "
                      f"{_f(e['error_after'].get('speed_rms'))} {unit} | "
-                     f"{'yes' if e['unexplained'].startswith('Structure') else 'no'} |")
+                     f"{_structure_verdict(e)} |")
     L.append("")
     for kind, v in (result.get("vehicle") or {}).items():
         L.append(f"{SENSOR_TITLE[kind]} (V = {v['reference']}): "

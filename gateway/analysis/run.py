@@ -23,7 +23,7 @@ from .io import gateway_inputs, read_frames
 from .mapping import load_map, vehicle_from_map
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
-from .structure import describe, sensor_structure, vehicle_structure
+from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
 from .vehicle import VehicleAnalysis, VehicleData
 
 
@@ -69,7 +69,7 @@ def _entry(an, sel, log_name=""):
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
     return {"effects": effects, "error_before": before, "error_after": after, "unexplained": unexplained,
             "findings": _jsonable(findings), "trials": trials, "residual_lag1": stats,
-            "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra
+            "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra, inp
 
 
 def _jsonable(x):
@@ -281,11 +281,25 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
             if (w, "sincos") in analyses and (w, "encoder") in analyses:
                 vetoed = _veto_true_motion(analyses[(w, "sincos")], selections[(w, "sincos")],
                                            analyses[(w, "encoder")], selections[(w, "encoder")], edges, say)
+            entries = {}
+            for kind in ("sincos", "encoder"):
+                if (w, kind) in analyses:
+                    entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)])
+            common = None
+            if len(entries) == 2:
+                common = common_residual(entries["sincos"][2], entries["encoder"][2], spec.periods)
             for kind in ("sincos", "encoder"):
                 if (w, kind) not in analyses:
                     continue
                 an, sel = analyses[(w, kind)], selections[(w, kind)]
-                entry, spectra = _entry(an, sel)
+                entry, spectra, _ = entries[kind]
+                if common is not None:
+                    entry["common_with_other_sensor"] = common
+                    if common["common"] and entry["findings"]:
+                        other = "tone wheel" if kind == "sincos" else "Sin-Cos sensor"
+                        entry["unexplained"] = ("Structure remains, but it is wheel motion: " +
+                                                describe_common(common, other) + " Found: " +
+                                                describe(entry["findings"]) + ".")
                 if kind == "encoder" and vetoed:
                     entry["vetoed"] = vetoed
                     entry["unexplained"] = (

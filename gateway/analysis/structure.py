@@ -244,3 +244,46 @@ def vehicle_structure(series, wheels, min_amp=0.01):
         findings += tl
         spectra[w] = spec
     return findings, spectra
+
+
+COMMON_CORRELATION = 0.7    # above: most of the residual is one signal seen by both sensors
+COMMON_MAX_GAP = 0.02       # s: an encoder residual interpolated only between edges this close
+
+
+def common_residual(sincos_inp, encoder_inp, periods=1):
+    """How much of the two sensors' held-out angle residuals of one wheel is the same signal.
+
+    Both residuals are measured against each sensor's own zero-phase motion reference; an error of a
+    sensor is locked to that sensor (its channels, its teeth) and the other does not see it, while wheel
+    motion the reference cannot follow (knots one revolution apart: ABS cycling, a kerb) appears in both,
+    in mechanical radians. Returns the correlation, the regression slope (1 for a common signal), the share
+    of the Sin-Cos residual it explains and both RMS values, or None with too little overlap."""
+    ts, rs = np.asarray(sincos_inp.get("t", []), float), np.asarray(sincos_inp.get("res_angle", []), float)
+    te, re = np.asarray(encoder_inp.get("t", []), float), np.asarray(encoder_inp.get("res_angle", []), float)
+    if len(ts) < 200 or len(te) < 50:
+        return None
+    rs = rs / max(periods, 1)                          # electrical -> mechanical radians
+    o = np.argsort(te)
+    te, re = te[o], re[o]
+    k = np.clip(np.searchsorted(te, ts), 1, len(te) - 1)
+    ok = (ts >= te[0]) & (ts <= te[-1]) & (te[k] - te[k - 1] <= COMMON_MAX_GAP)
+    if ok.sum() < 200:
+        return None
+    x, y = np.interp(ts[ok], te, re), rs[ok]
+    x, y = x - x.mean(), y - y.mean()
+    sx, sy = float(np.sqrt(x @ x / len(x))), float(np.sqrt(y @ y / len(y)))
+    if sx == 0 or sy == 0:
+        return None
+    r = float(x @ y / len(x) / (sx * sy))
+    return {"correlation": r, "slope": float(x @ y / (x @ x)), "share": r * r, "samples": int(ok.sum()),
+            "sincos_rms_mech_rad": sy, "encoder_rms_rad": sx,
+            "common": bool(r > COMMON_CORRELATION and 0.5 < x @ y / (x @ x) < 2.0)}
+
+
+def describe_common(c, other: str) -> str:
+    return (f"{c['share']:.0%} of this residual is the same signal the {other} of this wheel shows (correlation "
+            f"{c['correlation']:.3f}, slope {c['slope']:.2f}, {c['sincos_rms_mech_rad']:.3g} rad mechanical): "
+            "wheel motion the zero-phase reference (knots one revolution apart) does not follow - ABS cycling, "
+            "a kerb - not an error of either sensor. The lines and dependences listed are dominated by it and "
+            "are not evidence of a missing sensor effect; sensor effects smaller than it cannot be identified "
+            "here (analyse a steadier stretch of the log).")
