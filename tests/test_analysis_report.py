@@ -137,3 +137,23 @@ def test_brz_between_wheel_residual_explained_on_heldout_time(tmp_path):
     assert res["method"]["heldout"] == "odd blocks"
     md = (tmp_path / "brz" / "report.md").read_text()
     assert "between the wheels" in md and "cornering" in md
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.004, -0.002])
+def test_a_latency_one_ecu_has_shows_as_a_relative_delay_between_the_sensors(tmp_path, lag):
+    """The Sin-Cos ECU's frames arrive ``lag`` later (its clock is mapped to their arrival, so its samples
+    look late): invisible to either sensor alone, the pair shows it while the wheel accelerates (ABS)."""
+    cfg = build_config(None, ("FL",))
+    p = tmp_path / "lag.log"
+    write_log(p, generate_frames(make_scenario("abs"), sensors_for(cfg, {"sincos_latency_s": lag}), seed=5))
+    res = analyze(p, tmp_path / "rep", plots=False)
+    bs = res["between_sensors"]["FL"]
+    d = bs["relative_delay"]
+    got, sigma = d["params"]["sincos_lag_s"], d["uncertainty"]["sincos_lag_s"]
+    if lag == 0.0:
+        assert not d["eligible"] and bs["effects"] == [] and abs(got) < 3 * sigma + 2e-4, d
+    else:
+        assert d["eligible"] and [e["name"] for e in bs["effects"]] == ["sensor_relative_delay"]
+        assert abs(got - lag) < 3 * sigma and abs(got - lag) < 0.1 * abs(lag), d
+        assert d["heldout_rms_after"] < d["heldout_rms_before"] / 3
+        assert "Relative delay found" in (tmp_path / "rep" / "report.md").read_text()

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..calibration import dump_calibration
+from .pair import describe_delay
 from .structure import order_spectrum
 
 SENSOR_TITLE = {"sincos": "Sin-Cos encoder", "encoder": "tone wheel (ABS encoder)",
@@ -314,6 +315,16 @@ def write_markdown(out: Path, result, plots_by_key, specs):
         L.append(f"{w}: disagreement of the two sensors (tone wheel minus Sin-Cos, held-out): "
                  f"{_f(bs['error_before']['speed_rms'])} rad/s RMS nominal, {_f(bs['error_after']['speed_rms'])} "
                  f"rad/s calibrated (mean {_f(bs['error_before']['speed_mean'])} -> {_f(bs['error_after']['speed_mean'])}).")
+        d = bs.get("relative_delay")
+        if d is not None and d["eligible"]:
+            L.append("")
+            L.append(f"**Relative delay found** (`sensor_relative_delay`): {describe_delay(d)}. It is reported, not "
+                     "applied: only the difference is in the log, not which ECU is late.")
+        elif d is not None:
+            L.append("")
+            L.append(f"No relative delay between the two sensors: fitted {d['params']['sincos_lag_s'] * 1e3:.2f} +- "
+                     f"{d['uncertainty']['sincos_lag_s'] * 1e3:.2f} ms, held-out gain {d['heldout_gain']:.1%} "
+                     f"(needs >= 2 %, z >= 3 and 5 sigma).")
         L.append("")
     L.append("## Method")
     L.append("")

@@ -20,7 +20,7 @@ from .common import make_config, wheel_option
 @click.option("--as-fast-as-possible", "afap", is_flag=True, help="Live: do not pace in real time.")
 @click.option("--effect", "effects", multiple=True, metavar="[POS.]SENSOR.FIELD=VALUE",
               help="Sensor imperfection, e.g. sincos.offset_sin=0.05, FL.encoder.eccentricity=0.002, "
-                   "sincos_drift_ppm=80. Fields: see gateway/sim/sensors.py. Repeatable.")
+                   "sincos_drift_ppm=80, FL.sincos_latency_s=0.004 (an ECU's extra latency). Fields: see gateway/sim/sensors.py. Repeatable.")
 @click.option("--ecu", "ecus", multiple=True, metavar="POS.SENSOR|ref",
               help="Only this ECU's frames (e.g. FL.sincos, RR.encoder, ref); repeat for several. "
                    "Run one process per ECU this way; the same --seed keeps them one consistent vehicle.")

@@ -26,12 +26,20 @@ class WheelSensors:
     encoder: ToneWheel | None = field(default_factory=ToneWheel)
     sincos_drift_ppm: float = 0.0
     encoder_drift_ppm: float = 0.0
+    sincos_latency_s: float = 0.0   # extra delay latch -> bus of this ECU (filtering, buffering): arrival only
+    encoder_latency_s: float = 0.0
 
 
 SINCOS_RATE = 1000.0   # Hz, two samples per frame
 ENC_PERIOD = 0.005     # s
 REF_PERIOD = 0.010     # s
 BUS_LATENCY = 150e-6   # s from latch to arrival (one frame time plus arbitration)
+
+
+def _late(frames, latency: float):
+    """An ECU that holds each frame ``latency`` longer before it reaches the bus (its samples are latched on
+    time; only arrival moves, which the gateway cannot tell from motion with one sensor)."""
+    return frames if not latency else [(t + latency, i, d) for t, i, d in frames]
 
 
 def generate_frames(scenario: Scenario, wheels: dict[str, WheelSensors], seed: int = 0,
@@ -46,9 +54,11 @@ def generate_frames(scenario: Scenario, wheels: dict[str, WheelSensors], seed: i
             continue
         motion = scenario.wheels[wheel]
         if cfg.sincos is not None:
-            frames += _sincos_frames(db, wheel, motion, cfg.sincos, cfg.sincos_drift_ppm, scenario.duration, rng)
+            frames += _late(_sincos_frames(db, wheel, motion, cfg.sincos, cfg.sincos_drift_ppm, scenario.duration,
+                                           rng), cfg.sincos_latency_s)
         if cfg.encoder is not None:
-            frames += _encoder_frames(db, wheel, motion, cfg.encoder, cfg.encoder_drift_ppm, scenario.duration, rng)
+            frames += _late(_encoder_frames(db, wheel, motion, cfg.encoder, cfg.encoder_drift_ppm,
+                                            scenario.duration, rng), cfg.encoder_latency_s)
     if vehicle_ref:
         frames += _ref_frames(db, scenario, rng)
     frames.sort(key=lambda f: f[0])
@@ -143,7 +153,8 @@ def sensors_for(config, effects: dict[str, float] | None = None) -> dict[str, Wh
     """Simulated sensors matching a gateway configuration (sensors fitted, periods, ppr).
 
     ``effects`` sets sensor-model fields, ``[POS.]sincos.FIELD``, ``[POS.]encoder.FIELD`` or
-    ``[POS.]sincos_drift_ppm`` / ``encoder_drift_ppm`` (no POS: every wheel), e.g.
+    ``[POS.]sincos_drift_ppm`` / ``encoder_drift_ppm`` / ``sincos_latency_s`` / ``encoder_latency_s``
+    (no POS: every wheel), e.g.
     ``{"sincos.offset_sin": 0.05, "FL.encoder.eccentricity": 0.002}``."""
     out = {}
     for pos, spec in config.wheels.items():
@@ -157,7 +168,7 @@ def sensors_for(config, effects: dict[str, float] | None = None) -> dict[str, Wh
             ws = out.get(pos)
             if ws is None:
                 raise ValueError(f"effect {key!r}: wheel {pos} is not simulated")
-            if len(parts) == 1 and hasattr(ws, parts[0]) and parts[0].endswith("_ppm"):
+            if len(parts) == 1 and hasattr(ws, parts[0]) and parts[0].endswith(("_ppm", "_latency_s")):
                 setattr(ws, parts[0], float(value))
             elif len(parts) == 2 and parts[0] in ("sincos", "encoder"):
                 model = getattr(ws, parts[0])
@@ -168,7 +179,8 @@ def sensors_for(config, effects: dict[str, float] | None = None) -> dict[str, Wh
                 setattr(model, parts[1], type(getattr(model, parts[1]))(value))
             else:
                 raise ValueError(f"effect {key!r}: expected [POS.]sincos.FIELD, [POS.]encoder.FIELD or "
-                                 f"[POS.]sincos_drift_ppm / encoder_drift_ppm")
+                                 f"[POS.]sincos_drift_ppm / encoder_drift_ppm / sincos_latency_s / "
+                                 f"encoder_latency_s")
     return out
 
 
