@@ -34,6 +34,11 @@ sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md)
 
 Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): ``wrap_sincos(est)``
 scales speed and acceleration by ``1 + clock_ppm 1e-6``; ``gateway/pipeline.py`` applies it.
+
+Relative latency of the two sensors of a wheel (``[wheels.POS] sensor_lag_s``, s, positive when the
+Sin-Cos speed lags the tone wheel's): the Sin-Cos/tone-wheel cross-check (fault SENSOR_DISAGREEMENT)
+compares the two at matching instants. The outputs are not shifted: only the difference is known, not
+which ECU is late.
 """
 from __future__ import annotations
 
@@ -287,6 +292,7 @@ class WheelCalibration:
     sincos: SinCosCorrection | None = None
     encoder: EncoderCorrection | None = None
     radius_scale: float = 1.0     # effective rolling radius / configured radius (informational)
+    sensor_lag_s: float = 0.0     # Sin-Cos speed behind the tone wheel's (s): for the cross-check only
 
     def apply(self, sin0, cos0, sin1, cos1):
         if self.sincos is None:
@@ -309,7 +315,7 @@ SINCOS_KEYS = {"offset_sin": (-5.0, 5.0), "offset_cos": (-5.0, 5.0), "gain_ratio
                "quadrature": (-0.5, 0.5), "channel_delay": (-1e-3, 1e-3), "amplitude": (0.1, 10.0),
                "clock_ppm": (-1e5, 1e5)}
 ENCODER_KEYS = {"ppr", "tooth_error", "clock_ppm"}
-WHEEL_KEYS = {"sincos", "encoder", "radius_scale", "note"}
+WHEEL_KEYS = {"sincos", "encoder", "radius_scale", "sensor_lag_s", "note"}
 
 
 def _num(v, where, lo, hi):
@@ -343,6 +349,8 @@ def calibration_from_dict(data: dict, where: str = "calibration") -> dict[str, W
         cal = WheelCalibration(pos)
         if "radius_scale" in table:
             cal.radius_scale = _num(table["radius_scale"], f"{w} radius_scale", 0.5, 2.0)
+        if "sensor_lag_s" in table:
+            cal.sensor_lag_s = _num(table["sensor_lag_s"], f"{w} sensor_lag_s", -0.05, 0.05)
         if "sincos" in table:
             t = table["sincos"]
             ws = f"{where}: [wheels.{pos}.sincos]"

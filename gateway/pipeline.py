@@ -93,6 +93,8 @@ class WheelPipeline:
         self._diag_cos: deque[float] = deque(maxlen=DIAG_WINDOW)
         self._disagree_since = None
         self._disagree_n, self._disagree_last = 0, None
+        # calibrated relative latency of the two sensors (analysis: sensor_relative_delay): cross-check only
+        self._sensor_lag = float(getattr(calibration, "sensor_lag_s", 0.0) or 0.0)
         self._prev_enc = None
         self.counters = {"sincos_frames": 0, "encoder_frames": 0, "estimates": 0, "restarts": 0,
                          "bridged_gaps": 0, "implausible_encoder_frames": 0}
@@ -213,7 +215,7 @@ class WheelPipeline:
         if en.stale:
             return  # between encoder updates nothing new to compare: keep the verdict running
         # Compare at the encoder estimate's instant (bus clock), extrapolating the Sin-Cos value.
-        t_sc = self.sc_clock.to_bus(sc.t)
+        t_sc = self.sc_clock.to_bus(sc.t) - self._sensor_lag   # the instant the Sin-Cos value describes
         t_en = self.enc_clock.to_bus(en.t)
         if abs(t_en - t_sc) > DISAGREE_MAX_LAG:
             # the encoder value averages over a long window (slow wheel): not comparable to an instant

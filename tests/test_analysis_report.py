@@ -150,10 +150,40 @@ def test_a_latency_one_ecu_has_shows_as_a_relative_delay_between_the_sensors(tmp
     bs = res["between_sensors"]["FL"]
     d = bs["relative_delay"]
     got, sigma = d["params"]["sincos_lag_s"], d["uncertainty"]["sincos_lag_s"]
+    assert abs(got - lag) < 3 * sigma and sigma < 5e-4, d
+    cal = (tmp_path / "rep" / "calibration.toml").read_text()
     if lag == 0.0:
-        assert not d["eligible"] and bs["effects"] == [] and abs(got) < 3 * sigma + 2e-4, d
+        assert not d["eligible"] and bs["effects"] == [] and "sensor_lag_s" not in cal, d
     else:
         assert d["eligible"] and [e["name"] for e in bs["effects"]] == ["sensor_relative_delay"]
-        assert abs(got - lag) < 3 * sigma and abs(got - lag) < 0.1 * abs(lag), d
         assert d["heldout_rms_after"] < d["heldout_rms_before"] / 3
         assert "Relative delay found" in (tmp_path / "rep" / "report.md").read_text()
+        assert "sensor_lag_s" in cal
+
+
+def test_the_identified_lag_stops_false_disagreement_faults_in_replay(tmp_path):
+    """Closing the loop: an 8 ms latency of the Sin-Cos ECU makes the cross-check raise SENSOR_DISAGREEMENT
+    during ABS cycling; analyze finds the lag, and replay with its calibration compares matching instants."""
+    from gateway.codec import load_dbc
+    from gateway.config import WheelSpec, GatewayConfig
+    from gateway.calibration import load_calibration
+    from gateway.replay import replay_log
+    import can
+    cfg = build_config(None, ("FL",))
+    p = tmp_path / "lag8.log"
+    write_log(p, generate_frames(make_scenario("abs"), sensors_for(cfg, {"sincos_latency_s": 0.008}), seed=5))
+    analyze(p, tmp_path / "rep", plots=False)
+    cal = load_calibration(tmp_path / "rep" / "calibration.toml")
+    assert abs(cal["FL"].sensor_lag_s - 0.008) < 5e-4
+    db = load_dbc()
+    diag = db.get_message_by_name("WHEEL_DIAG_FL")
+
+    def disagreement_frames(calibration):
+        out = tmp_path / f"out_{calibration is not None}.log"
+        replay_log(p, out, GatewayConfig(wheels={"FL": WheelSpec("FL")}), calibration=calibration)
+        codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(out))
+                 if m.arbitration_id == diag.frame_id]
+        assert len(codes) > 30
+        return sum(c == 9 for c in codes)
+    assert disagreement_frames(None) >= 5          # the false alarm the lag causes
+    assert disagreement_frames(cal) == 0

@@ -28,7 +28,7 @@ def test_roundtrip_and_fields(tmp_path):
                                                      "harmonic": [{"order": 3, "re": 0.01, "im": 0.0}]},
                                           "encoder": {"ppr": 4, "tooth_error": [0.001, -0.001, 0.0, 0.0],
                                                       "clock_ppm": 50.0},
-                                          "radius_scale": 1.01}},
+                                          "radius_scale": 1.01, "sensor_lag_s": 0.004}},
          "vehicle": {"wheel_speed_track_front": 1.5}}
     p = tmp_path / "c.toml"
     p.write_text(dump_calibration(d, {"wheels.FL.sincos": "a comment"}))
@@ -36,6 +36,7 @@ def test_roundtrip_and_fields(tmp_path):
     fl = cal["FL"]
     assert fl.sincos.offset_sin == 0.1 and fl.sincos.harmonics == [(3, 0.01, 0.0)]
     assert fl.encoder.ppr == 4 and fl.encoder.clock_ppm == 50.0 and fl.radius_scale == 1.01
+    assert fl.sensor_lag_s == 0.004
 
 
 @pytest.mark.parametrize("data,key", [
@@ -46,6 +47,7 @@ def test_roundtrip_and_fields(tmp_path):
     ({"wheels": {"FL": {"encoder": {"ppr": 48, "tooth_error": [0.0, 0.1]}}}}, "tooth_error"),
     ({"wheels": {"FL": {"sincos": {"harmonic": [{"order": 1, "re": 0.1}]}}}}, "harmonic[0] order"),
     ({"wheels": {"FL": {"bogus": 1}}}, "bogus"),
+    ({"wheels": {"FL": {"sensor_lag_s": 0.5}}}, "sensor_lag_s"),
     ({"version": 2}, "version"),
 ])
 def test_errors_name_the_key(data, key):

@@ -60,6 +60,12 @@ def calibration_dict(result, sensor_ctx, vctx):
         cal["wheels"].setdefault(w, {})[kind] = sec
         comments[f"wheels.{w}.{kind}"] = f"{w} {SENSOR_TITLE[kind]}: " + ", ".join(e.name for e in sel.active
                                                                                    if e.corrects)
+    for w, bs in result.get("between_sensors", {}).items():
+        for e in bs.get("effects", []):
+            if e["name"] == "sensor_relative_delay":
+                cal["wheels"].setdefault(w, {})["sensor_lag_s"] = float(e["params"]["sincos_lag_s"])
+                comments[f"wheels.{w}.sensor_lag_s"] = ("s, the Sin-Cos speed behind the tone wheel's: the "
+                                                         "cross-check compares matching instants")
     info = {}
     for va, vsel, _ in vctx:
         for e in vsel.active:

@@ -23,7 +23,7 @@ from .io import gateway_inputs, read_frames
 from .mapping import load_map, vehicle_from_map
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
-from .pair import acceleration_at, relative_delay
+from .pair import relative_delay
 from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
 from .vehicle import VehicleAnalysis, VehicleData
 
@@ -138,11 +138,7 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
         if len(ts) < 10 or len(te) < 10:
             return out
         o, oe = np.argsort(ts), np.argsort(te)
-        ts, vs, te, ve = ts[o], vs[o], te[oe], ve[oe]
-        a = acceleration_at(te, ts, vs)
-        d = ve - np.interp(te, ts, vs)
-        ok = np.isfinite(a) & np.isfinite(d)
-        parts[part] = (d[ok], a[ok])
+        parts[part] = (te[oe], ve[oe], ts[o], vs[o])
     delay = relative_delay(parts["train"], parts["test"])
     if delay is not None:
         out["relative_delay"] = delay
