@@ -187,3 +187,28 @@ def test_the_identified_lag_stops_false_disagreement_faults_in_replay(tmp_path):
         return sum(c == 9 for c in codes)
     assert disagreement_frames(None) >= 5          # the false alarm the lag causes
     assert disagreement_frames(cal) == 0
+
+
+@pytest.mark.parametrize("effects,expected", [
+    ({"FL.sincos.offset_sin": 0.08, "FL.sincos.gain_sin": 1.03},
+     {"sincos_offset": {"offset_sin": 0.08, "offset_cos": 0.0}, "sincos_gain": {"gain_ratio": 1.03}}),
+    ({"FL.sincos.harmonic3": 0.01}, {"sincos_harmonic_3": {"h3_re": 0.01, "h3_im": 0.0}}),
+])
+def test_sincos_effects_are_found_in_an_abs_stop(tmp_path, effects, expected):
+    """A braking log: the one-period reference cannot follow ABS cycling, so the Sin-Cos effects are fitted
+    on the radius, and the tone wheel of the same wheel tells look-alikes apart (a 3rd harmonic distorts the
+    radius exactly like unequal gains, with the opposite angle error)."""
+    cfg = build_config(None, ("FL",))
+    p = tmp_path / "abs_fx.log"
+    write_log(p, generate_frames(make_scenario("abs"), sensors_for(cfg, effects), seed=5))
+    res = analyze(p, tmp_path / "rep", plots=False)
+    sc = res["wheels"]["FL"]["sincos"]
+    assert sc["fit_mode"] == "radius" and sc["motion_ratio"] > 1.5
+    assert {e["name"] for e in sc["effects"]} == set(expected), [t for t in sc["trials"] if t["eligible"]]
+    for e in sc["effects"]:
+        for k, truth in expected[e["name"]].items():
+            assert abs(e["params"][k] - truth) < max(4 * e["uncertainty"][k], 1e-3 * abs(truth) + 2e-4), (k, e)
+    before, after = sc["error_before"], sc["error_after"]
+    assert after["radius_rms"] < before["radius_rms"] / 3
+    assert after["speed_rms_vs_tonewheel"] < before["speed_rms_vs_tonewheel"] / 2
+    assert "Motion-limited log" in (tmp_path / "rep" / "report.md").read_text()

@@ -159,6 +159,14 @@ class ElectricalHarmonic(SinCosEffect):
                           f"electrical order {abs(self.order - 1)}, with the phase relation between the two "
                           f"that separates it from unequal gains/quadrature; independent of speed")
 
+    def applicable(self, analysis) -> bool:
+        # on the radius alone (a motion-limited log) exp(j m th) shows at order |m - 1|: orders 1 and 2 are
+        # those of an offset and of gains/quadrature, which the radius cannot tell it from
+        # (unless a tone wheel on the same wheel lets the angle tell them apart: SinCosAnalysis.confirms)
+        if not getattr(analysis, "motion_limited", False) or abs(self.order - 1) not in (1, 2):
+            return True
+        return analysis._partner_edges() is not None
+
     def calibration(self, params, analysis):
         return {"harmonic": [{"order": self.order, "re": float(params[self.params[0]]),
                               "im": float(params[self.params[1]])}]}

@@ -31,6 +31,11 @@ from .effects import ClockRate, Effect, SinCosEffect, ToneWheelEffect
 TRIM = 0.03   # s trimmed at both ends of every piece for metrics (spline ends, estimator warm-up)
 MAX_LS = 20_000   # Sin-Cos samples per part used in the non-linear LS (every k-th sample of long logs)
 MAX_METRIC_S = 120.0   # s of held-out time over which the error metrics run the gateway's estimators
+# tangential / radial residual RMS above which the angle residual is mostly wheel motion the one-period spline does
+# not follow (ABS cycling): channel effects and noise distort the circle about equally in both directions
+MOTION_RATIO = 1.5     # measured: 0.1-1.05 on smooth scenarios with or without effects, 1.6-48 on ABS stops
+CONFIRM_MIN = 0.5      # radial mode with a tone wheel: share of its predicted angle change a correction must find
+CONFIRM_Z = 3.0        # ... at this z; without one, only a share opposite at this z refuses
 
 
 def metric_pieces(pieces, rate):
@@ -267,12 +272,169 @@ class SinCosAnalysis(SensorAnalysis):
         per_period = 2 * np.pi / max(w, 1e-6) * SINCOS_RATE
         return int(max(1, min(k, per_period // 12)))
 
+    # -------------------------------------------------------- motion-limited logs (ABS)
+    @property
+    def motion_limited(self) -> bool:
+        """True when the nominal angle residual is mostly tangential: wheel motion the one-period spline
+        cannot follow (ABS cycling), not a channel effect (those, and noise, move the samples off the circle
+        as much as along it). Then effects are fitted on the radius alone (``_fit_radial``), which needs no
+        motion reference, and each must be confirmed by the angle change it predicts (``confirms``)."""
+        if "_motion_limited" not in self.__dict__:
+            corr = self.correction([], None)
+            pcs = self.pieces("train")
+            ks = self._spline_stride(_stride(pcs))
+            ang, rad = [], []
+            for p in pcs:
+                spl, t, s, c, phi = self._reference(p, corr, ks)
+                a = phi - spl(t)
+                ang.append(a - a.mean())
+                r = np.hypot(s, c)
+                rad.append(r - r.mean())
+            tangential = self.amplitude0 * rms(np.concatenate(ang)) if ang else 0.0
+            radial = rms(np.concatenate(rad)) if rad else 0.0
+            self.motion_ratio = float(tangential / radial) if radial > 0 else 0.0
+            self._motion_limited = bool(self.motion_ratio > MOTION_RATIO)
+        return self._motion_limited
+
+    def _corrected_radius(self, effects, values, part, stride):
+        d = self.full(effects, values)
+        corr = SinCosCorrection(d["offset_sin"], d["offset_cos"], d["gain_ratio"], d["quadrature"],
+                                d["channel_delay"], d["amplitude"], d["harmonics"])
+        out = []
+        for p in self.pieces(part):
+            s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            out.append(np.hypot(s, c)[::stride] - d["amplitude"])
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def _fit_radial(self, sc_eff, part) -> FitResult:
+        """LS of the effects on the radius of the corrected samples: the correction the gateway applies must
+        put them on a circle. No motion reference is involved, so ABS cycling does not bias it."""
+        names = self.keys(sc_eff, self)
+        x0 = np.array([self.amplitude0] + [e.defaults.get(n, 0.0) for e in sc_eff for n in e.param_names(self)])
+        k = _stride(self.pieces(part))
+        scale = np.array([1.0] + [_scale(n) for n in names[1:]])
+        res = least_squares(lambda v: self._corrected_radius(sc_eff, v, part, k), x0, x_scale=scale, method="lm")
+        cov = ls_covariance(res.jac, res.fun, batch_ids(len(res.fun), 60))
+        return FitResult(names, res.x, cov, {"rms": rms(res.fun), "phase": 0.0, "radial": True})
+
+    #: the tone-wheel analysis of the same wheel (set by the caller): a motion reference that shares none of
+    #: the Sin-Cos channel errors, used to confirm radius-only fits in motion-limited logs
+    partner = None
+
+    def _partner_edges(self):
+        """The partner's edge instants on the bus clock and its nominal mechanical angle, signed like the
+        Sin-Cos angle; None when there is no partner or the wheel reverses (a tone wheel cannot tell)."""
+        if "_partner_cache" not in self.__dict__:
+            out = None
+            en = self.partner
+            if en is not None and len(en.te) > 50 and len(self.s) > 50:
+                d = np.diff(np.arctan2(self.s, self.c))
+                d = (d + np.pi) % (2 * np.pi) - np.pi
+                w = np.add.reduceat(d, np.arange(0, len(d), 20))     # angle travelled per 20 ms
+                moving = np.abs(w) > 0.1                             # > 5 rad/s: above the noise, not locked
+                sign = np.sign(np.sum(w[moving]))
+                if sign != 0 and moving.sum() > 10 and np.all(np.sign(w[moving]) == sign):
+                    x, y = en.tb_x, en.tb_y
+                    slope, off = np.polyfit(x - x[0], y, 1)
+                    t = off + slope * (en.te - x[0])
+                    o = np.argsort(t, kind="stable")
+                    t, a = t[o], sign * en.ang_nom[o]
+                    keep = np.concatenate(([True], np.diff(t) > 0))
+                    out = (t[keep], a[keep])
+            self._partner_cache = out
+        return self._partner_cache
+
+    def _bus_time(self, t_ecu):
+        if "_sc_bus_map" not in self.__dict__:
+            x, y = self.tb_x, self.tb_y
+            self._sc_bus_map = (np.polyfit(x - x[0], y, 1), x[0])
+        (slope, off), x0 = self._sc_bus_map
+        return off + slope * (t_ecu - x0)
+
+    def _partner_spline(self):
+        """Interpolating cubic of the tone wheel's angle over its edges (bus clock) and the edge times."""
+        if "_partner_spl" not in self.__dict__:
+            from scipy.interpolate import CubicSpline
+            pe = self._partner_edges()
+            self._partner_spl = None if pe is None else (CubicSpline(*pe), pe[0])
+        return self._partner_spl
+
+    def _speed_error_vs_partner(self, t_ecu, speed, partner):
+        """Estimator speed (mechanical, at ECU instants) minus the tone wheel's, where its edges are dense."""
+        spl, te = partner
+        tb = self._bus_time(np.asarray(t_ecu, float))
+        k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
+        ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)
+        return np.asarray(speed)[ok] - spl(tb[ok], 1)
+
+    def _angle_error_vs_partner(self, p, phi, t_ecu):
+        """Sin-Cos angle (mechanical) minus the tone wheel's, smooth part removed: the Sin-Cos channel errors
+        (plus the tone wheel's own tooth errors), without the wheel's motion. None where edges are sparse."""
+        spl_e, te = self._partner_spline()
+        tb = self._bus_time(t_ecu)
+        k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
+        ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)   # cubic between edges: < 2 mrad in ABS
+        if ok.sum() < 200:
+            return None, ok
+        th = spl_e(tb[ok])
+        diff = phi[ok] / self.periods - th
+        ts = tb[ok] - tb[ok][0]
+        spl = fit_spline(ts, diff, angle_knots(ts, th, 2 * np.pi, 0.01, 0.25))
+        return diff - spl(ts), ok
+
+    def confirms(self, active, effect, fit, part="test"):
+        """Radial mode only: the radius cannot tell some effects apart (a 3rd harmonic distorts it like
+        unequal gains, with the opposite angle error), the angle can. The held-out angle error before the
+        candidate is projected on the angle change its correction makes: a right correction finds its own
+        pattern there (share ~1), a look-alike the opposite (~-1). With a tone wheel on the wheel the angle
+        error is measured against it (the motion cancels): the share must then be >= CONFIRM_MIN at
+        z >= CONFIRM_Z. Without, against the spline, which ABS cycling swamps: only a clearly opposite share
+        refuses. Returns (ok, share, z)."""
+        if not self.motion_limited:
+            return True, math.nan, math.nan
+        old = [e for e in active if isinstance(e, SinCosEffect)]
+        prev = self.correction(old, fit if old else None)
+        corr = self.correction(old + [effect], fit)
+        ks = self._spline_stride(_stride(self.pieces(part)))
+        partner = self._partner_edges() is not None
+        num, den = [], []
+        for p in self.pieces(part):
+            spl, t, s0, c0, phi0 = self._reference(p, prev, ks)
+            s1, c1 = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            dphi = np.angle(np.exp(1j * (np.arctan2(s1, c1) - np.arctan2(s0, c0)))) / self.periods
+            if partner:
+                res, ok = self._angle_error_vs_partner(p, phi0, t)
+                if res is None:
+                    continue
+                dphi = dphi[ok]
+            else:
+                res = (phi0 - spl(t)) / self.periods
+            res, dphi = res - res.mean(), dphi - dphi.mean()
+            nb = max(1, len(res) // 100)     # batches of 0.1 s: the projection's spread over them gives z
+            for r, d in zip(np.array_split(res, nb), np.array_split(dphi, nb)):
+                num.append(float(-(r @ d)))
+                den.append(float(d @ d))
+        num, den = np.array(num), np.array(den)
+        if len(num) < 4 or den.sum() <= 0:
+            return (not partner), math.nan, math.nan
+        share = float(num.sum() / den.sum())
+        per = num / np.maximum(den, 1e-300)
+        w = den / den.sum()
+        se = float(math.sqrt(np.sum(w ** 2 * (per - share) ** 2) * len(per) / max(len(per) - 1, 1)))
+        z = share / se if se > 0 else math.inf
+        if partner:
+            return bool(share >= CONFIRM_MIN and z >= CONFIRM_Z), share, float(z)
+        return bool(not (share < 0 and z <= -CONFIRM_Z)), share, float(z)
+
     # -------------------------------------------------------- fit
     def fit_signal(self, effects, part="train", iterations=None) -> FitResult:
         """Joint LS of the Sin-Cos effects' parameters on the channel samples, alternating with the motion
         reference (spline of the corrected angle). Nuisances: amplitude A and a constant phase between the
-        spline and the electrical angle (a quadrature error shifts the mean measured angle)."""
+        spline and the electrical angle (a quadrature error shifts the mean measured angle).
+        In a motion-limited log (``motion_limited``) the radius alone (``_fit_radial``)."""
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
+        if sc_eff and self.motion_limited:
+            return self._fit_radial(sc_eff, part)
         names = self.keys(sc_eff, self)
         x0 = [self.amplitude0] + [e.defaults.get(n, 0.0) for e in sc_eff for n in e.param_names(self)]
         x = np.array(x0, float)
@@ -323,8 +485,9 @@ class SinCosAnalysis(SensorAnalysis):
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         out = []
-        if channel == "radius":
-            # distance from the circle: needs no motion reference at all
+        if channel == "radius" or (channel == "signal" and self.motion_limited):
+            # distance from the circle: needs no motion reference at all (in a motion-limited log the signal
+            # channel too: its tangential part is the wheel's motion, not the sensor's)
             k = _stride(self.pieces(part))
             for p in self.pieces(part):
                 s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
@@ -370,6 +533,9 @@ class SinCosAnalysis(SensorAnalysis):
                                                              _clock_effect(ref_effects, self.kind)) else 0.0
         corr = self.correction(sc_eff, fit if sc_eff else None, ppm)
         ref_corr = self.correction(ref_sc, ref_fit if ref_sc else None)
+        # motion-limited log with a tone wheel: the speed error against it too (the spline misses the motion)
+        partner = self._partner_spline() if self.motion_limited else None
+        spd_tw = []
         rad, ang, spd, out = [], [], [], {"t": [], "angle": [], "angle_u": [], "radius_res": [], "angle_res": [],
                                           "speed_err": [], "speed": []}
         for p in metric_pieces(self.pieces(part), SINCOS_RATE):
@@ -388,6 +554,9 @@ class SinCosAnalysis(SensorAnalysis):
             rad.append(r[keep] - np.mean(r[keep]))
             ang.append(a_res[keep])
             spd.append(err)
+            if partner is not None:
+                spd_tw.append(self._speed_error_vs_partner(b["t"][ok], b["speed"][ok] * (1.0 + ppm * 1e-6),
+                                                           partner))
             if series:
                 out["t"].append(self.t_bus[p.sel][keep])
                 out["angle"].append(np.mod(th[keep], 2 * np.pi))
@@ -399,6 +568,9 @@ class SinCosAnalysis(SensorAnalysis):
         m = {"speed_rms": rms(np.concatenate(spd)) if spd else math.nan,
              "radius_rms": rms(np.concatenate(rad)) if rad else math.nan,
              "angle_rms": rms(np.concatenate(ang)) if ang else math.nan}
+        if partner is not None:
+            e = np.concatenate(spd_tw) if spd_tw else np.zeros(0)
+            m["speed_rms_vs_tonewheel"] = rms(e) if len(e) else math.nan
         if series:
             return m, {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in out.items()}
         return m

@@ -362,6 +362,9 @@ def write_markdown(out: Path, result, plots_by_key, specs):
             L.append("")
             L.append(_effects_table(e["effects"]))
             L.append(_metrics_table(e["error_before"], e["error_after"]))
+            if e.get("fit_note"):
+                L.append(f"**How it was fitted.** {e['fit_note']}")
+                L.append("")
             L.append(f"**What remains.** {e['unexplained']}")
             L.append("")
             for eff in e["effects"]:

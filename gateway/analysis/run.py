@@ -68,8 +68,27 @@ def _entry(an, sel, log_name=""):
                        "floor, and no significant dependence of the residual on speed, acceleration or time.")
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
+    mode = {}
+    if an.kind == "sincos":
+        limited = an.motion_limited
+        mode = {"fit_mode": "radius" if limited else "channels", "motion_ratio": float(an.motion_ratio)}
+        if limited:
+            mode["fit_note"] = (
+                f"Motion-limited log: the angle residual is {an.motion_ratio:.1f} x the radius residual (at most "
+                "about 1 when only the sensor is imperfect), i.e. the wheel's motion changes faster than the "
+                "one-period reference follows (ABS cycling). Sin-Cos effects were therefore fitted on the radius "
+                "of the corrected samples alone, which needs no motion reference, " +
+                ("and each was confirmed by the angle error it predicts, measured against the tone wheel of this "
+                 "wheel (which tells a 3rd harmonic from unequal gains). Judge the effects by radius_rms and "
+                 "speed_rms_vs_tonewheel (the gateway's estimator against the tone wheel's edges): speed_rms "
+                 "against the one-period reference is dominated by the motion it misses."
+                 if an._partner_edges() is not None else
+                 "and refused when the angle clearly contradicts them; the 3rd and 2nd harmonics, whose radius "
+                 "signature is that of gains/quadrature and of an offset, were not tried (a tone wheel on the "
+                 "wheel would tell them apart). Judge the effects by radius_rms: speed_rms here is dominated by "
+                 "the motion the reference misses."))
     return {"effects": effects, "error_before": before, "error_after": after, "unexplained": unexplained,
-            "findings": _jsonable(findings), "trials": trials, "residual_lag1": stats,
+            **mode, "findings": _jsonable(findings), "trials": trials, "residual_lag1": stats,
             "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra, inp
 
 
@@ -280,6 +299,7 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
         n_blocks = choose_blocks(inp.duration, blocks)
         edges = block_edges(inp.t0, inp.t0 + inp.duration, n_blocks)
         for w, spec in specs.items():
+            built = {}
             for kind, streams, cls in (("sincos", inp.sincos, SinCosAnalysis),
                                        ("encoder", inp.encoder, EncoderAnalysis)):
                 if w not in streams or not (spec.has_sincos if kind == "sincos" else spec.has_encoder):
@@ -288,6 +308,10 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                 if not an.pieces("train") or not an.pieces("test"):
                     say(f"{w} {kind}: too little data for a train/held-out split; skipped")
                     continue
+                built[kind] = an
+            if "sincos" in built and "encoder" in built:
+                built["sincos"].partner = built["encoder"]   # a motion reference free of Sin-Cos errors
+            for kind, an in built.items():
                 say(f"{w} {kind}: selecting effects")
                 analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=say)
             vetoed = []

@@ -87,6 +87,13 @@ def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Se
                                       floor=getattr(analysis, "floors", {}).get(ch, 0.0))
                 ok = ok and g2 >= min_gain / 2 and z2 >= min_z
                 also += f" [{ch}: {g2:+.4f} z {z2:.1f}]"
+            confirm = getattr(analysis, "confirms", None)
+            if ok and confirm is not None:
+                # evidence outside the gain: e.g. a radius-only fit must also explain the angle (model.py)
+                good, share, zc = confirm(sel.active, c, f)
+                if share == share:   # not NaN: the check applied
+                    also += f" [angle confirms {share:+.2f} z {zc:.1f}]"
+                ok = ok and good
             sel.trials.append(Trial(c, gain, z, wald, limit, ok, rnd))
             if log:
                 log(f"  round {rnd} {c.name}: held-out gain {gain:+.4f} z {z:.1f} wald {wald:.1f}/{limit:.1f}"

@@ -285,5 +285,5 @@ def describe_common(c, other: str) -> str:
             f"{c['correlation']:.3f}, slope {c['slope']:.2f}, {c['sincos_rms_mech_rad']:.3g} rad mechanical): "
             "wheel motion the zero-phase reference (knots one revolution apart) does not follow - ABS cycling, "
             "a kerb - not an error of either sensor. The lines and dependences listed are dominated by it and "
-            "are not evidence of a missing sensor effect; sensor effects smaller than it cannot be identified "
-            "here (analyse a steadier stretch of the log).")
+            "are not evidence of a missing sensor effect; tone-wheel effects smaller than it cannot be identified "
+            "here (analyse a steadier stretch of the log); Sin-Cos channel effects still can, from the radius.")
