@@ -201,7 +201,13 @@ def test_true_once_per_revolution_motion_is_not_corrected(tmp_path):
     res = run(tmp_path, path)
     enc = res["wheels"]["FL"]["encoder"]
     assert not [e for e in enc["effects"] if e["name"].startswith("tonewheel")], enc["effects"]
-    assert enc.get("vetoed") and "true wheel motion" in enc["unexplained"]
     sc = res["wheels"]["FL"]["sincos"]
+    if enc.get("fit_mode") == "against_sincos":
+        # the ripple swamps the one-revolution reference: the teeth are measured against the Sin-Cos motion,
+        # where the wheel's own ripple cancels, and the Sin-Cos residual is called wheel motion
+        assert "once-per-revolution" in enc["fit_note"]
+        assert sc["unexplained"].startswith("Structure remains, but it is wheel motion")
+    else:
+        assert enc.get("vetoed") and "true wheel motion" in enc["unexplained"]
     assert sc["effects"] == [] and sc["unexplained"].startswith("Structure remains")
     assert "tooth_error" not in (tmp_path / "report" / "calibration.toml").read_text()

@@ -212,3 +212,28 @@ def test_sincos_effects_are_found_in_an_abs_stop(tmp_path, effects, expected):
     assert after["radius_rms"] < before["radius_rms"] / 3
     assert after["speed_rms_vs_tonewheel"] < before["speed_rms_vs_tonewheel"] / 2
     assert "Motion-limited log" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_tone_wheel_teeth_are_measured_against_the_sincos_motion_in_an_abs_stop(tmp_path):
+    """ABS cycling swamps the one-revolution reference of the tone wheel too; the calibrated Sin-Cos sensor
+    of the same wheel follows the motion and shares none of the teeth's errors, so the per-tooth table is
+    identified against it."""
+    import tomllib
+    cfg = build_config(None, ("FL",))
+    fx = {"FL.encoder.pitch_error": 0.02, "FL.encoder.eccentricity": 0.003}
+    p = tmp_path / "abs_tw.log"
+    sens = sensors_for(cfg, fx)
+    write_log(p, generate_frames(make_scenario("abs"), sens, seed=5))
+    res = analyze(p, tmp_path / "rep", plots=False)
+    enc = res["wheels"]["FL"]["encoder"]
+    assert {e["name"] for e in enc["effects"]} == {"tonewheel_tooth_pitch", "tonewheel_eccentricity"}
+    assert enc["error_after"]["angle_rms"] < enc["error_before"]["angle_rms"] / 3
+    tw = sens["FL"].encoder
+    pitch = 2 * np.pi / tw.ppr
+    err = np.random.default_rng(tw.seed).normal(0.0, tw.pitch_error, tw.ppr) * pitch
+    truth = err + tw.eccentricity * np.sin(np.arange(tw.ppr) * pitch + tw.eccentricity_phase)
+    table = np.array(tomllib.loads((tmp_path / "rep" / "calibration.toml").read_text())
+                     ["wheels"]["FL"]["encoder"]["tooth_error"])
+    # the gateway counts edges from an arbitrary first tooth: compare at the best alignment
+    miss = min(np.std((np.roll(truth, -k) - table)) for k in range(tw.ppr))
+    assert miss < 0.1 * np.std(truth), (miss, np.std(truth))

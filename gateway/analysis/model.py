@@ -34,6 +34,9 @@ MAX_METRIC_S = 120.0   # s of held-out time over which the error metrics run the
 # tangential / radial residual RMS above which the angle residual is mostly wheel motion the one-period spline does
 # not follow (ABS cycling): channel effects and noise distort the circle about equally in both directions
 MOTION_RATIO = 1.5     # measured: 0.1-1.05 on smooth scenarios with or without effects, 1.6-48 on ABS stops
+# knots of the smooth tone-wheel - Sin-Cos angle difference (offset, relative latency): three revolutions, so
+# that it does not take the once-per-revolution eccentricity while the speed varies within a revolution
+PARTNER_DIFF_PERIOD = 6 * np.pi
 CONFIRM_MIN = 0.5      # radial mode with a tone wheel: share of its predicted angle change a correction must find
 CONFIRM_Z = 3.0        # ... at this z; without one, only a share opposite at this z refuses
 
@@ -166,6 +169,39 @@ class SensorAnalysis:
 
 
 # ==================================================================== Sin-Cos
+class _PiecewiseAngle:
+    """Angle splines on disjoint time spans: ``(t, nu)`` -> value, NaN outside; ``span(t)`` -> index or -1."""
+
+    def __init__(self, parts):
+        self.parts = parts
+
+    def span(self, t):
+        t = np.asarray(t, float)
+        out = np.full(len(t), -1)
+        for i, (t0, t1, _) in enumerate(self.parts):
+            out[(t >= t0) & (t <= t1)] = i
+        return out
+
+    def __call__(self, t, nu=0):
+        t = np.asarray(t, float)
+        out = np.full(len(t), np.nan)
+        for t0, t1, spl in self.parts:
+            m = (t >= t0) & (t <= t1)
+            if m.any():
+                out[m] = spl(t[m] - t0, nu)
+        return out
+
+
+class _SumRef:
+    """theta(t) + (d(t) - c): the tone wheel's reference built on the Sin-Cos motion (see EncoderAnalysis)."""
+
+    def __init__(self, theta, d, c):
+        self.theta, self.d, self.c = theta, d, c
+
+    def __call__(self, t, nu=0):
+        return self.theta(t, nu) + self.d(t, nu) - (self.c if nu == 0 else 0.0)
+
+
 class SinCosAnalysis(SensorAnalysis):
     kind = "sincos"
 
@@ -350,6 +386,33 @@ class SinCosAnalysis(SensorAnalysis):
             self._sc_bus_map = (np.polyfit(x - x[0], y, 1), x[0])
         (slope, off), x0 = self._sc_bus_map
         return off + slope * (t_ecu - x0)
+
+    def angle_on_bus(self, effects, fit):
+        """The corrected electrical angle / periods (mechanical, rad) as a smooth function of bus time, one
+        least-squares spline per contiguous segment with knots every 5 ms (follows ABS cycling; a fit to the
+        Sin-Cos data only, so it carries none of the tone wheel's errors) - the tone wheel's motion reference
+        in a motion-limited log. Signed so that it increases; None when the wheel reverses or too short."""
+        sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
+        corr = self.correction(sc_eff, fit if sc_eff else None)
+        s, c = corr.apply_arrays(self.s, self.c, self.stream.segment)
+        tb = self._bus_time(self.t_ecu)
+        seg = self.stream.segment
+        cuts = np.flatnonzero(np.diff(seg) != 0) + 1
+        parts, sign = [], 0.0
+        for lo, hi in zip(np.concatenate(([0], cuts)), np.concatenate((cuts, [len(seg)]))):
+            if hi - lo < 50:
+                continue
+            phi = np.unwrap(np.arctan2(s[lo:hi], c[lo:hi])) / self.periods
+            w = np.add.reduceat(np.diff(phi), np.arange(0, hi - lo - 1, 20))
+            moving = np.abs(w) > 0.1 / self.periods
+            sg = np.sign(np.sum(w[moving]))
+            if sg == 0 or not np.all(np.sign(w[moving]) == sg) or (sign and sg != sign):
+                return None                      # reversing: a tone wheel cannot follow it
+            sign = sg
+            t = tb[lo:hi]
+            knots = np.arange(0.005, t[-1] - t[0] - 0.0025, 0.005)
+            parts.append((t[0], t[-1], fit_spline(t - t[0], sign * phi, knots)))
+        return _PiecewiseAngle(parts) if parts else None
 
     def _partner_spline(self):
         """Interpolating cubic of the tone wheel's angle over its edges (bus clock) and the edge times."""
@@ -674,8 +737,45 @@ class EncoderAnalysis(SensorAnalysis):
         B = self.basis(tw, tooth)
         return B @ np.array([fit.params[n] for n in self.keys(tw)])
 
-    def _ref(self, p, y):
+    #: motion reference from the Sin-Cos sensor of the same wheel (``SinCosAnalysis.angle_on_bus`` of its
+    #: calibrated signal), set by the caller for a motion-limited log: the tone-wheel errors are then measured
+    #: against it instead of against a one-revolution spline that ABS cycling swamps
+    partner_angle = None
+
+    def _to_bus(self, t_ecu):
+        if "_bus_map" not in self.__dict__:
+            x, y = self.tb_x, self.tb_y
+            self._bus_map = (np.polyfit(x - x[0], y, 1), x[0])
+        (slope, off), x0 = self._bus_map
+        return off + slope * (np.asarray(t_ecu, float) - x0), slope
+
+    def _partner_on(self, p):
+        """(theta(t_ecu, nu) of the Sin-Cos reference, None) for a piece wholly inside one Sin-Cos span."""
+        pa = self.partner_angle
+        if pa is None:
+            return None
+        key = (int(p.sel[0]), len(p.sel))
+        cache = self.__dict__.setdefault("_partner_ref", {})
+        if key not in cache:
+            tb, slope = self._to_bus(self.te[p.sel])
+            spans = pa.span(tb)
+            cache[key] = None
+            if spans[0] >= 0 and np.all(spans == spans[0]):
+                def theta(t, nu=0, pa=pa, slope=slope):
+                    v = pa(self._to_bus(t)[0], nu)
+                    return v * slope ** nu       # d/dt_ecu = d/dt_bus * dt_bus/dt_ecu
+                cache[key] = theta
+        return cache[key]
+
+    def _ref(self, p, y, standalone=False):
         t = self.te[p.sel]
+        theta = None if standalone else self._partner_on(p)
+        if theta is not None:
+            # reference = the Sin-Cos motion + a smooth (one-revolution knots) difference: the angle offset and
+            # latency between the two sensors, never the tooth pattern
+            th = theta(t)
+            d_spl, _ = motion_reference(t, y - th + y[0], PARTNER_DIFF_PERIOD, min_dt=0.05, max_dt=0.5)
+            return _SumRef(theta, d_spl, y[0]), t
         spl, _ = motion_reference(t, y, 2 * np.pi, min_dt=0.02)
         return spl, t
 
@@ -691,7 +791,12 @@ class EncoderAnalysis(SensorAnalysis):
             t = self.te[p.sel]
             y = self.ang_nom[p.sel]
             B = self.basis(tw, self.tooth[p.sel])
-            knots = angle_knots(t - t[0], y, 2 * np.pi, 0.02, 0.25)
+            theta = self._partner_on(p)
+            if theta is not None:        # motion from the Sin-Cos sensor: the spline takes only the difference
+                knots = angle_knots(t - t[0], y, PARTNER_DIFF_PERIOD, 0.05, 0.5)
+                y = y - theta(t)
+            else:
+                knots = angle_knots(t - t[0], y, 2 * np.pi, 0.02, 0.25)
             Y = np.column_stack([y, B])
             spl = fit_spline(t - t[0], Y, knots)
             R = Y - spl(t - t[0])
@@ -799,11 +904,13 @@ class EncoderAnalysis(SensorAnalysis):
             return m, {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in out.items()}
         return m
 
-    def structure_inputs(self, effects, fit, part="test"):
+    def structure_inputs(self, effects, fit, part="test", standalone=False):
+        """``standalone``: against the tone wheel's own one-revolution reference even where the Sin-Cos
+        motion is its reference (the comparison of the two sensors' residuals needs each on its own)."""
         rows = {"angle": [], "t": [], "speed": [], "accel": [], "res_angle": []}
         for p in self.pieces(part):
             y = self.ang_nom[p.sel] + self.error_of(effects, fit, self.tooth[p.sel])
-            spl, t = self._ref(p, y)
+            spl, t = self._ref(p, y, standalone)
             keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
             rows["angle"].append(spl(t)[keep])
             rows["t"].append(self.t_bus[p.sel][keep])

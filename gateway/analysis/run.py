@@ -69,6 +69,14 @@ def _entry(an, sel, log_name=""):
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
     mode = {}
+    if an.kind == "encoder" and an.partner_angle is not None:
+        mode = {"fit_mode": "against_sincos",
+                "fit_note": ("Motion-limited log (the Sin-Cos angle residual shows wheel motion the one-revolution "
+                             "reference cannot follow): the edges were measured against the calibrated Sin-Cos "
+                             "motion of this wheel plus a smooth difference (knots three revolutions apart: the "
+                             "two sensors' angle offset and latency), so speed_rms and angle_rms are against "
+                             "that reference. Motion both sensors see - ABS cycling, a once-per-revolution "
+                             "speed ripple of the tyre - is the wheel's and cancels; only the teeth remain.")}
     if an.kind == "sincos":
         limited = an.motion_limited
         mode = {"fit_mode": "radius" if limited else "channels", "motion_ratio": float(an.motion_ratio)}
@@ -312,6 +320,13 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
             if "sincos" in built and "encoder" in built:
                 built["sincos"].partner = built["encoder"]   # a motion reference free of Sin-Cos errors
             for kind, an in built.items():
+                if kind == "encoder" and "sincos" in built and built["sincos"].motion_limited:
+                    # ABS cycling swamps the one-revolution reference: measure the teeth against the
+                    # calibrated Sin-Cos motion instead
+                    sc_sel = selections[(w, "sincos")]
+                    an.partner_angle = built["sincos"].angle_on_bus(sc_sel.active, sc_sel.fit_train)
+                    if an.partner_angle is not None:
+                        say(f"{w} encoder: motion-limited log, teeth measured against the Sin-Cos motion")
                 say(f"{w} {kind}: selecting effects")
                 analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=say)
             vetoed = []
@@ -324,7 +339,10 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                     entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)])
             common = None
             if len(entries) == 2:
-                common = common_residual(entries["sincos"][2], entries["encoder"][2], spec.periods)
+                enc_an, enc_sel = analyses[(w, "encoder")], selections[(w, "encoder")]
+                enc_own = (enc_an.structure_inputs(enc_sel.active, enc_sel.fit_train, standalone=True)
+                           if enc_an.partner_angle is not None else entries["encoder"][2])
+                common = common_residual(entries["sincos"][2], enc_own, spec.periods)
             for kind in ("sincos", "encoder"):
                 if (w, kind) not in analyses:
                     continue
