@@ -16,6 +16,7 @@ and ``serve`` returns a non-zero exit code for systemd to restart the service
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
 import select
 import time
@@ -33,6 +34,14 @@ EXIT_OK, EXIT_BUS_FAILURE = 0, 75   # 75 = EX_TEMPFAIL: worth a restart
 HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs arrived this recently
 
 
+def is_link_down(exc: BaseException) -> bool:
+    """A receive error that only says the link is down (ENETDOWN: ``ip link set ... down``, a bus-off
+    restart): the socket stays bound and delivers again when the link is up, so the daemon carries on
+    (the interface watch reports the state). Anything else - the interface gone - is a bus failure."""
+    code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+    return code == errno.ENETDOWN
+
+
 class GatewayListener(can.Listener):
     """python-can Listener that hands each frame straight to the daemon's handler on the loop's thread
     (the Notifier runs on the event loop), and turns a receive error into a wake-up of the loop."""
@@ -47,6 +56,9 @@ class GatewayListener(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         # may run on the notifier's reader thread
+        if is_link_down(exc):
+            log.warning("receive: %s (link down; waiting for it to come back)", exc)
+            return
         self.loop.call_soon_threadsafe(self.fail, exc)
 
 
@@ -106,7 +118,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     failed = asyncio.Event()
     send = Sender(bus, recorder)
     sd = notifier or SystemdNotifier()
-    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False, "last_handled": None}
+    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False, "last_handled": None,
+             "link_down_errors": 0}
     flush = getattr(recorder, "flush", None)
 
     def fail(exc: BaseException) -> None:
@@ -147,7 +160,10 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
         # python-can's file-descriptor reader raises here, not in on_error: without this an awaiting
         # daemon would never learn that the interface has gone
         exc = context.get("exception")
-        if isinstance(exc, (can.CanError, OSError)):
+        if isinstance(exc, (can.CanError, OSError)) and is_link_down(exc):
+            state["link_down_errors"] += 1
+            log.warning("receive: %s (link down; waiting for it to come back)", exc)
+        elif isinstance(exc, (can.CanError, OSError)):
             fail(exc)
         elif previous_handler is not None:
             previous_handler(lp, context)

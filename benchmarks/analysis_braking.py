@@ -1,0 +1,110 @@
+"""What `can-gateway analyze` finds in braking logs: the simulated ABS stop with sensor effects injected.
+
+    .venv/bin/python benchmarks/analysis_braking.py [--json PATH] [--seed N]
+
+For each case: the effects named, their parameters against the truth, the error metrics before/after on
+held-out time, the two sensors' shared residual, the relative delay, and (for the Sin-Cos cases) the speed
+RMSE against the simulator's truth of `replay` with and without the calibration the analysis wrote.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from gateway.analysis import analyze  # noqa: E402
+from gateway.calibration import load_calibration  # noqa: E402
+from gateway.codec import load_dbc  # noqa: E402
+from gateway.config import build_config  # noqa: E402
+from gateway.outputs import decode_outputs  # noqa: E402
+from gateway.replay import replay_log  # noqa: E402
+from gateway.sim import generate_frames, make_scenario, write_log  # noqa: E402
+from gateway.sim.ecu import sensors_for  # noqa: E402
+
+CASES = {
+    "clean": {},
+    "offset+gain": {"FL.sincos.offset_sin": 0.08, "FL.sincos.gain_sin": 1.03},
+    "harmonic3": {"FL.sincos.harmonic3": 0.01},
+    "teeth": {"FL.encoder.pitch_error": 0.02, "FL.encoder.eccentricity": 0.003},
+    "latency4ms": {"FL.sincos_latency_s": 0.004},
+    "latency-2ms": {"FL.sincos_latency_s": -0.002},
+    "latency8ms": {"FL.sincos_latency_s": 0.008},
+}
+
+
+def truth_rmse(out_log, scenario, db):
+    c = decode_outputs(can.LogReader(str(out_log)), db)["FL"]
+    v = c["quality"] == 0
+    err = c["speed"][v] - scenario.wheels["FL"].at(c["t"][v] - 0.005)[1]
+    return float(np.sqrt(np.mean(err ** 2))), c
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--seed", type=int, default=5)
+    args = ap.parse_args()
+    db = load_dbc()
+    cfg = build_config(None, ("FL",))
+    sc = make_scenario("abs")
+    diag = db.get_message_by_name("WHEEL_DIAG_FL")
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name, fx in CASES.items():
+            log = tmp / f"{name}.log"
+            write_log(log, generate_frames(sc, sensors_for(cfg, fx), seed=args.seed))
+            t0 = time.perf_counter()
+            res = analyze(log, tmp / name, plots=False)
+            row = {"analyze_s": time.perf_counter() - t0, "effects": fx}
+            for sensor in ("sincos", "encoder"):
+                e = res["wheels"]["FL"][sensor]
+                row[sensor] = {"found": {x["name"]: x["summary"] for x in e["effects"]},
+                               "before": e["error_before"], "after": e["error_after"],
+                               "fit_mode": e.get("fit_mode"), "motion_ratio": e.get("motion_ratio"),
+                               "shared": e.get("common_with_other_sensor")}
+            bs = res["between_sensors"].get("FL", {})
+            d = bs.get("relative_delay")
+            if d:
+                row["relative_delay"] = {"lag_ms": 1e3 * d["params"]["sincos_lag_s"],
+                                         "sigma_ms": 1e3 * d["uncertainty"]["sincos_lag_s"],
+                                         "added": d["eligible"], "rms_before": d["heldout_rms_before"],
+                                         "rms_after": d["heldout_rms_after"]}
+            cal_path = tmp / name / "calibration.toml"
+            cal = load_calibration(cal_path)
+            if cal:
+                r = {}
+                for label, c in (("without", None), ("with", cal)):
+                    o = tmp / f"{name}_{label}.log"
+                    replay_log(log, o, cfg, calibration=c, streaming=True)
+                    rmse, _ = truth_rmse(o, sc, db)
+                    codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(o))
+                             if m.arbitration_id == diag.frame_id]
+                    r[label] = {"speed_rmse_vs_truth": rmse, "disagreement_diag_frames": sum(x == 9 for x in codes),
+                                "diag_frames": len(codes)}
+                row["replay"] = r
+            out[name] = row
+            print(f"{name:12s} Sin-Cos {list(row['sincos']['found']) or '-'} "
+                  f"radius {row['sincos']['before']['radius_rms']:.4f} -> {row['sincos']['after']['radius_rms']:.4f} V"
+                  f"; tone wheel {list(row['encoder']['found']) or '-'} angle "
+                  f"{1e3 * row['encoder']['before']['angle_rms']:.2f} -> {1e3 * row['encoder']['after']['angle_rms']:.2f}"
+                  f" mrad; lag {row.get('relative_delay', {}).get('lag_ms', float('nan')):+.2f} ms"
+                  f"{' added' if row.get('relative_delay', {}).get('added') else ''}"
+                  + (f"; replay truth RMSE {row['replay']['without']['speed_rmse_vs_truth']:.3f} -> "
+                     f"{row['replay']['with']['speed_rmse_vs_truth']:.3f} rad/s, fault-9 DIAG frames "
+                     f"{row['replay']['without']['disagreement_diag_frames']} -> "
+                     f"{row['replay']['with']['disagreement_diag_frames']}" if "replay" in row else ""))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""Receive errors through python-can's asyncio reader (the loop's exception handler, the known trap):
+a link going down (ENETDOWN) must not stop the daemon - the socket delivers again when the link is up -
+while an interface that is gone (ENODEV) makes it exit with the bus-failure code for systemd to restart.
+The bus is a real file descriptor (a socketpair) so the Notifier takes the same add_reader path as
+SocketCAN; the vcan group checks the real interface."""
+import asyncio
+import errno
+import socket
+
+import can
+import pytest
+
+from gateway.config import GatewayConfig, WheelSpec
+from gateway.core import GatewayCore
+from gateway.daemon import EXIT_BUS_FAILURE, serve
+
+
+class SocketPairBus(can.BusABC):
+    """Each byte written to the other end is one event: b"f" a frame, b"d" ENETDOWN, b"g" ENODEV."""
+
+    def __init__(self):
+        self._a, self.peer = socket.socketpair()
+        self._a.setblocking(False)
+        self.sent = []
+        super().__init__(channel="pair")
+
+    def fileno(self):
+        return self._a.fileno()
+
+    def _recv_internal(self, timeout):
+        try:
+            b = self._a.recv(1)
+        except BlockingIOError:
+            return None, False
+        if b == b"d":
+            raise can.CanOperationError("Error receiving: Network is down", error_code=errno.ENETDOWN)
+        if b == b"g":
+            raise can.CanOperationError("Error receiving: No such device", error_code=errno.ENODEV)
+        return can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False), False
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+    def shutdown(self):
+        self._a.close()
+        self.peer.close()
+        super().shutdown()
+
+
+@pytest.mark.parametrize("event,exits", [(b"d", False), (b"g", True)])
+async def test_link_down_is_survived_and_a_gone_interface_exits(event, exits):
+    bus = SocketPairBus()
+    core = GatewayCore(GatewayConfig(wheels={"FL": WheelSpec("FL")}))
+    stop = asyncio.Event()
+    task = asyncio.create_task(serve(core, bus, stop))
+    try:
+        await asyncio.sleep(0.2)
+        bus.peer.send(b"f")
+        await asyncio.sleep(0.1)
+        bus.peer.send(event)
+        await asyncio.sleep(0.3)
+        if exits:
+            assert task.done() and task.result() == EXIT_BUS_FAILURE
+            return
+        assert not task.done(), "the daemon stopped on a link-down receive error"
+        n = core.counters()["received"]
+        bus.peer.send(b"ff")                       # the link is back: frames flow again
+        await asyncio.sleep(0.2)
+        assert core.counters()["received"] == n + 2
+        stop.set()
+        assert await asyncio.wait_for(task, 5) == 0
+    finally:
+        if not task.done():
+            stop.set()
+            await asyncio.wait_for(task, 5)
+        bus.shutdown()
