@@ -37,6 +37,9 @@ CASES = {
     "latency4ms": {"FL.sincos_latency_s": 0.004},
     "latency-2ms": {"FL.sincos_latency_s": -0.002},
     "latency8ms": {"FL.sincos_latency_s": 0.008},
+    "teeth+latency4ms": {"FL.encoder.pitch_error": 0.02, "FL.encoder.eccentricity": 0.003, "FL.sincos_latency_s": 0.004},
+    "all": {"FL.sincos.offset_sin": 0.08, "FL.sincos.gain_sin": 1.03, "FL.encoder.pitch_error": 0.02,
+            "FL.encoder.eccentricity": 0.003, "FL.sincos_latency_s": 0.004},
 }
 
 

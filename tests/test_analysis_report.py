@@ -237,3 +237,21 @@ def test_tone_wheel_teeth_are_measured_against_the_sincos_motion_in_an_abs_stop(
     # the gateway counts edges from an arbitrary first tooth: compare at the best alignment
     miss = min(np.std((np.roll(truth, -k) - table)) for k in range(tw.ppr))
     assert miss < 0.1 * np.std(truth), (miss, np.std(truth))
+
+
+def test_everything_at_once_in_an_abs_stop(tmp_path):
+    """Sin-Cos offset and gains, tone-wheel pitch errors and eccentricity and a 4 ms latency of the Sin-Cos
+    ECU, in one braking log: each named on its sensor, the latency between them."""
+    cfg = build_config(None, ("FL",))
+    fx = {"FL.sincos.offset_sin": 0.08, "FL.sincos.gain_sin": 1.03, "FL.encoder.pitch_error": 0.02,
+          "FL.encoder.eccentricity": 0.003, "FL.sincos_latency_s": 0.004}
+    p = tmp_path / "abs_all.log"
+    write_log(p, generate_frames(make_scenario("abs"), sensors_for(cfg, fx), seed=5))
+    res = analyze(p, tmp_path / "rep", plots=False)
+    sc, enc = res["wheels"]["FL"]["sincos"], res["wheels"]["FL"]["encoder"]
+    assert {e["name"] for e in sc["effects"]} == {"sincos_offset", "sincos_gain"}
+    assert {e["name"] for e in enc["effects"]} == {"tonewheel_tooth_pitch", "tonewheel_eccentricity"}
+    assert sc["error_after"]["radius_rms"] < sc["error_before"]["radius_rms"] / 3
+    assert enc["error_after"]["angle_rms"] < enc["error_before"]["angle_rms"] / 3
+    d = res["between_sensors"]["FL"]["relative_delay"]
+    assert d["eligible"] and abs(d["params"]["sincos_lag_s"] - 0.004) < 3e-4

@@ -172,18 +172,19 @@ class SensorAnalysis:
 class _PiecewiseAngle:
     """Angle splines on disjoint time spans: ``(t, nu)`` -> value, NaN outside; ``span(t)`` -> index or -1."""
 
-    def __init__(self, parts):
+    def __init__(self, parts, shift=0.0):
         self.parts = parts
+        self.shift = float(shift)   # s: evaluated at t + shift (the Sin-Cos sensor lagging by ``shift``)
 
     def span(self, t):
-        t = np.asarray(t, float)
+        t = np.asarray(t, float) + self.shift
         out = np.full(len(t), -1)
         for i, (t0, t1, _) in enumerate(self.parts):
             out[(t >= t0) & (t <= t1)] = i
         return out
 
     def __call__(self, t, nu=0):
-        t = np.asarray(t, float)
+        t = np.asarray(t, float) + self.shift
         out = np.full(len(t), np.nan)
         for t0, t1, spl in self.parts:
             m = (t >= t0) & (t <= t1)
@@ -356,6 +357,9 @@ class SinCosAnalysis(SensorAnalysis):
     #: the tone-wheel analysis of the same wheel (set by the caller): a motion reference that shares none of
     #: the Sin-Cos channel errors, used to confirm radius-only fits in motion-limited logs
     partner = None
+    #: s, the Sin-Cos sensor's delay behind the partner (an ECU latency, ``pair.relative_delay``): the partner's
+    #: angle is compared at t - partner_shift
+    partner_shift = 0.0
 
     def _partner_edges(self):
         """The partner's edge instants on the bus clock and its nominal mechanical angle, signed like the
@@ -387,11 +391,12 @@ class SinCosAnalysis(SensorAnalysis):
         (slope, off), x0 = self._sc_bus_map
         return off + slope * (t_ecu - x0)
 
-    def angle_on_bus(self, effects, fit):
+    def angle_on_bus(self, effects, fit, lag=0.0):
         """The corrected electrical angle / periods (mechanical, rad) as a smooth function of bus time, one
         least-squares spline per contiguous segment with knots every 5 ms (follows ABS cycling; a fit to the
         Sin-Cos data only, so it carries none of the tone wheel's errors) - the tone wheel's motion reference
-        in a motion-limited log. Signed so that it increases; None when the wheel reverses or too short."""
+        in a motion-limited log. Signed so that it increases; None when the wheel reverses or too short.
+        ``lag``: the Sin-Cos speed's delay behind the tone wheel's (``pair.relative_delay``), undone."""
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         s, c = corr.apply_arrays(self.s, self.c, self.stream.segment)
@@ -412,7 +417,7 @@ class SinCosAnalysis(SensorAnalysis):
             t = tb[lo:hi]
             knots = np.arange(0.005, t[-1] - t[0] - 0.0025, 0.005)
             parts.append((t[0], t[-1], fit_spline(t - t[0], sign * phi, knots)))
-        return _PiecewiseAngle(parts) if parts else None
+        return _PiecewiseAngle(parts, lag) if parts else None
 
     def _partner_spline(self):
         """Interpolating cubic of the tone wheel's angle over its edges (bus clock) and the edge times."""
@@ -434,7 +439,7 @@ class SinCosAnalysis(SensorAnalysis):
         """Sin-Cos angle (mechanical) minus the tone wheel's, smooth part removed: the Sin-Cos channel errors
         (plus the tone wheel's own tooth errors), without the wheel's motion. None where edges are sparse."""
         spl_e, te = self._partner_spline()
-        tb = self._bus_time(t_ecu)
+        tb = self._bus_time(t_ecu) - self.partner_shift
         k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
         ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)   # cubic between edges: < 2 mrad in ABS
         if ok.sum() < 200:

@@ -158,14 +158,9 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
         blk = np.clip(np.searchsorted(edges, te, side="right") - 1, 0, len(edges) - 2)
         held = blk % 2 == 1
         out[label] = {"speed_rms": rms((ve - vi)[held]), "speed_mean": float(np.nanmean((ve - vi)[held]))}
-    parts = {}
-    for part in ("train", "test"):
-        ts, vs = _sensor_speed(sc, sc_sel, True, part)
-        te, ve = _sensor_speed(enc, enc_sel, True, part)
-        if len(ts) < 10 or len(te) < 10:
-            return out
-        o, oe = np.argsort(ts), np.argsort(te)
-        parts[part] = (te[oe], ve[oe], ts[o], vs[o])
+    parts = _pair_parts(sc, sc_sel, enc, enc_sel)
+    if parts is None:
+        return out
     delay = relative_delay(parts["train"], parts["test"])
     if delay is not None:
         out["relative_delay"] = delay
@@ -176,6 +171,48 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
 class _Sel:
     def __init__(self, active, fit_train):
         self.active, self.fit_train = active, fit_train
+
+
+def _pair_parts(sc, sc_sel, enc, enc_sel, enc_calibrated=True):
+    parts = {}
+    for part in ("train", "test"):
+        ts, vs = _sensor_speed(sc, sc_sel, True, part)
+        te, ve = _sensor_speed(enc, enc_sel, enc_calibrated, part)
+        if len(ts) < 10 or len(te) < 10:
+            return None
+        o, oe = np.argsort(ts), np.argsort(te)
+        parts[part] = (te[oe], ve[oe], ts[o], vs[o])
+    return parts
+
+
+def _refine_lag_on_angles(enc, lag0, half_width=5e-4, step=5e-5) -> float:
+    """The shift of the Sin-Cos motion that best explains the tone wheel's edges (nominal model, training
+    blocks): the raw angles' latency, without the two estimators' own timing that the speed-based lag
+    carries (0.04-0.25 ms on clean data; at ABS speed changes 0.07 ms is 1 mrad of edge angle)."""
+    pa = enc.partner_angle
+    grid = lag0 + np.arange(-half_width, half_width + step / 2, step)
+    cost = []
+    for L in grid:
+        pa.shift = float(L)
+        enc.__dict__.pop("_partner_ref", None)
+        cost.append(enc.fit_signal([], "train").nuisance["rms"])
+    cost = np.array(cost)
+    i = int(np.argmin(cost))
+    best = float(grid[i])
+    if 0 < i < len(grid) - 1 and cost[i - 1] - 2 * cost[i] + cost[i + 1] > 0:
+        a, b, c = cost[i - 1], cost[i], cost[i + 1]
+        best += 0.5 * step * (a - c) / (a - 2 * b + c)
+    pa.shift = best
+    enc.__dict__.pop("_partner_ref", None)
+    return best
+
+
+def _nominal_lag(sc, sc_sel, enc) -> float:
+    """The sensors' relative delay from the calibrated Sin-Cos and the nominal tone-wheel speeds (before the
+    tone wheel is analysed against the Sin-Cos motion, which must not carry the latency); 0 unless found."""
+    parts = _pair_parts(sc, sc_sel, enc, _Sel([], None), enc_calibrated=False)
+    d = relative_delay(parts["train"], parts["test"]) if parts else None
+    return float(d["params"]["sincos_lag_s"]) if d is not None and d["eligible"] else 0.0
 
 
 def _disagreement(sc, sc_sel, enc, enc_sel):
@@ -319,14 +356,25 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                 built[kind] = an
             if "sincos" in built and "encoder" in built:
                 built["sincos"].partner = built["encoder"]   # a motion reference free of Sin-Cos errors
+                if built["sincos"].motion_limited:
+                    # an ECU latency would leave speed x latency in the comparison of the two angles
+                    none = _Sel([], None)
+                    parts = _pair_parts(built["sincos"], none, built["encoder"], none, enc_calibrated=False)
+                    d = relative_delay(parts["train"], parts["test"]) if parts else None
+                    if d is not None and d["eligible"]:
+                        built["sincos"].partner_shift = float(d["params"]["sincos_lag_s"])
             for kind, an in built.items():
                 if kind == "encoder" and "sincos" in built and built["sincos"].motion_limited:
                     # ABS cycling swamps the one-revolution reference: measure the teeth against the
                     # calibrated Sin-Cos motion instead
                     sc_sel = selections[(w, "sincos")]
-                    an.partner_angle = built["sincos"].angle_on_bus(sc_sel.active, sc_sel.fit_train)
+                    lag = _nominal_lag(built["sincos"], sc_sel, an)
+                    an.partner_angle = built["sincos"].angle_on_bus(sc_sel.active, sc_sel.fit_train, lag)
+                    if an.partner_angle is not None and lag:    # a latency was found: refine it on the angles
+                        lag = _refine_lag_on_angles(an, lag)
                     if an.partner_angle is not None:
-                        say(f"{w} encoder: motion-limited log, teeth measured against the Sin-Cos motion")
+                        say(f"{w} encoder: motion-limited log, teeth measured against the Sin-Cos motion"
+                            f" (shifted by the sensors' relative delay {lag * 1e3:+.2f} ms)")
                 say(f"{w} {kind}: selecting effects")
                 analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=say)
             vetoed = []
