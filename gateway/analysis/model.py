@@ -430,7 +430,7 @@ class SinCosAnalysis(SensorAnalysis):
     def _speed_error_vs_partner(self, t_ecu, speed, partner):
         """Estimator speed (mechanical, at ECU instants) minus the tone wheel's, where its edges are dense."""
         spl, te = partner
-        tb = self._bus_time(np.asarray(t_ecu, float))
+        tb = self._bus_time(np.asarray(t_ecu, float)) - self.partner_shift   # the instant it describes
         k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
         ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)
         return np.asarray(speed)[ok] - spl(tb[ok], 1)
