@@ -49,6 +49,9 @@ class Effect:
     name = ""
     #: further residual channels on which the effect must ALSO earn held-out gain (its other signature)
     also_on: tuple[str, ...] = ()
+    #: residual channels the effect must NOT make clearly worse on held-out time (its correction would then
+    #: be wrong however much it gains elsewhere)
+    not_worse_on: tuple[str, ...] = ()
     #: what happens with it when found (report column)
     action = "corrected in calibration.toml"
     sensor = ""
@@ -99,6 +102,9 @@ class SinCosEffect(Effect):
     # every channel imperfection distorts the circle the samples lie on: it must also reduce the radius
     # residual, which true wheel motion (an angle-only ripple) never shows
     also_on = ("radius",)
+    # ... and must not make the angle worse: an amplitude that varies with the angle distorts the radius like
+    # an offset does, but "correcting" it as one puts a once-per-period error into the angle (the speed)
+    not_worse_on = ("angle",)
 
     def calibration(self, params, analysis):
         return {k: float(params[k]) for k in self.params}

@@ -553,6 +553,15 @@ class SinCosAnalysis(SensorAnalysis):
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         out = []
+        if channel == "angle":
+            # the corrected angle against its own zero-phase reference (what the speed is computed from)
+            k = _stride(self.pieces(part))
+            ks = self._spline_stride(k)
+            for p in self.pieces(part):
+                spl, t, _, _, phi = self._reference(p, corr, ks)
+                a = (phi - spl(t))[::k]
+                out.append(a - a.mean())
+            return np.concatenate(out) if out else np.zeros(0)
         if channel == "radius" or (channel == "signal" and self.motion_limited):
             # distance from the circle: needs no motion reference at all (in a motion-limited log the signal
             # channel too: its tangential part is the wheel's motion, not the sensor's)

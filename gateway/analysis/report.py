@@ -321,6 +321,9 @@ def write_markdown(out: Path, result, plots_by_key, specs):
         L.append(f"{w}: disagreement of the two sensors (tone wheel minus Sin-Cos, held-out): "
                  f"{_f(bs['error_before']['speed_rms'])} rad/s RMS nominal, {_f(bs['error_after']['speed_rms'])} "
                  f"rad/s calibrated (mean {_f(bs['error_before']['speed_mean'])} -> {_f(bs['error_after']['speed_mean'])}).")
+        if bs.get("configuration"):
+            L.append("")
+            L.append(f"**Configuration error:** {bs['configuration']}.")
         d = bs.get("relative_delay")
         if d is not None and d["eligible"]:
             L.append("")

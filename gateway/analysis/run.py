@@ -100,6 +100,17 @@ def _entry(an, sel, log_name=""):
             "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra, inp
 
 
+def _tangential_excess(an, entry, inp):
+    """Angle noise beyond what the radius shows (noise is isotropic), as an equivalent sampling jitter."""
+    R = float(entry["error_after"].get("radius_rms", math.nan))
+    T = an.motion_ratio * R
+    excess_rad = math.sqrt(max(T * T - R * R, 0.0)) / max(an.amplitude0, 1e-9)
+    w = np.abs(np.asarray(inp.get("speed", []), float)) * an.periods
+    omega_e = float(np.sqrt(np.mean(w ** 2))) if len(w) else math.nan
+    jitter = excess_rad / omega_e if omega_e > 0 else math.nan
+    return {"angle_excess_rad": excess_rad, "omega_e": omega_e, "jitter_us": jitter * 1e6}
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -158,6 +169,21 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
         blk = np.clip(np.searchsorted(edges, te, side="right") - 1, 0, len(edges) - 2)
         held = blk % 2 == 1
         out[label] = {"speed_rms": rms((ve - vi)[held]), "speed_mean": float(np.nanmean((ve - vi)[held]))}
+    # a speed ratio far from 1 is a configuration error (periods or ppr), not a sensor effect
+    ts, vs = _sensor_speed(sc, sc_sel, True, "all")
+    te, ve = _sensor_speed(enc, enc_sel, True, "all")
+    if len(ts) > 10 and len(te) > 10:
+        o = np.argsort(ts)
+        vi = np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan)
+        moving = np.isfinite(vi) & (ve > 2.0)
+        if moving.sum() > 20:
+            r = float(np.median(vi[moving] / ve[moving]))
+            out["speed_ratio"] = r
+            if abs(r - 1.0) > 0.05:
+                out["configuration"] = (
+                    f"the Sin-Cos speed is {r:.3f} x the tone wheel's: a configuration error, not a sensor "
+                    f"effect - periods = {sc.periods} and ppr = {enc.ppr} cannot both be right (periods = "
+                    f"{sc.periods * r:.2f} or ppr = {enc.ppr / r:.1f} would agree; set them with --wheel)")
     parts = _pair_parts(sc, sc_sel, enc, enc_sel)
     if parts is None:
         return out
@@ -396,6 +422,21 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                     continue
                 an, sel = analyses[(w, kind)], selections[(w, kind)]
                 entry, spectra, _ = entries[kind]
+                if kind == "sincos" and common is not None and entry.get("fit_mode") == "radius" \
+                        and abs(common["correlation"]) < 0.3:
+                    # tangential excess the tone wheel does not share: not wheel motion but angle noise
+                    jit = _tangential_excess(an, entry, entries["sincos"][2])
+                    entry["timing_noise"] = jit
+                    entry["fit_note"] = entry["fit_note"].replace(
+                        "i.e. the wheel's motion changes faster than the one-period reference follows (ABS "
+                        "cycling)", "not shared by the tone wheel (correlation "
+                        f"{common['correlation']:+.2f}), so it is not the wheel's motion but noise on the "
+                        f"angle: sample-timing jitter of about {jit['jitter_us']:.0f} us RMS at the log's "
+                        f"{jit['omega_e']:.0f} rad/s electrical (or angle noise the model lacks)").replace(
+                        "is dominated by the motion it misses", "is dominated by that noise")
+                    entry["findings"].append({"kind": "timing_noise", "channel": "angle", **jit})
+                    entry["unexplained"] = ("Structure remains that no catalogued effect explains: " +
+                                            describe(entry["findings"]) + ".")
                 if common is not None:
                     entry["common_with_other_sensor"] = common
                     if common["common"] and entry["findings"]:
@@ -420,6 +461,8 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                                       analyses[(w, "encoder")], selections[(w, "encoder")], edges)
                 if bs:
                     result["between_sensors"][w] = bs
+                    if bs.get("configuration"):
+                        say(f"{w}: CONFIGURATION: {bs['configuration']}")
         vd = _vehicle_from_gateway(inp, specs, analyses, selections)
     vctx = []
     if vd is not None:

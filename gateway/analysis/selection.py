@@ -14,7 +14,8 @@ effect is eligible when
 * its parameters differ from "absent" on the train fit: Wald chi-square above the
   0.9999 quantile for its number of parameters, and
 * it also gains on the channels in ``Effect.also_on`` (Sin-Cos effects: the radius
-  residual, which true wheel motion never shows).
+  residual, which true wheel motion never shows), and makes none in ``Effect.not_worse_on``
+  clearly worse (Sin-Cos effects: the angle - a correction that distorts the angle is wrong).
 
 The eligible effect with the largest gain is added; rounds continue until none
 is eligible. The search never adds an effect the held-out data do not support,
@@ -57,7 +58,7 @@ def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Se
     sel = Selection()
     cands = [c for c in candidates if c.applicable(analysis)]
     fit = analysis.fit([], "train")
-    extra = {ch for c in cands for ch in getattr(c, "also_on", ())}
+    extra = {ch for c in cands for ch in (*getattr(c, "also_on", ()), *getattr(c, "not_worse_on", ()))}
     current = {ch: analysis.residual([], fit, ch, "test") for ch in (*analysis.channels, *sorted(extra))}
     rnd = 0
     while True:
@@ -87,6 +88,12 @@ def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Se
                                       floor=getattr(analysis, "floors", {}).get(ch, 0.0))
                 ok = ok and g2 >= min_gain / 2 and z2 >= min_z
                 also += f" [{ch}: {g2:+.4f} z {z2:.1f}]"
+            for ch in getattr(c, "not_worse_on", ()):
+                g3, z3 = heldout_test(current[ch], analysis.residual(sel.active + [c], f, ch, "test"),
+                                      floor=getattr(analysis, "floors", {}).get(ch, 0.0))
+                if g3 < -min_gain and z3 <= -min_z:
+                    ok = False
+                    also += f" [{ch} worse: {g3:+.4f} z {z3:.1f}]"
             confirm = getattr(analysis, "confirms", None)
             if ok and confirm is not None:
                 # evidence outside the gain: e.g. a radius-only fit must also explain the angle (model.py)

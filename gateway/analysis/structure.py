@@ -140,6 +140,27 @@ def dependence(x, v, name, what, min_ratio=1.5, min_abs=0.0):
     return None
 
 
+OUTLIER_SIGMA = 8.0      # robust sigmas: Gaussian noise exceeds it once in 1e15 samples
+OUTLIER_MIN = 5
+
+
+def outliers(res):
+    """Impulsive samples (EMI, ADC glitches, a spurious edge): beyond OUTLIER_SIGMA robust sigmas (MAD)."""
+    res = np.asarray(res, float)
+    if len(res) < 1000:
+        return None
+    med = float(np.median(res))
+    sigma = 1.4826 * float(np.median(np.abs(res - med)))
+    if sigma <= 0:
+        return None
+    dev = np.abs(res - med) / sigma
+    n = int(np.sum(dev > OUTLIER_SIGMA))
+    if n < OUTLIER_MIN or n / len(res) < 1e-4:
+        return None
+    return {"kind": "outliers", "count": n, "fraction": n / len(res), "max_sigma": float(dev.max()),
+            "sigma": sigma}
+
+
 def lag1(res):
     res = np.asarray(res, float) - np.mean(res)
     d = float(res @ res)
@@ -150,8 +171,18 @@ def describe(findings, units_note="") -> str:
     parts = []
     for f in findings:
         if f["kind"] == "order_line":
-            parts.append(f"{f['channel']} residual has a line at {f['domain']} order {f['order']:g} "
+            P = f.get("periods", 1)
+            mech = f" = mechanical order {f['order'] * P:g}" if P > 1 and f["domain"] == "electrical" else ""
+            parts.append(f"{f['channel']} residual has a line at {f['domain']} order {f['order']:g}{mech} "
                          f"(amplitude {f['amplitude']:.3g} {f['unit']}, {f['snr']:.0f}x the noise floor)")
+        elif f["kind"] == "timing_noise":
+            parts.append(f"angle noise {f['angle_excess_rad']:.3g} rad RMS beyond what the radius shows, not shared "
+                         f"by the tone wheel: sample-timing jitter of about {f['jitter_us']:.0f} us RMS at "
+                         f"{f['omega_e']:.0f} rad/s electrical")
+        elif f["kind"] == "outliers":
+            parts.append(f"{f['channel']} residual has {f['count']} impulsive outliers ({f['fraction']:.2%} of the "
+                         f"samples, up to {f['max_sigma']:.0f} robust sigmas of {f['sigma']:.3g} {f['unit']}): EMI or "
+                         f"ADC/capture glitches, not a model effect")
         elif f["kind"] == "time_line":
             parts.append(f"{f['channel']} residual has a line at {f['freq']:.2f} Hz "
                          f"(amplitude {f['amplitude']:.3g} {f['unit']}, {f['snr']:.0f}x the local floor)")
@@ -172,12 +203,20 @@ def sensor_structure(inp, kind, periods=1, ppr=48, speed_rate=1000.0):
         if kind == "sincos" else [("angle", inp["res_angle"], "rad", 1e-4)]
     max_order = 8.0 if kind == "sincos" else float(min(ppr // 2, 24))
     domain = "electrical" if kind == "sincos" else "mechanical"
+    # with several electrical periods per revolution, the mechanical orders too (an eccentric magnet, a
+    # wobbling wheel modulate the Sin-Cos once per revolution: electrical order 1/P)
+    step = min(0.5, 1.0 / periods) if kind == "sincos" and periods > 1 else 0.5
     stats = {}
     for name, res, unit, min_amp in chans:
-        lines, spec = angle_lines(inp["angle"], res, max_order=max_order, min_amp=min_amp, unit=unit)
+        lines, spec = angle_lines(inp["angle"], res, max_order=max_order, min_amp=min_amp, unit=unit, step=step)
         for f in lines:
-            f.update(channel=name, domain=domain)
+            f.update(channel=name, domain=domain, periods=periods if kind == "sincos" else 1)
         findings += lines
+        if name == "radius" or kind == "encoder":
+            out = outliers(res)
+            if out:
+                out.update(channel=name, unit=unit)
+                findings.append(out)
         spectra[f"{name}_orders"] = spec
         fs = speed_rate
         if kind == "sincos":
