@@ -98,3 +98,22 @@ def test_a_wrong_periods_setting_is_called_a_configuration_error(tmp_path):
     bs = res["between_sensors"]["FL"]
     assert abs(bs["speed_ratio"] - 4.0) < 0.01 and "periods = 4.00" in bs["configuration"]
     assert "Configuration error" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_a_missing_tooth_shows_as_one_edge_fewer_per_revolution(tmp_path):
+    from gateway.sim.sensors import ToneWheel
+
+    @dataclass
+    class MissingTooth(ToneWheel):
+        def edge_angles(self, a, b):
+            e = super().edge_angles(a, b)
+            k = np.rint(e / (2 * np.pi / self.ppr)).astype(int)
+            return e[np.mod(k, self.ppr) != 0]
+
+    cfg = build_config(None, ("FL",))
+    sens = sensors_for(cfg)
+    sens["FL"].encoder = MissingTooth(ppr=48)
+    p = tmp_path / "miss.log"
+    write_log(p, generate_frames(make_scenario("constant", 6.0, speed=80.0), sens, seed=3))
+    bs = analyze(p, tmp_path / "rep", plots=False)["between_sensors"]["FL"]
+    assert abs(bs["speed_ratio"] - 48 / 47) < 0.003 and "ppr = 47.0" in bs["configuration"]

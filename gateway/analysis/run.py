@@ -177,13 +177,16 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
         vi = np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan)
         moving = np.isfinite(vi) & (ve > 2.0)
         if moving.sum() > 20:
-            r = float(np.median(vi[moving] / ve[moving]))
+            # ratio of the mean speeds = of the angles travelled (a median would miss a missing tooth, which
+            # shortens one interval in a revolution); both sensors see one wheel: 1 within the clocks' ppm
+            r = float(np.mean(vi[moving]) / np.mean(ve[moving]))
             out["speed_ratio"] = r
-            if abs(r - 1.0) > 0.05:
+            if abs(r - 1.0) > CONFIG_RATIO:
                 out["configuration"] = (
                     f"the Sin-Cos speed is {r:.3f} x the tone wheel's: a configuration error, not a sensor "
                     f"effect - periods = {sc.periods} and ppr = {enc.ppr} cannot both be right (periods = "
-                    f"{sc.periods * r:.2f} or ppr = {enc.ppr / r:.1f} would agree; set them with --wheel)")
+                    f"{sc.periods * r:.2f} or ppr = {enc.ppr / r:.1f} would agree; a missing or broken tooth "
+                    f"counts one edge fewer per revolution; set them with --wheel)")
     parts = _pair_parts(sc, sc_sel, enc, enc_sel)
     if parts is None:
         return out
@@ -192,6 +195,9 @@ def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
         out["relative_delay"] = delay
         out["effects"] = [delay] if delay["eligible"] else []
     return out
+
+
+CONFIG_RATIO = 0.015   # Sin-Cos / tone-wheel speed beyond 1 +- this: periods or ppr wrong (a tooth is 1/ppr)
 
 
 class _Sel:
