@@ -183,3 +183,74 @@ def test_map_errors_name_the_key(tmp_path):
     p.write_text('[wheels.FL]\nradius = 0.3\n')
     with pytest.raises(MapError, match=r"exactly one of speed or pulses"):
         load_map(p)
+
+
+PULSE_DBC = """VERSION ""
+NS_ :
+BS_:
+BU_: Vector__XXX
+BO_ 400 ABS1: 8 Vector__XXX
+    SG_ PULSES_FL : 0|8@1+ (1, 0) [0|255] "" Vector__XXX
+    SG_ PULSES_FR : 8|8@1+ (1, 0) [0|255] "" Vector__XXX
+    SG_ PULSES_RL : 16|8@1+ (1, 0) [0|255] "" Vector__XXX
+    SG_ PULSES_RR : 24|8@1+ (1, 0) [0|255] "" Vector__XXX
+BO_ 401 VEH: 8 Vector__XXX
+    SG_ VSPEED : 0|16@1+ (0.01, 0) [0|655.35] "km/h" Vector__XXX
+    SG_ YAW : 16|16@1- (0.01, 0) [-327.68|327.67] "deg/s" Vector__XXX
+"""
+PULSE_MAP = """dbc = "pulses.dbc"
+[wheels.FL]
+pulses = { message = "ABS1", signal = "PULSES_FL", wrap = 256, ppr = 48 }
+radius = 0.30
+[wheels.FR]
+pulses = { message = "ABS1", signal = "PULSES_FR", wrap = 256, ppr = 48 }
+radius = 0.30
+[wheels.RL]
+pulses = { message = "ABS1", signal = "PULSES_RL", wrap = 256, ppr = 48 }
+radius = 0.30
+[wheels.RR]
+pulses = { message = "ABS1", signal = "PULSES_RR", wrap = 256, ppr = 48 }
+radius = 0.30
+[vehicle]
+ref_speed = { message = "VEH", signal = "VSPEED", unit = "km/h" }
+yaw_rate = { message = "VEH", signal = "YAW", unit = "deg/s" }
+"""
+
+
+def test_a_foreign_log_with_wrapping_pulse_counters_and_km_per_h(tmp_path):
+    """Another vehicle's format: 8-bit tone-wheel pulse counters (wrapping every 256 pulses, several times a
+    second) instead of speeds, the reference in km/h and the yaw rate in deg/s. The analysis reads it
+    through the map, recovers the cornering track width and the rolling radius of the one wheel with
+    another tyre, and says which signal it used."""
+    dt, duration, r = 0.01, 60.0, 0.30
+    t = np.arange(0, duration, dt)
+    V = 18 + 8 * np.sin(2 * np.pi * t / 23.0)
+    yaw = 0.25 * np.sin(2 * np.pi * t / 11.0) * np.clip(12.0 / V, 0, 1)
+    db = cantools.database.load_string(PULSE_DBC, "dbc", strict=False)
+    abs1, veh = db.get_message_by_name("ABS1"), db.get_message_by_name("VEH")
+    counts = {}
+    for w in ("FL", "FR", "RL", "RR"):
+        v = (V - yaw * np.sign(Y[w]) * 0.75) * (1.02 if w == "RR" else 1.0)   # track 1.5 m; RR tyre 2 % larger
+        counts[w] = np.floor(np.cumsum(v / r * dt) * 48 / (2 * np.pi)).astype(int)
+    msgs = []
+    for i, ti in enumerate(t):
+        msgs.append(can.Message(timestamp=1_700_000_000 + ti, arbitration_id=400, is_extended_id=False,
+                                data=abs1.encode({f"PULSES_{w}": int(counts[w][i] % 256) for w in counts})))
+        msgs.append(can.Message(timestamp=1_700_000_000 + ti + 0.002, arbitration_id=401, is_extended_id=False,
+                                data=veh.encode({"VSPEED": float(V[i] * 3.6), "YAW": float(np.degrees(yaw[i]))})))
+    log = tmp_path / "pulses.log"
+    with can.Logger(str(log)) as wr:
+        for m in msgs:
+            m.channel = "can0"
+            wr.on_message_received(m)
+    (tmp_path / "pulses.dbc").write_text(PULSE_DBC)
+    (tmp_path / "pulses.toml").write_text(PULSE_MAP)
+    res = analyze(log, tmp_path / "report", map_file=tmp_path / "pulses.toml", plots=False)
+    assert set(res["wheels"]) == {"FL", "FR", "RL", "RR"}
+    names = {e["name"] for e in res["vehicle"]["wheel_speed_vs_ref"]["effects"]}
+    assert "rolling_radius" in names, names
+    rr = effect(res, "wheel_speed_vs_ref", "rolling_radius")
+    assert abs(rr["params"]["scale_RR"] - 0.02) < 0.003, rr["params"]
+    assert abs(rr["params"]["scale_FL"]) < 0.003
+    corner = effect(res, "wheel_speed_vs_ref", "cornering")
+    close(corner, "track_front", 1.5, rel=0.05)
