@@ -123,6 +123,20 @@ class SensorAnalysis:
         return [p for p in self._pieces if p.train == (part == "train")]
 
     # -------------------------------------------------------- timebase (ECU clock vs bus clock)
+    def bus_time(self, t_ecu):
+        """ECU time -> bus time by the straight line through (ECU time, arrival) of the whole record."""
+        if "_bus_map" not in self.__dict__:
+            x, y = self.tb_x, self.tb_y
+            self._bus_map = (np.polyfit(x - x[0], y, 1), x[0])
+        (slope, off), x0 = self._bus_map
+        return off + slope * (np.asarray(t_ecu, float) - x0)
+
+    @property
+    def bus_slope(self) -> float:
+        """d(bus time) / d(ECU time) of ``bus_time``."""
+        self.bus_time(0.0)
+        return float(self._bus_map[0][0])
+
     def _tb_pieces(self, part):
         return [p for p in self._tb if part == "all" or p.train == (part == "train")]
 
@@ -169,6 +183,17 @@ class SensorAnalysis:
 
 
 # ==================================================================== Sin-Cos
+def travel_direction(increments, threshold, min_windows=1) -> float:
+    """+1 / -1 when the angle travelled in every 20-sample window that moves (|travel| > ``threshold``)
+    goes the same way and at least ``min_windows`` do; 0 when the wheel reverses or hardly moves."""
+    w = np.add.reduceat(increments, np.arange(0, len(increments), 20))
+    moving = np.abs(w) > threshold
+    sign = float(np.sign(np.sum(w[moving])))
+    if sign == 0 or moving.sum() < min_windows or not np.all(np.sign(w[moving]) == sign):
+        return 0.0
+    return sign
+
+
 class _PiecewiseAngle:
     """Angle splines on disjoint time spans: ``(t, nu)`` -> value, NaN outside; ``span(t)`` -> index or -1."""
 
@@ -370,26 +395,16 @@ class SinCosAnalysis(SensorAnalysis):
             if en is not None and len(en.te) > 50 and len(self.s) > 50:
                 d = np.diff(np.arctan2(self.s, self.c))
                 d = (d + np.pi) % (2 * np.pi) - np.pi
-                w = np.add.reduceat(d, np.arange(0, len(d), 20))     # angle travelled per 20 ms
-                moving = np.abs(w) > 0.1                             # > 5 rad/s: above the noise, not locked
-                sign = np.sign(np.sum(w[moving]))
-                if sign != 0 and moving.sum() > 10 and np.all(np.sign(w[moving]) == sign):
-                    x, y = en.tb_x, en.tb_y
-                    slope, off = np.polyfit(x - x[0], y, 1)
-                    t = off + slope * (en.te - x[0])
+                # 0.1 rad per 20 ms = 5 rad/s: above the noise, not locked
+                sign = travel_direction(d, 0.1, min_windows=11)
+                if sign:
+                    t = en.bus_time(en.te)
                     o = np.argsort(t, kind="stable")
                     t, a = t[o], sign * en.ang_nom[o]
                     keep = np.concatenate(([True], np.diff(t) > 0))
                     out = (t[keep], a[keep])
             self._partner_cache = out
         return self._partner_cache
-
-    def _bus_time(self, t_ecu):
-        if "_sc_bus_map" not in self.__dict__:
-            x, y = self.tb_x, self.tb_y
-            self._sc_bus_map = (np.polyfit(x - x[0], y, 1), x[0])
-        (slope, off), x0 = self._sc_bus_map
-        return off + slope * (t_ecu - x0)
 
     def angle_on_bus(self, effects, fit, lag=0.0):
         """The corrected electrical angle / periods (mechanical, rad) as a smooth function of bus time, one
@@ -400,7 +415,7 @@ class SinCosAnalysis(SensorAnalysis):
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         s, c = corr.apply_arrays(self.s, self.c, self.stream.segment)
-        tb = self._bus_time(self.t_ecu)
+        tb = self.bus_time(self.t_ecu)
         seg = self.stream.segment
         cuts = np.flatnonzero(np.diff(seg) != 0) + 1
         parts, sign = [], 0.0
@@ -408,10 +423,8 @@ class SinCosAnalysis(SensorAnalysis):
             if hi - lo < 50:
                 continue
             phi = np.unwrap(np.arctan2(s[lo:hi], c[lo:hi])) / self.periods
-            w = np.add.reduceat(np.diff(phi), np.arange(0, hi - lo - 1, 20))
-            moving = np.abs(w) > 0.1 / self.periods
-            sg = np.sign(np.sum(w[moving]))
-            if sg == 0 or not np.all(np.sign(w[moving]) == sg) or (sign and sg != sign):
+            sg = travel_direction(np.diff(phi), 0.1 / self.periods)
+            if sg == 0 or (sign and sg != sign):
                 return None                      # reversing: a tone wheel cannot follow it
             sign = sg
             t = tb[lo:hi]
@@ -430,7 +443,7 @@ class SinCosAnalysis(SensorAnalysis):
     def _speed_error_vs_partner(self, t_ecu, speed, partner):
         """Estimator speed (mechanical, at ECU instants) minus the tone wheel's, where its edges are dense."""
         spl, te = partner
-        tb = self._bus_time(np.asarray(t_ecu, float)) - self.partner_shift   # the instant it describes
+        tb = self.bus_time(t_ecu) - self.partner_shift   # the instant it describes
         k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
         ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)
         return np.asarray(speed)[ok] - spl(tb[ok], 1)
@@ -439,7 +452,7 @@ class SinCosAnalysis(SensorAnalysis):
         """Sin-Cos angle (mechanical) minus the tone wheel's, smooth part removed: the Sin-Cos channel errors
         (plus the tone wheel's own tooth errors), without the wheel's motion. None where edges are sparse."""
         spl_e, te = self._partner_spline()
-        tb = self._bus_time(t_ecu) - self.partner_shift
+        tb = self.bus_time(t_ecu) - self.partner_shift
         k = np.clip(np.searchsorted(te, tb), 1, len(te) - 1)
         ok = (tb > te[0]) & (tb < te[-1]) & (te[k] - te[k - 1] < 0.01)   # cubic between edges: < 2 mrad in ABS
         if ok.sum() < 200:
@@ -657,13 +670,11 @@ class SinCosAnalysis(SensorAnalysis):
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         ppm = fit.params.get("clock_ppm", 0.0) if (fit is not None and _clock_effect(effects, self.kind)) else 0.0
-        x, y = self.tb_x, self.tb_y
-        slope, off = np.polyfit(x - x[0], y, 1)
         ts, vs = [], []
         for p in self.pieces("all"):
             spl, t, _, _, _ = self._reference(p, corr)
             tt = t[::10]
-            ts.append(off + slope * (tt - x[0]))
+            ts.append(self.bus_time(tt))
             vs.append(np.abs(spl(tt, 1)) / self.periods * (1 + ppm * 1e-6))
         if not ts:
             return np.zeros(0), np.zeros(0)
@@ -756,13 +767,6 @@ class EncoderAnalysis(SensorAnalysis):
     #: against it instead of against a one-revolution spline that ABS cycling swamps
     partner_angle = None
 
-    def _to_bus(self, t_ecu):
-        if "_bus_map" not in self.__dict__:
-            x, y = self.tb_x, self.tb_y
-            self._bus_map = (np.polyfit(x - x[0], y, 1), x[0])
-        (slope, off), x0 = self._bus_map
-        return off + slope * (np.asarray(t_ecu, float) - x0), slope
-
     def _partner_on(self, p):
         """(theta(t_ecu, nu) of the Sin-Cos reference, None) for a piece wholly inside one Sin-Cos span."""
         pa = self.partner_angle
@@ -771,12 +775,12 @@ class EncoderAnalysis(SensorAnalysis):
         key = (int(p.sel[0]), len(p.sel))
         cache = self.__dict__.setdefault("_partner_ref", {})
         if key not in cache:
-            tb, slope = self._to_bus(self.te[p.sel])
+            tb, slope = self.bus_time(self.te[p.sel]), self.bus_slope
             spans = pa.span(tb)
             cache[key] = None
             if spans[0] >= 0 and np.all(spans == spans[0]):
                 def theta(t, nu=0, pa=pa, slope=slope):
-                    v = pa(self._to_bus(t)[0], nu)
+                    v = pa(self.bus_time(t), nu)
                     return v * slope ** nu       # d/dt_ecu = d/dt_bus * dt_bus/dt_ecu
                 cache[key] = theta
         return cache[key]
@@ -848,14 +852,12 @@ class EncoderAnalysis(SensorAnalysis):
 
     def reference_speed(self, effects, fit):
         ppm = fit.params.get("clock_ppm", 0.0) if (fit is not None and _clock_effect(effects, self.kind)) else 0.0
-        x, y = self.tb_x, self.tb_y
-        slope, off = np.polyfit(x - x[0], y, 1)
         ts, vs = [], []
         for p in self.pieces("all"):
             yv = self.ang_nom[p.sel] + self.error_of(effects, fit, self.tooth[p.sel])
             spl, t = self._ref(p, yv)
             tt = np.linspace(t[0], t[-1], max(2, int((t[-1] - t[0]) * 200)))
-            ts.append(off + slope * (tt - x[0]))
+            ts.append(self.bus_time(tt))
             vs.append(np.abs(spl(tt, 1)) * (1 + ppm * 1e-6))
         if not ts:
             return np.zeros(0), np.zeros(0)

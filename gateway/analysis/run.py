@@ -130,8 +130,6 @@ def _sensor_speed(an, sel, calibrated: bool, part="test"):
     eff = final if calibrated else []
     fit = ft if calibrated else None
     ppm = fit.params.get("clock_ppm", 0.0) if (fit is not None and "clock_ppm" in fit.params) else 0.0
-    x, y = an.tb_x, an.tb_y
-    slope, off = np.polyfit(x - x[0], y, 1)
     if isinstance(an, SinCosAnalysis):
         corr = an.correction([e for e in eff if e.sensor == "sincos"], fit, ppm)
         ts, vs = [], []
@@ -154,7 +152,7 @@ def _sensor_speed(an, sel, calibrated: bool, part="test"):
             ok &= (blk % 2 == 1) if part == "test" else (blk % 2 == 0)
         t = b["t"][ok] * (1 + ppm * 1e-6)
         v = b["speed"][ok]
-    return off + slope * (t - x[0]), v
+    return an.bus_time(t), v
 
 
 def _between_sensors(sc, sc_sel, enc, enc_sel, edges):
