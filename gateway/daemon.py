@@ -253,8 +253,9 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
         loop.set_exception_handler(previous_handler)
         c = core.counters()
         log.info("stopped: received %d, accepted %d, rejected %s, lost %d, sent %d, tx dropped %d, "
-                 "internal errors %d", c["received"], c["accepted"], c["rejected"] or "{}",
-                 c["lost_input_frames"], send.sent, send.dropped, state["internal_errors"])
+                 "internal errors %d, link-down receive errors %d", c["received"], c["accepted"],
+                 c["rejected"] or "{}", c["lost_input_frames"], send.sent, send.dropped, state["internal_errors"],
+                 state["link_down_errors"])
     return code
 
 
