@@ -89,25 +89,30 @@ def open_bus(config: GatewayConfig, **kwargs) -> can.BusABC:
 
 
 class Sender:
-    """Sends without ever blocking the loop; a full transmit queue drops the frame and counts it."""
+    """Sends without ever blocking the loop; a refused frame (transmit queue full, link down) is dropped and
+    counted. The first refusal after a frame went out is logged with its cause, then every 1000th."""
 
     def __init__(self, bus: can.BusABC, recorder=None):
         self.bus = bus
         self.recorder = recorder
         self.sent = 0
         self.dropped = 0
+        self._streak = 0
 
     def __call__(self, msgs) -> None:
         for m in msgs:
             try:
                 self.bus.send(m, timeout=0)
                 self.sent += 1
+                self._streak = 0
                 if self.recorder is not None:
                     self.recorder(m)
             except can.CanError as exc:
                 self.dropped += 1
-                if self.dropped == 1 or self.dropped % 1000 == 0:
-                    log.warning("transmit queue full, %d frames dropped (%s)", self.dropped, exc)
+                self._streak += 1
+                if self._streak == 1 or self.dropped % 1000 == 0:
+                    cause = "link down" if is_link_down(exc) else "transmit queue full"
+                    log.warning("transmit refused (%s), %d frames dropped so far (%s)", cause, self.dropped, exc)
 
 
 async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, recorder=None,

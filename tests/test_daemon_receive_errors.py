@@ -74,3 +74,32 @@ async def test_link_down_is_survived_and_a_gone_interface_exits(event, exits):
             stop.set()
             await asyncio.wait_for(task, 5)
         bus.shutdown()
+
+
+def test_refused_sends_are_counted_and_logged_with_their_cause(caplog):
+    from gateway.daemon import Sender
+
+    class Refusing(can.BusABC):
+        def __init__(self):
+            self.errors = []
+            super().__init__(channel="x")
+
+        def send(self, msg, timeout=None):
+            if self.errors:
+                raise self.errors.pop(0)
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    bus = Refusing()
+    send = Sender(bus)
+    msg = can.Message(arbitration_id=0x94, data=bytes(8), is_extended_id=False)
+    bus.errors = [can.CanOperationError("Failed to transmit: Network is down", error_code=errno.ENETDOWN)] * 2
+    caplog.set_level("WARNING", logger="gateway.daemon")
+    send([msg, msg, msg])                   # two refused (one streak: logged once), one sent
+    bus.errors = [can.CanOperationError("Failed to transmit: No buffer space", error_code=errno.ENOBUFS)]
+    send([msg])                             # a new streak: logged again, with its own cause
+    assert (send.sent, send.dropped) == (1, 3)
+    lines = [r.getMessage() for r in caplog.records if "transmit refused" in r.getMessage()]
+    assert len(lines) == 2 and "(link down)" in lines[0] and "(transmit queue full)" in lines[1]
+    bus.shutdown()

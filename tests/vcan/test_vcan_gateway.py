@@ -401,7 +401,10 @@ def test_interface_down_and_up_resumes_by_itself_and_gone_exits(rig, vcan_channe
     vcan_report(f"link down 0.5 s, up: first valid output {1000 * resumed:.0f} ms of input time after the inputs "
                 f"flowed again ({1000 * (valid[0] - rin[0].timestamp):.0f} ms after the first frame); ECU: {out.strip()}")
     assert resumed < 1.0
-    assert "interface vcan0 is down" in rig.log_text() or f"interface {vcan_channel} is down" in rig.log_text()
+    # the loss is reported: by the interface watch (polled every 0.2 s, which a loop working off a backlog
+    # can miss in a 0.5 s window), or by the receive or transmit that met the downed link
+    text = rig.log_text()
+    assert f"interface {vcan_channel} is down" in text or "link down" in text, text[-2000:]
     # now the interface disappears and comes back with a new index
     gone_at = time.monotonic()
     subprocess.run(["ip", "link", "del", vcan_channel], check=True)
