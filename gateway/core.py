@@ -173,6 +173,16 @@ class GatewayCore:
         out += self._due(t, None)
         return out
 
+    def on_frames(self, msgs) -> list[can.Message]:
+        """A batch of received frames in arrival order (a drain of the socket, a chunk of a log): the outputs
+        are exactly those of ``on_time(m.timestamp)`` + ``on_message(m)`` frame by frame, so a batch's size
+        never changes a decision (the engine's chunk invariance)."""
+        out: list[can.Message] = []
+        for m in msgs:
+            out += self.on_time(m.timestamp)
+            out += self.on_message(m)
+        return out
+
     def on_time(self, now: float) -> list[can.Message]:
         if self.start is None or not math.isfinite(now):
             return []

@@ -37,9 +37,7 @@ def read_log(path: str | Path):
 def replay_frames(core: GatewayCore, frames, sink) -> None:
     """Feed frames (time-ordered) through the core; every output frame goes to ``sink(msg)``."""
     for msg in frames:
-        for out in core.on_time(msg.timestamp):
-            sink(out)
-        for out in core.on_message(msg):
+        for out in core.on_frames((msg,)):
             sink(out)
 
 
