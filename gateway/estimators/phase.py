@@ -62,49 +62,123 @@ import math
 
 import numpy as np
 
-from .base import Estimate, SinCosEstimator
 from .bounds import polyfit_kernel
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_FIT
+from .sincos_wrapper import KernelSinCos, njit
 
 TWO_PI = 2.0 * math.pi
 
 
+@njit
+def remainder_2pi(x):
+    """``math.remainder(x, 2 pi)`` (IEEE remainder, nearest multiple, ties to even), exactly: numba has
+    neither math.remainder nor math.fmod. fmod is exact, and each correction is an exact subtraction
+    (Sterbenz: the operands are within a factor 2 of each other)."""
+    y = TWO_PI
+    r = np.fmod(x, 2.0 * y)      # x = 2y k + r, |r| < 2y
+    if r > y:
+        r -= 2.0 * y
+    elif r < -y:
+        r += 2.0 * y
+    if r > 0.5 * y:              # quotient 2k + 1 is nearer; at exactly y/2 the even 2k wins
+        r -= y
+    elif r < -0.5 * y:
+        r += y
+    return r
+
+
+# ---------------------------------------------------------------- speed-aided unwrapping
+# Tracker state inside a kernel's arrays, at float base fb and integer base ib (phase-fit and phase-kf
+# embed one each).
+TR_MIN_RADIUS = 0   # V
+TR_GAIN = 1         # unwrap_gain
+TR_PHASE = 2        # rad, unwrapped electrical phase of the newest sample
+TR_STEP = 3         # rad per sample, electrical
+TR_F = 4            # float slots
+TR_N = 0            # samples since reset
+TR_I = 1            # integer slots
+
+
+def tracker_params(min_radius: float, gain: float) -> tuple[float, float]:
+    if not 0.0 < gain <= 1.0:
+        raise ValueError(f"unwrap_gain must be in (0, 1], got {gain!r}")
+    if min_radius < 0.0:
+        raise ValueError(f"min_radius must be >= 0 V, got {min_radius!r}")
+    return float(min_radius), float(gain)
+
+
+@njit
+def tracker_reset(f, i, fb, ib):
+    f[fb + TR_PHASE] = 0.0
+    f[fb + TR_STEP] = 0.0
+    i[ib + TR_N] = 0
+
+
+@njit
+def tracker_push(f, i, fb, ib, sin, cos):
+    """Unwrapped electrical phase and radius of one sample (module docstring: speed-aided unwrapping)."""
+    r = math.sqrt(cos * cos + sin * sin)   # not hypot: CPython's and libm's differ in the last bit
+    good = r >= f[fb + TR_MIN_RADIUS] and r > 0.0
+    if i[ib + TR_N] == 0:
+        f[fb + TR_PHASE] = math.atan2(sin, cos) if good else 0.0
+    else:
+        pred = f[fb + TR_PHASE] + f[fb + TR_STEP]
+        if good:
+            innov = remainder_2pi(math.atan2(sin, cos) - pred)
+            f[fb + TR_PHASE] = pred + innov
+            f[fb + TR_STEP] += f[fb + TR_GAIN] * innov
+        else:
+            f[fb + TR_PHASE] = pred  # coast: no phase information in this sample
+    i[ib + TR_N] += 1
+    return f[fb + TR_PHASE], r
+
+
+@njit
+def _tracker_push_alone(f, i, sin, cos):
+    return tracker_push(f, i, 0, 0, sin, cos)
+
+
+@njit
+def _unwrap_arrays(f, i, sin, cos, ph, r):
+    for k in range(len(sin)):
+        ph[k], r[k] = tracker_push(f, i, 0, 0, sin[k], cos[k])
+
+
 class PhaseTracker:
-    """Speed-aided unwrapping of atan2(sin, cos); one ``push`` per sample.
+    """Speed-aided unwrapping of atan2(sin, cos) on its own (the kernel ``tracker_push``); one ``push``
+    per sample."""
 
-    Shared by the streaming and the batch form so both do the same arithmetic."""
-
-    __slots__ = ("min_radius", "gain", "phase", "step", "n")
+    __slots__ = ("_f", "_i")
 
     def __init__(self, min_radius: float = 0.2, gain: float = 0.25):
-        if not 0.0 < gain <= 1.0:
-            raise ValueError(f"unwrap_gain must be in (0, 1], got {gain!r}")
-        if min_radius < 0.0:
-            raise ValueError(f"min_radius must be >= 0 V, got {min_radius!r}")
-        self.min_radius = float(min_radius)
-        self.gain = float(gain)
-        self.reset()
+        self._f = np.zeros(TR_F)
+        self._i = np.zeros(TR_I, dtype=np.int64)
+        self._f[TR_MIN_RADIUS], self._f[TR_GAIN] = tracker_params(min_radius, gain)
+
+    min_radius = property(lambda self: float(self._f[TR_MIN_RADIUS]))
+    gain = property(lambda self: float(self._f[TR_GAIN]))
+    phase = property(lambda self: float(self._f[TR_PHASE]))
+    step = property(lambda self: float(self._f[TR_STEP]))
+    n = property(lambda self: int(self._i[TR_N]))
 
     def reset(self) -> None:
-        self.phase = 0.0
-        self.step = 0.0   # rad per sample, electrical
-        self.n = 0
+        tracker_reset(self._f, self._i, 0, 0)
 
     def push(self, sin: float, cos: float) -> tuple[float, float]:
         """Unwrapped electrical phase and radius of one sample."""
-        r = math.hypot(cos, sin)
-        good = r >= self.min_radius and r > 0.0
-        if self.n == 0:
-            self.phase = math.atan2(sin, cos) if good else 0.0
-        else:
-            pred = self.phase + self.step
-            if good:
-                innov = math.remainder(math.atan2(sin, cos) - pred, TWO_PI)
-                self.phase = pred + innov
-                self.step += self.gain * innov
-            else:
-                self.phase = pred  # coast: no phase information in this sample
-        self.n += 1
-        return self.phase, r
+        ph, r = _tracker_push_alone(self._f, self._i, float(sin), float(cos))
+        return float(ph), float(r)
+
+
+def unwrap_phase(sin, cos, min_radius: float = 0.2, gain: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Speed-aided unwrapped electrical phase and radius of whole arrays (the same kernel as streaming)."""
+    s = np.ascontiguousarray(sin, dtype=float)
+    c = np.ascontiguousarray(cos, dtype=float)
+    tr = PhaseTracker(min_radius, gain)
+    ph = np.empty(len(s))
+    r = np.empty(len(s))
+    _unwrap_arrays(tr._f, tr._i, s, c, ph, r)
+    return ph, r
 
 
 def _windows(sample_rate, delay, speed_window, accel_window, speed_order, accel_order):
@@ -130,9 +204,119 @@ def _windows(sample_rate, delay, speed_window, accel_window, speed_order, accel_
     return lag, lv, la
 
 
-class UnwrappedPhaseFit(SinCosEstimator):
+# ---------------------------------------------------------------- phase-fit kernel
+# f: tracker, then these slots, then the kernels kv, ka and the doubled rings of phase and radius
+PF_DELAY_S = TR_F + 0    # s, Estimate.t = newest sample time - delay_s
+PF_LAG_FRAC = TR_F + 1   # fractional part of the lag (samples), for the radius interpolation
+PF_T = TR_F + 2          # s, time of the newest sample
+PF_F = TR_F + 3
+# i: tracker, then
+PF_N = TR_I + 0          # samples pushed since reset
+PF_W = TR_I + 1          # window (samples): max(speed_len, accel_len)
+PF_LV = TR_I + 2         # speed kernel length
+PF_LA = TR_I + 3         # accel kernel length
+PF_LAG_INT = TR_I + 4    # whole part of the lag (samples)
+PF_KV = TR_I + 5         # offset of kv in f
+PF_KA = TR_I + 6         # offset of ka in f
+PF_PH = TR_I + 7         # offset of the phase ring (2 w) in f
+PF_R = TR_I + 8          # offset of the radius ring (2 w) in f
+PF_I = TR_I + 9
+
+
+def build_phase_fit(sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005,
+                    speed_window: float | None = None, accel_window: float | None = None,
+                    speed_order: int = 2, accel_order: int = 3, min_radius: float = 0.2,
+                    unwrap_gain: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """State arrays of ``phase-fit`` (parameters as ``UnwrappedPhaseFit``), reset."""
+    if not sample_rate > 0:
+        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    dt = 1.0 / float(sample_rate)
+    lag, lv, la = _windows(float(sample_rate), float(delay), speed_window, accel_window, speed_order,
+                           accel_order)
+    # the coefficient kernels are computed here, at build time, in numpy (bounds.polyfit_kernel)
+    kv = polyfit_kernel(lv, int(speed_order), lag, 1, dt) / int(periods)
+    ka = polyfit_kernel(la, int(accel_order), lag, 2, dt) / int(periods)
+    w = max(lv, la)
+    kv_at = PF_F
+    ka_at = kv_at + lv
+    ph_at = ka_at + la
+    r_at = ph_at + 2 * w
+    f = np.zeros(r_at + 2 * w)
+    i = np.zeros(PF_I, dtype=np.int64)
+    f[TR_MIN_RADIUS], f[TR_GAIN] = tracker_params(min_radius, unwrap_gain)
+    lag_int = int(math.floor(lag))
+    f[PF_DELAY_S] = lag * dt
+    f[PF_LAG_FRAC] = lag - lag_int
+    f[kv_at:kv_at + lv] = kv
+    f[ka_at:ka_at + la] = ka
+    i[PF_W], i[PF_LV], i[PF_LA], i[PF_LAG_INT] = w, lv, la, lag_int
+    i[PF_KV], i[PF_KA], i[PF_PH], i[PF_R] = kv_at, ka_at, ph_at, r_at
+    reset_phase_fit(f, i)
+    return f, i
+
+
+@njit
+def reset_phase_fit(f, i):
+    tracker_reset(f, i, 0, 0)
+    i[PF_N] = 0
+    f[PF_T] = 0.0
+    w = i[PF_W]
+    f[i[PF_PH]:i[PF_PH] + 2 * w] = 0.0
+    f[i[PF_R]:i[PF_R] + 2 * w] = 0.0
+
+
+@njit
+def push_phase_fit(f, i, t, sin, cos):
+    ph, r = tracker_push(f, i, 0, 0, sin, cos)
+    w = i[PF_W]
+    k = i[PF_N] % w
+    # doubled rings: the newest w samples are always one contiguous slice
+    f[i[PF_PH] + k] = ph
+    f[i[PF_PH] + k + w] = ph
+    f[i[PF_R] + k] = r
+    f[i[PF_R] + k + w] = r
+    i[PF_N] += 1
+    f[PF_T] = t
+
+
+@njit
+def estimate_phase_fit(f, i, out):
+    """speed = sum_k kv_k phi_(n-k), accel = sum_k ka_k phi_(n-k) (module docstring), at t - delay."""
+    n = i[PF_N]
+    w = i[PF_W]
+    if n < w:
+        return False
+    end = i[PF_PH] + n % w + w       # one past the newest phase in the doubled ring
+    ref = f[end - 1]                 # kernels sum to zero: subtract a reference for precision
+    lv = i[PF_LV]
+    kv = i[PF_KV]
+    speed = 0.0
+    for k in range(lv):
+        speed += f[kv + k] * (f[end - lv + k] - ref)
+    la = i[PF_LA]
+    ka = i[PF_KA]
+    accel = 0.0
+    for k in range(la):
+        accel += f[ka + k] * (f[end - la + k] - ref)
+    # radius interpolated lag samples before the newest one
+    rn = i[PF_R] + n % w + w - 1 - i[PF_LAG_INT]
+    radius = f[rn]
+    frac = f[PF_LAG_FRAC]
+    if frac != 0.0:
+        radius = radius + frac * (f[rn - 1] - radius)
+    out[EST_T] = f[PF_T] - f[PF_DELAY_S]
+    out[EST_SPEED] = speed
+    out[EST_ACCEL] = accel
+    out[EST_RADIUS] = radius
+    out[EST_STALE] = 0.0
+    return True
+
+
+class UnwrappedPhaseFit(KernelSinCos):
     """Least-squares fit of the unwrapped electrical phase, evaluated ``delay`` s before the newest
-    sample (``phase-fit``); see the module docstring.
+    sample (``phase-fit``); see the module docstring. A wrapper of the kernel ``*_phase_fit``.
 
     delay         s, the declared delay: ``Estimate.t`` = sample time - delay (any value >= 0)
     speed_window  s, span of the speed fit (None: max(2 delay, 10 ms)); speed_order its order
@@ -142,117 +326,28 @@ class UnwrappedPhaseFit(SinCosEstimator):
     """
 
     name = "phase-fit"
+    kind = K_PHASE_FIT
+    _push_kernel = staticmethod(push_phase_fit)
+    _estimate_kernel = staticmethod(estimate_phase_fit)
+    _reset_kernel = staticmethod(reset_phase_fit)
 
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005,
                  speed_window: float | None = None, accel_window: float | None = None,
                  speed_order: int = 2, accel_order: int = 3, min_radius: float = 0.2,
                  unwrap_gain: float = 0.25):
         super().__init__(sample_rate, periods)
+        self._adopt(*build_phase_fit(sample_rate, periods, delay, speed_window, accel_window, speed_order,
+                                     accel_order, min_radius, unwrap_gain))
+        f, i = self._f, self._i
         self.delay = float(delay)
-        self.lag, self.speed_len, self.accel_len = _windows(self.sample_rate, self.delay, speed_window,
-                                                            accel_window, speed_order, accel_order)
         self.speed_order, self.accel_order = int(speed_order), int(accel_order)
-        self.kv = polyfit_kernel(self.speed_len, self.speed_order, self.lag, 1, self.dt) / self.periods
-        self.ka = polyfit_kernel(self.accel_len, self.accel_order, self.lag, 2, self.dt) / self.periods
-        self.window = max(self.speed_len, self.accel_len)
-        self.delay_s = self.lag * self.dt
-        self._tracker = PhaseTracker(min_radius, unwrap_gain)
-        self.reset()
+        self.lag = self.delay * self.sample_rate
+        self.speed_len, self.accel_len, self.window = int(i[PF_LV]), int(i[PF_LA]), int(i[PF_W])
+        self.delay_s = float(f[PF_DELAY_S])
+        self.kv = f[i[PF_KV]:i[PF_KV] + self.speed_len]     # views of the kernel's constants
+        self.ka = f[i[PF_KA]:i[PF_KA] + self.accel_len]
+        self._tracker = PhaseTracker(min_radius, unwrap_gain)   # parameters only (offline adapter)
 
     @property
     def warmup_samples(self) -> int:
         return self.window
-
-    def reset(self) -> None:
-        w = self.window
-        # Doubled ring buffers: the newest `w` samples are always one contiguous slice.
-        self._ph = np.zeros(2 * w)
-        self._r = np.zeros(2 * w)
-        self._n = 0
-        self._tracker.reset()
-
-    def update(self, t: float, sin: float, cos: float) -> Estimate | None:
-        self.push(t, sin, cos)
-        return self.estimate()
-
-    def push(self, t: float, sin: float, cos: float) -> None:
-        ph, r = self._tracker.push(sin, cos)
-        w = self.window
-        i = self._n % w
-        self._ph[i] = self._ph[i + w] = ph
-        self._r[i] = self._r[i + w] = r
-        self._n += 1
-        self._t = t
-
-    def estimate(self) -> Estimate | None:
-        w = self.window
-        if self._n < w:
-            return None
-        t = self._t
-        end = self._n % w + w          # one past the newest sample in the doubled buffer
-        ph = self._ph[end - 1]
-        ref = ph                       # kernels sum to zero: subtract a reference for precision
-        speed = float(np.dot(self.kv, self._ph[end - self.speed_len:end] - ref))
-        accel = float(np.dot(self.ka, self._ph[end - self.accel_len:end] - ref))
-        radius = _radius_at(self._r[end - w:end], self.lag)
-        return Estimate(t - self.delay_s, speed, accel, radius)
-
-    @classmethod
-    def batch(cls, t, sin, cos, sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005,
-              speed_window: float | None = None, accel_window: float | None = None, speed_order: int = 2,
-              accel_order: int = 3, min_radius: float = 0.2, unwrap_gain: float = 0.25) -> dict[str, np.ndarray]:
-        est = cls(sample_rate, periods, delay, speed_window, accel_window, speed_order, accel_order,
-                  min_radius, unwrap_gain)
-        t = np.asarray(t, float)
-        ph, r = unwrap_phase(sin, cos, min_radius, unwrap_gain)
-        return est._batch_from_phase(t, ph, r)
-
-    def _batch_from_phase(self, t, ph, r) -> dict[str, np.ndarray]:
-        n, w = len(t), self.window
-        out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-        out["stale"] = np.zeros(n, dtype=bool)
-        if n < w:
-            return out
-        ref = ph[w - 1:, None]
-        pv = np.lib.stride_tricks.sliding_window_view(ph, self.speed_len)[w - self.speed_len:]
-        pa = np.lib.stride_tricks.sliding_window_view(ph, self.accel_len)[w - self.accel_len:]
-        out["speed"][w - 1:] = (pv - ref) @ self.kv
-        out["accel"][w - 1:] = (pa - ref) @ self.ka
-        rw = np.lib.stride_tricks.sliding_window_view(r, w)
-        out["radius"][w - 1:] = _radius_at_rows(rw, self.lag)
-        out["t"][w - 1:] = t[w - 1:] - self.delay_s
-        return out
-
-
-def unwrap_phase(sin, cos, min_radius: float = 0.2, gain: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """Speed-aided unwrapped electrical phase and radius of whole arrays (same as streaming)."""
-    s = np.asarray(sin, float)
-    c = np.asarray(cos, float)
-    tr = PhaseTracker(min_radius, gain)
-    ph = np.empty(len(s))
-    r = np.empty(len(s))
-    push = tr.push
-    for i, (si, ci) in enumerate(zip(s.tolist(), c.tolist())):
-        ph[i], r[i] = push(si, ci)
-    return ph, r
-
-
-def _radius_at(r_window: np.ndarray, lag: float) -> float:
-    """Radius interpolated ``lag`` samples before the newest entry of ``r_window``."""
-    n = len(r_window) - 1
-    k0 = int(math.floor(lag))
-    f = lag - k0
-    a = float(r_window[n - k0])
-    if f == 0.0:
-        return a
-    return a + f * (float(r_window[n - k0 - 1]) - a)
-
-
-def _radius_at_rows(rw: np.ndarray, lag: float) -> np.ndarray:
-    n = rw.shape[1] - 1
-    k0 = int(math.floor(lag))
-    f = lag - k0
-    a = rw[:, n - k0]
-    if f == 0.0:
-        return a.copy()
-    return a + f * (rw[:, n - k0 - 1] - a)

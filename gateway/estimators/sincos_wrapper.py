@@ -1,0 +1,60 @@
+"""The thin Python face of a Sin-Cos estimator kernel (docs/engine.md): holds the state arrays (f, i),
+calls the module's njit ``push``/``estimate``/``reset`` and, for ``batch``, the njit driver loop
+``dispatch_sincos.sincos_batch`` over the same kernels. No arithmetic of its own."""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .base import Estimate, SinCosEstimator
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
+
+# the engine's decorator (gateway/engine/_jit.py), not imported from there: gateway.engine imports the
+# estimators, so importing it from here would be circular
+njit = numba.njit(cache=True, nogil=True)
+
+
+class KernelSinCos(SinCosEstimator):
+    """Subclasses set ``kind`` (kinds.py) and the three kernels, and fill ``self._f``, ``self._i`` in
+    ``__init__`` from their module's ``build_<kind>``."""
+
+    kind: int = 0
+    _push_kernel = None       # staticmethod(push_<kind>)
+    _estimate_kernel = None   # staticmethod(estimate_<kind>)
+    _reset_kernel = None      # staticmethod(reset_<kind>)
+
+    def _adopt(self, f: np.ndarray, i: np.ndarray) -> None:
+        self._f, self._i = f, i
+        self._out = np.empty(EST_SIZE)
+
+    def reset(self) -> None:
+        self._reset_kernel(self._f, self._i)
+
+    def push(self, t: float, sin: float, cos: float) -> None:
+        self._push_kernel(self._f, self._i, t, sin, cos)
+
+    def estimate(self) -> Estimate | None:
+        if not self._estimate_kernel(self._f, self._i, self._out):
+            return None
+        t, speed, accel, radius, stale = self._out.tolist()
+        return Estimate(t, speed, accel, radius, "sincos", stale != 0.0)
+
+    def update(self, t: float, sin: float, cos: float) -> Estimate | None:
+        self._push_kernel(self._f, self._i, t, sin, cos)
+        return self.estimate()
+
+    def run_batch(self, t, sin, cos) -> dict[str, np.ndarray]:
+        """Feed whole arrays from the current state through the njit driver (one row per sample)."""
+        from .dispatch_sincos import sincos_batch   # here: dispatch_sincos imports every kernel module
+        t = np.ascontiguousarray(t, dtype=float)
+        s = np.ascontiguousarray(sin, dtype=float)
+        c = np.ascontiguousarray(cos, dtype=float)
+        rows = np.empty((len(t), EST_SIZE))
+        sincos_batch(self.kind, self._f, self._i, t, s, c, rows)
+        return {"t": rows[:, EST_T].copy(), "speed": rows[:, EST_SPEED].copy(),
+                "accel": rows[:, EST_ACCEL].copy(), "radius": rows[:, EST_RADIUS].copy(),
+                "stale": rows[:, EST_STALE] == 1.0}
+
+    @classmethod
+    def batch(cls, t, sin, cos, **params) -> dict[str, np.ndarray]:
+        return cls(**params).run_batch(t, sin, cos)

@@ -1,0 +1,159 @@
+"""Sin-Cos estimator kernels (docs/engine.md): the njit kernels are the estimators. Streaming through the
+class == the njit batch driver == the engine's dispatchers, with resets and radius dropouts; the compiled
+code == the same source interpreted (NUMBA_DISABLE_JIT=1); the exact IEEE remainder numba lacks."""
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gateway.estimators import ESTIMATORS
+from gateway.estimators.dispatch_sincos import (sincos_estimate, sincos_kernel_state, sincos_push,
+                                                sincos_reset)
+from gateway.estimators.kinds import EST_SIZE
+from gateway.estimators.phase import build_phase_fit, remainder_2pi
+
+FS = 1000.0
+ROOT = Path(__file__).resolve().parents[1]
+# (registry name, parameters): every Sin-Cos kernel, and a non-default configuration of each
+KERNELS = [("phase-fit", {}), ("phase-fit", {"delay": 0.0032, "periods": 3, "speed_order": 1}),
+           ("phase-fit", {"delay": 0.0, "accel_window": 0.02, "min_radius": 0.5})]
+SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+def random_signal(data, n):
+    """Random-walk phase (speed, jerk), random amplitude and noise, optional radius dropouts."""
+    w0 = data.draw(st.floats(-400, 400))
+    jerk = data.draw(st.floats(0, 5e5))
+    amp = data.draw(st.floats(0.05, 5.0))
+    noise = data.draw(st.floats(0, 0.05))
+    rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 31)))
+    a = np.cumsum(rng.normal(0, jerk * 1e-3, n))
+    th = np.cumsum(w0 + np.cumsum(a) * 1e-3) * 1e-3 + rng.uniform(-np.pi, np.pi)
+    s = amp * np.sin(th) + rng.normal(0, noise, n)
+    c = amp * np.cos(th) + rng.normal(0, noise, n)
+    for _ in range(data.draw(st.integers(0, 2))):     # dropouts: exact zeros or noise only
+        k = data.draw(st.integers(0, max(n - 1, 0)))
+        m = data.draw(st.integers(1, 30))
+        z = data.draw(st.booleans())
+        s[k:k + m] = 0.0 if z else rng.normal(0, 0.01, len(s[k:k + m]))
+        c[k:k + m] = 0.0 if z else rng.normal(0, 0.01, len(c[k:k + m]))
+    return np.arange(n) / FS + data.draw(st.floats(0, 100)), s, c
+
+
+def rows_of(est_out: dict) -> np.ndarray:
+    return np.column_stack([est_out[k] for k in ("t", "speed", "accel", "radius")])
+
+
+def stream(est, t, s, c, resets=()):
+    """The class streaming, alternating push+estimate and update, with resets before given samples."""
+    out = np.full((len(t), 4), np.nan)
+    for k in range(len(t)):
+        if k in resets:
+            est.reset()
+        if k % 3 == 0:
+            est.push(t[k], s[k], c[k])
+            e = est.estimate()
+        else:
+            e = est.update(t[k], s[k], c[k])
+        if e is not None:
+            assert e.source == "sincos" and e.stale is False
+            out[k] = (e.t, e.speed, e.accel, e.radius)
+    return out
+
+
+@pytest.mark.parametrize("name,params", KERNELS)
+@SETTINGS
+@given(data=st.data())
+def test_streaming_equals_batch_with_resets_and_dropouts(name, params, data):
+    cls = ESTIMATORS[name]
+    n = data.draw(st.integers(1, 160))
+    t, s, c = random_signal(data, n)
+    resets = sorted(set(data.draw(st.lists(st.integers(1, max(n - 1, 1)), max_size=2))))
+    got = stream(cls(**params), t, s, c, resets)
+    # after a reset the estimator is a fresh one: batch each segment separately
+    want = np.full((n, 4), np.nan)
+    for a, b in zip([0, *resets], [*resets, n]):
+        want[a:b] = rows_of(cls.batch(t[a:b], s[a:b], c[a:b], **params))
+    np.testing.assert_array_equal(got, want)
+    assert np.isfinite(want[~np.isnan(want[:, 0])]).all() or name != "phase-fit"
+
+
+@pytest.mark.parametrize("name,params", KERNELS)
+def test_engine_dispatchers_step_the_same_state(name, params):
+    """What the wheel step does - sincos_push/sincos_estimate/sincos_reset on (kind, f, i) - gives the
+    class's numbers, and the arrays are the class's own state (stepped in place)."""
+    rng = np.random.default_rng(1)
+    n = 300
+    th = np.cumsum(np.linspace(50.0, -30.0, n)) / FS
+    s, c = 4.5 * np.sin(th) + rng.normal(0, 0.006, n), 4.5 * np.cos(th) + rng.normal(0, 0.006, n)
+    t = np.arange(n) / FS
+    ref = ESTIMATORS[name](**params)
+    est = ESTIMATORS[name](**params)
+    kind, f, i = sincos_kernel_state(est)
+    out = np.empty(EST_SIZE)
+    for k in range(n):
+        if k == 170:
+            sincos_reset(kind, f, i)
+            ref.reset()
+        sincos_push(kind, f, i, t[k], s[k], c[k])
+        e = ref.update(t[k], s[k], c[k])
+        ok = sincos_estimate(kind, f, i, out)
+        assert ok == (e is not None)
+        if ok:
+            assert tuple(out[:4]) == (e.t, e.speed, e.accel, e.radius)
+    assert est.estimate() == ref.estimate()      # the class sees what the dispatchers did
+    with pytest.raises(TypeError):
+        sincos_kernel_state(object())
+
+
+_INTERPRETED = """
+import sys, numpy as np
+from gateway.estimators import ESTIMATORS
+from gateway.estimators.phase import remainder_2pi
+spec = eval(sys.argv[1]); d = np.load(sys.argv[2])
+res = {f"{k}": np.column_stack([ESTIMATORS[n].batch(d["t"], d["s"], d["c"], **p)[x]
+                                for x in ("t", "speed", "accel", "radius")]) for k, (n, p) in enumerate(spec)}
+res["rem"] = np.array([remainder_2pi(x) for x in d["x"]])
+np.savez(sys.argv[3], **res)
+"""
+
+
+def test_compiled_equals_interpreted(tmp_path):
+    """NUMBA_DISABLE_JIT=1 runs the very same source as Python: identical numbers on an ABS-like record."""
+    rng = np.random.default_rng(3)
+    n = 1500
+    w = 60.0 + 40.0 * np.sign(np.sin(2 * np.pi * 4 * np.arange(n) / FS))
+    th = np.cumsum(w) / FS
+    s, c = 4.5 * np.sin(th) + rng.normal(0, 0.006, n), 4.5 * np.cos(th) + rng.normal(0, 0.006, n)
+    s[600:640] = c[600:640] = 0.0
+    x = np.concatenate([rng.normal(0, 1e3, 200), np.arange(-7, 8) * math.pi, [1e17, -3e-300, 0.0]])
+    np.savez(tmp_path / "in.npz", t=np.arange(n) / FS, s=s, c=c, x=x)
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    subprocess.run([sys.executable, "-c", _INTERPRETED, repr(KERNELS), str(tmp_path / "in.npz"),
+                    str(tmp_path / "out.npz")], check=True, env=env, cwd=ROOT)
+    got = np.load(tmp_path / "out.npz")
+    for k, (name, params) in enumerate(KERNELS):
+        jit = rows_of(ESTIMATORS[name].batch(np.arange(n) / FS, s, c, **params))
+        np.testing.assert_array_equal(got[str(k)], jit, err_msg=name)
+    np.testing.assert_array_equal(got["rem"], [remainder_2pi(v) for v in x])
+
+
+@given(st.floats(-1e12, 1e12) | st.integers(-10 ** 6, 10 ** 6).map(lambda k: k * math.pi))
+@settings(max_examples=300, deadline=None)
+def test_remainder_2pi_is_ieee_remainder(x):
+    """The kernel's remainder equals math.remainder(x, 2 pi) bit for bit, ties (odd multiples of pi) included."""
+    assert remainder_2pi(x) == math.remainder(x, 2 * math.pi)
+
+
+def test_build_validates_parameters_by_name():
+    for kw, word in (({"delay": -1e-3}, "delay"), ({"periods": 0}, "periods"), ({"unwrap_gain": 0.0}, "unwrap_gain"),
+                     ({"min_radius": -1.0}, "min_radius"), ({"sample_rate": 0.0}, "sample_rate"),
+                     ({"accel_order": 1}, "accel_order")):
+        with pytest.raises(ValueError, match=word):
+            build_phase_fit(**kw)
