@@ -25,6 +25,8 @@ import can
 import numpy as np
 
 from gateway.codec import WHEELS, load_dbc
+from gateway.core import GRACE as CORE_GRACE
+from gateway.core import first_tick, tick_time
 
 SIDE = 5                 # side points of the paper's real-time method
 ORDER = 3                # cubic
@@ -151,6 +153,14 @@ class NaiveGateway:
             return []
         return self._due(now - GRACE, GRACE)
 
+    def on_frames(self, msgs) -> list[can.Message]:
+        """A batch, as ``GatewayCore.on_frames``: the timer rule, then the frame, for each frame in turn."""
+        out: list[can.Message] = []
+        for m in msgs:
+            out += self.on_time(m.timestamp)
+            out += self.on_message(m)
+        return out
+
     def _due(self, limit: float, delay) -> list[can.Message]:
         out = []
         for w, st in self.state.items():
@@ -196,19 +206,47 @@ class NaiveGateway:
 
 
 class FloorGateway(NaiveGateway):
-    """Does nothing with a frame but count it: what the daemon shell itself costs (python-can's receive,
-    the hand-off to the asyncio loop, ``serve``'s bookkeeping) - the floor under any core."""
+    """Does nothing with a frame but count it: what the daemon shell itself costs (the receive path, the
+    batch hand-off, ``serve``'s bookkeeping) - the floor under any core. It keeps the gateway's tick
+    schedule (``next_due``: 100 Hz, and the four WHEEL_DIAG grids 2-8 ms after it), passed by frames and
+    the quiet-bus timer as the real core's are, so that the shell wakes exactly as often as for the gateway."""
+
+    GRIDS = ((100.0, 0.0),) + tuple((10.0, 0.002 * (1 + i)) for i in range(4))   # (rate Hz, phase s)
+
+    def _begin(self, t: float) -> None:
+        self.start = t
+        self._k = [first_tick(t, r, p) for r, p in self.GRIDS]
+        self._due_at = self._earliest()
+
+    def _earliest(self) -> float:
+        return min(tick_time(k, r, p) for k, (r, p) in zip(self._k, self.GRIDS))
+
+    def _pass(self, limit: float) -> None:
+        """Every tick up to ``limit`` has gone by (nothing is sent)."""
+        if limit < self._due_at:
+            return
+        self._k = [k if tick_time(k, r, p) > limit else first_tick(limit, r, p)
+                   for k, (r, p) in zip(self._k, self.GRIDS)]
+        self._due_at = self._earliest()
 
     def on_message(self, msg: can.Message) -> list[can.Message]:
         if self.start is None:
-            self.start = msg.timestamp
+            self._begin(msg.timestamp)
         self._last = msg.timestamp
         self.stats.received += 1
         self.stats.accepted += 1
+        self._pass(msg.timestamp)
         return []
 
     def on_time(self, now: float) -> list[can.Message]:
+        if self.start is not None:
+            self._pass(now - CORE_GRACE)      # the gateway's quiet-bus rule, not the naive one's
+        return []
+
+    def on_frames(self, msgs) -> list[can.Message]:
+        for m in msgs:
+            self.on_message(m)
         return []
 
     def next_due(self):
-        return None
+        return None if self.start is None else self._due_at

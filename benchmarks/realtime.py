@@ -73,7 +73,10 @@ FRAME, HEADER, END = 1, 2, 3
 
 
 # ================================================================ ECU process
-def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed: int) -> None:
+def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed: int,
+             frames_fd: int | None = None) -> None:
+    import select
+
     import benchlogs
     import can
     sock = socket.socket(fileno=fd)
@@ -81,10 +84,27 @@ def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed:
     rel = np.array([m.timestamp for m in frames]) - frames[0].timestamp
     n = len(frames)
     n_warm = int(np.searchsorted(rel, WARMUP))
-    recs = [REC.pack(FRAME, len(m.data), 0, m.arbitration_id, bytes(m.data), 0.0) for m in frames]
-    bus = None
+    bus = pair = None
     if interface == "socketcan":
         bus = can.Bus(interface="socketcan", channel=channel)
+    elif interface == "socketpair":
+        from gateway.socketcan import can_frame_struct
+        pair = socket.socket(fileno=frames_fd)
+        pair.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        recs = [can_frame_struct(m.arbitration_id, bytes(m.data)) for m in frames]
+    else:
+        recs = [REC.pack(FRAME, len(m.data), 0, m.arbitration_id, bytes(m.data), 0.0) for m in frames]
+    outputs = [0]
+
+    def read_outputs() -> bool:   # the daemon's outputs come back on the pair: another node reads them
+        while True:
+            try:
+                if not pair.recv(72, socket.MSG_DONTWAIT):
+                    return False      # the daemon's end closed
+                outputs[0] += 1
+            except BlockingIOError:
+                return True
+
     if sock.recv(1) != b"G":          # the daemon is serving
         raise SystemExit("daemon did not start")
     start = time.time() + 0.2
@@ -92,7 +112,7 @@ def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed:
     t_mono0 = time.monotonic() + (start - time.time())
     i = 0
     sent = 0
-    GROUP = 0.00025      # frames due within 0.25 ms go out together (one write)
+    GROUP = 0.00025      # frames due within 0.25 ms go out together (one write, or back to back)
     while i < n:
         delay = t_mono0 + rel[i] - time.monotonic()
         if delay > 0:
@@ -100,7 +120,11 @@ def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed:
         now = time.monotonic() - t_mono0
         j = int(np.searchsorted(rel, now + GROUP, side="right"))
         j = max(j, i + 1)
-        if bus is None:
+        if pair is not None:
+            for r in recs[i:j]:       # one kernel record per frame, stamped by the kernel as it is queued
+                pair.send(r)
+            read_outputs()
+        elif bus is None:
             sock.sendall(b"".join(recs[i:j]))
         else:
             for m in frames[i:j]:
@@ -108,6 +132,15 @@ def ecu_main(fd: int, seconds: float, interface: str, channel: str | None, seed:
         sent += j - i
         i = j
     sock.sendall(REC.pack(END, 0, 0, sent, bytes(8), time.time()))
+    if pair is not None:
+        # keep the pair open (its closing is the interface gone for the daemon) until the daemon has ended
+        while True:
+            r = select.select([sock, pair], [], [], 1.0)[0]
+            if pair in r and not read_outputs():
+                break
+            if sock in r and not sock.recv(1):
+                break
+        pair.close()
     if bus is not None:
         bus.shutdown()
     sock.close()
@@ -123,15 +156,29 @@ class Metered:
         self.entry = 0.0
         self.last_cpu = 0.0
         self.calls = 0
+        self.per_frame: list[tuple[float, float, int]] = []   # (wall time, CPU s, frames) of each batch
+        if hasattr(core, "on_table"):        # the engine's array entry point, when it has one
+            self.on_table = self._on_table
 
-    def on_message(self, msg):
+    def on_frames(self, msgs):
         self.entry = time.perf_counter()
         c0 = time.thread_time()
-        out = self._core.on_message(msg)
-        self.last_cpu = time.thread_time() - c0
-        self.cpu += self.last_cpu
-        self.calls += 1
+        out = self._core.on_frames(msgs)
+        self._count(time.thread_time() - c0, len(msgs))
         return out
+
+    def _on_table(self, table):
+        self.entry = time.perf_counter()
+        c0 = time.thread_time()
+        out = self._core.on_table(table)
+        self._count(time.thread_time() - c0, len(table))
+        return out
+
+    def _count(self, cpu, n):
+        self.last_cpu = cpu
+        self.cpu += cpu
+        self.calls += 1
+        self.per_frame.append((time.time(), cpu, n))
 
     def on_time(self, now):
         self.entry = time.perf_counter()
@@ -160,7 +207,8 @@ def rss(field="VmRSS") -> float:
     return float("nan")
 
 
-def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: str, result: str) -> None:
+def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: str, result: str,
+                frames_fd: int | None = None) -> None:
     import logging
 
     import can
@@ -180,12 +228,17 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
     metered = Metered(core)
     sock = socket.socket(fileno=fd)
     filters = acceptance_filters(core.db)
+    bridge_bus = None
     if interface == "virtual":
         bus = can.Bus(interface="virtual", channel=channel, can_filters=filters)
         bridge_bus = can.Bus(interface="virtual", channel=channel)
+    elif interface == "socketpair":   # the kernel's can_frame structs on a SEQPACKET pair, read as SocketCAN is
+        from gateway.socketcan import SeqpacketBus
+        bus = SeqpacketBus(socket.socket(fileno=frames_fd), channel="can0")
     else:
         bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
-        bridge_bus = None
+    from gateway.daemon import Receiver
+    receive_path = [Receiver(bus).path]
     lat_t: list[float] = []     # arrival time stamps of the inputs behind each output
     lat: list[float] = []
     proc: list[float] = []
@@ -301,8 +354,11 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
     sel = (lt >= b["time"]) & (lt < e["time"])
     pct = lambda a, q: float(np.percentile(a, q) * 1e3) if len(a) else float("nan")
     counters = core.counters()
+    batches = np.array([(c, k) for w, c, k in metered.per_frame if b["time"] <= w < e["time"] and k > 0])
+    us_per_frame = batches[:, 0] / batches[:, 1] * 1e6 if len(batches) else np.array([np.nan])
     res = {
         "target": target, "interface": interface, "exit_code": code,
+        "receive_path": receive_path[0],
         "seconds": dt,
         "cpu_fraction": (e["loop"] - b["loop"] + e["notifier"] - b["notifier"]) / dt,
         "cpu_fraction_loop": (e["loop"] - b["loop"]) / dt,
@@ -311,6 +367,11 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
         "cpu_fraction_bridge": (e["bridge"] - b["bridge"]) / dt,
         "cpu_fraction_process": (e["process"] - b["process"]) / dt,
         "notifier_threads": b["n_notifier"],
+        "engine_us_per_frame": float(np.median(us_per_frame)),
+        "engine_us_per_frame_mean": float(batches[:, 0].sum() / batches[:, 1].sum() * 1e6) if len(batches)
+        else float("nan"),
+        "frames_per_batch_median": float(np.median(batches[:, 1])) if len(batches) else float("nan"),
+        "batches_per_s": len(batches) / dt,
         "latency_p50_ms": pct(la[sel], 50), "latency_p99_ms": pct(la[sel], 99),
         "latency_max_ms": float(la[sel].max() * 1e3) if sel.any() else float("nan"),
         "processing_latency_p50_ms": pct(pr[sel], 50), "processing_latency_p99_ms": pct(pr[sel], 99),
@@ -340,16 +401,25 @@ def _rusage() -> float:
 # ================================================================ orchestration
 def run_one(target: str, seconds: float, interface: str, channel: str, seed: int, tmp: Path) -> dict:
     a, b = socket.socketpair()
-    result = tmp / f"{target}.json"
+    fds_d, fds_e, extra_d, extra_e = [a.fileno()], [b.fileno()], [], []
+    pair = ()
+    if interface == "socketpair":     # the frames' own socket, apart from the harness's control stream
+        pair = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        fds_d.append(pair[0].fileno())
+        fds_e.append(pair[1].fileno())
+        extra_d = ["--frames-fd", str(pair[0].fileno())]
+        extra_e = ["--frames-fd", str(pair[1].fileno())]
+    result = tmp / f"{target}-{interface}.json"
     py = sys.executable
     me = str(Path(__file__).resolve())
     d = subprocess.Popen([py, me, "--role", "daemon", "--fd", str(a.fileno()), "--target", target, "--seconds",
-                          str(seconds), "--interface", interface, "--channel", channel, "--result", str(result)],
-                         pass_fds=[a.fileno()])
+                          str(seconds), "--interface", interface, "--channel", channel, "--result", str(result),
+                          *extra_d], pass_fds=fds_d)
     e = subprocess.Popen([py, me, "--role", "ecu", "--fd", str(b.fileno()), "--seconds", str(seconds),
-                          "--interface", interface, "--channel", channel, "--seed", str(seed)], pass_fds=[b.fileno()])
-    a.close()
-    b.close()
+                          "--interface", interface, "--channel", channel, "--seed", str(seed), *extra_e],
+                         pass_fds=fds_e)
+    for s in (a, b, *pair):
+        s.close()
     e.wait(timeout=seconds + 600)
     d.wait(timeout=120)
     if d.returncode or e.returncode:
@@ -370,41 +440,54 @@ def machine() -> dict:
             "python": platform.python_version(), "platform": platform.platform()}
 
 
-KEYS = ("cpu_fraction", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "frames_in", "frames_out",
-        "frames_lost", "rss_mb")
-GOALS = {"cpu_fraction": 0.10, "processing_latency_p99_ms": 1.0, "frames_lost": 0}
+KEYS = ("interface", "cpu_fraction", "engine_us_per_frame", "latency_p50_ms", "latency_p99_ms", "latency_max_ms",
+        "frames_in", "frames_out", "frames_lost", "rss_mb")
+GOALS = {"cpu_fraction": 0.10, "vs_floor": 2.0, "latency_p99_ms": 1.0, "engine_us_per_frame": 3.0, "frames_lost": 0}
+
+
+def _row(r: dict) -> dict:
+    return {**{k: r[k] for k in KEYS}, **{k: v for k, v in r.items() if k not in KEYS}}
 
 
 def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None = None, seed: int = 1,
-        order=("gateway", "naive", "floor"), log=print) -> dict:
+        order=("gateway", "naive", "floor"), log=print, second_row: str | None = None) -> dict:
+    """Every daemon of ``order`` on ``interface`` (the top-level figures, "baseline" = naive, "floor"), then
+    - with ``second_row`` (another interface) - the gateway and the floor again on that one ("second_row")."""
     import tempfile
-    if interface == "socketcan":
-        channel = channel or os.environ.get("GATEWAY_VCAN")
-        if not channel:
-            raise SystemExit("--interface socketcan needs a channel: set GATEWAY_VCAN (e.g. vcan0)")
-    else:
-        channel = channel or f"bench-{os.getpid()}"
     m = machine()
     m["loadavg_start"] = os.getloadavg()
-    res = {}
+
+    def chan(iface, target):
+        if iface == "socketcan":
+            ch = channel or os.environ.get("GATEWAY_VCAN")
+            if not ch:
+                raise SystemExit("--interface socketcan needs a channel: set GATEWAY_VCAN (e.g. vcan0)")
+            return ch
+        return (channel or f"bench-{os.getpid()}") + f"-{target}"
+
+    def measure(iface, targets, tmp):
+        res = {}
+        for target in targets:
+            log(f"{target} on {iface}: {seconds:g} s of traffic after {WARMUP:g} s warm-up ...")
+            res[target] = r = run_one(target, seconds, iface, chan(iface, target), seed, Path(tmp))
+            log(f"  cpu {100 * r['cpu_fraction']:.1f} % of a core (engine {100 * r['cpu_fraction_core']:.1f} %, "
+                f"{r['engine_us_per_frame']:.1f} us per frame median), latency p50 {r['latency_p50_ms']:.3f} "
+                f"p99 {r['latency_p99_ms']:.3f} max {r['latency_max_ms']:.2f} ms, processing p99 "
+                f"{r['processing_latency_p99_ms']:.3f} ms, in {r['frames_in']} out {r['frames_out']} "
+                f"lost {r['frames_lost']}, {r['batches_per_s']:.0f} batches/s, rss {r['rss_mb']:.0f} MB")
+        return res
+
     with tempfile.TemporaryDirectory() as tmp:
-        for target in order:
-            log(f"{target}: {seconds:g} s of traffic after {WARMUP:g} s warm-up ...")
-            res[target] = run_one(target, seconds, interface, channel + f"-{target}", seed, Path(tmp))
-            r = res[target]
-            log(f"  cpu {100 * r['cpu_fraction']:.1f} % of a core (core calls {100 * r['cpu_fraction_core']:.1f} %), "
-                f"latency p50 {r['latency_p50_ms']:.3f} p99 {r['latency_p99_ms']:.3f} max {r['latency_max_ms']:.2f} ms, "
-                f"processing p99 {r['processing_latency_p99_ms']:.3f} ms (CPU {r['processing_cpu_p99_ms']:.3f}), "
-                f"in {r['frames_in']} out {r['frames_out']} "
-                f"lost {r['frames_lost']}, rss {r['rss_mb']:.0f} MB")
+        res = measure(interface, order, tmp)
+        second = measure(second_row, [t for t in ("gateway", "floor") if t in order], tmp) if second_row else {}
     m["loadavg_end"] = os.getloadavg()
     g, n = res["gateway"], res["naive"]
-    out = {k: g[k] for k in KEYS}
-    out.update({k: v for k, v in g.items() if k not in KEYS})
-    out["baseline"] = {**{k: n[k] for k in KEYS}, **{k: v for k, v in n.items() if k not in KEYS}}
+    out = _row(g)
+    out["baseline"] = _row(n)
     if "floor" in res:   # the shell alone: receive + hand-off + serve, a core that only counts frames
-        f = res["floor"]
-        out["floor"] = {**{k: f[k] for k in KEYS}, **{k: v for k, v in f.items() if k not in KEYS}}
+        out["floor"] = _row(res["floor"])
+    if second:
+        out["second_row"] = {"interface": second_row, **{t: _row(r) for t, r in second.items()}}
     out["ratios"] = {
         "cpu_fraction": g["cpu_fraction"] / n["cpu_fraction"],
         "cpu_fraction_core": g["cpu_fraction_core"] / n["cpu_fraction_core"],
@@ -413,14 +496,19 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
         "processing_cpu_p99_ms": g["processing_cpu_p99_ms"] / n["processing_cpu_p99_ms"],
         "rss_mb": g["rss_mb"] / n["rss_mb"],
     }
+    if "floor" in res:
+        out["ratios"]["cpu_fraction_vs_floor"] = g["cpu_fraction"] / res["floor"]["cpu_fraction"]
     out["goals"] = {
         "cpu_fraction_le_0.10": g["cpu_fraction"] <= GOALS["cpu_fraction"],
-        "processing_latency_p99_le_1ms": g["processing_latency_p99_ms"] <= GOALS["processing_latency_p99_ms"],
-        "processing_cpu_p99_le_1ms": g["processing_cpu_p99_ms"] <= GOALS["processing_latency_p99_ms"],
-        "latency_p99_le_1ms": g["latency_p99_ms"] <= 1.0,
+        "cpu_fraction_le_2x_floor": ("floor" in res and g["cpu_fraction"] <= GOALS["vs_floor"]
+                                     * res["floor"]["cpu_fraction"]),
+        "engine_us_per_frame_le_3": g["engine_us_per_frame"] <= GOALS["engine_us_per_frame"],
+        "latency_p99_le_1ms": g["latency_p99_ms"] <= GOALS["latency_p99_ms"],
+        "processing_latency_p99_le_1ms": g["processing_latency_p99_ms"] <= 1.0,
         "zero_frames_lost": g["frames_lost"] == 0,
     }
-    out["settings"] = {"seconds": seconds, "warmup_s": WARMUP, "interface": interface, "scenario": "drive",
+    out["settings"] = {"seconds": seconds, "warmup_s": WARMUP, "interface": interface, "second_row": second_row,
+                       "scenario": "drive",
                        "config": "GatewayConfig() defaults: 4 wheels, sincos+encoder, all outputs at default rates",
                        "note": "see the module docstring for what is counted"}
     out["machine"] = m
@@ -432,22 +520,28 @@ def main(argv=None) -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--seconds", type=float)
     ap.add_argument("--quick", action="store_true", help="10 s of traffic instead of 60")
-    ap.add_argument("--interface", choices=("virtual", "socketcan"), default="virtual")
+    ap.add_argument("--interface", choices=("socketpair", "socketcan", "virtual"), default="socketpair",
+                    help="receive path of the measured daemons (default socketpair: kernel can_frame structs "
+                    "on an AF_UNIX SEQPACKET pair, read as SocketCAN is)")
+    ap.add_argument("--second-row", choices=("virtual", "socketpair", "socketcan", "none"), default="virtual",
+                    help="the gateway and the floor again on this interface (default: python-can's virtual bus)")
     ap.add_argument("--channel")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--role", choices=("main", "ecu", "daemon"), default="main", help=argparse.SUPPRESS)
     ap.add_argument("--fd", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--target", help=argparse.SUPPRESS)
     ap.add_argument("--result", help=argparse.SUPPRESS)
+    ap.add_argument("--frames-fd", type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     seconds = a.seconds or (10.0 if a.quick else 60.0)
     if a.role == "ecu":
-        return ecu_main(a.fd, seconds, a.interface, a.channel, a.seed)
+        return ecu_main(a.fd, seconds, a.interface, a.channel, a.seed, a.frames_fd)
     if a.role == "daemon":
-        return daemon_main(a.fd, a.target, seconds, a.interface, a.channel, a.result)
+        return daemon_main(a.fd, a.target, seconds, a.interface, a.channel, a.result, a.frames_fd)
     if not a.json:
         ap.error("--json PATH is required")
-    out = run(seconds, a.interface, a.channel, a.seed)
+    second = None if a.second_row in ("none", a.interface) else a.second_row
+    out = run(seconds, a.interface, a.channel, a.seed, second_row=second)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(out, indent=2))
     print(f"-> {a.json}")

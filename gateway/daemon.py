@@ -1,37 +1,48 @@
-"""The asyncio shell around ``GatewayCore``: it only moves frames.
+"""The asyncio shell around ``GatewayCore``: it only moves frames, in batches.
 
-python-can's ``Notifier`` runs on the event loop and hands each received frame
-to ``GatewayListener``, which passes it to the core and sends what comes back
-at once (no queue: the output carries the freshest data, latency is processing
-only). When the bus is quiet the loop wakes at the next output tick so outputs
-keep flowing (flagged stale).
+The loop does not wake per frame. It sleeps until the core's next output tick
+(``core.next_due()``: 100 Hz speed/accel ticks, the WHEEL_DIAG ticks 2-8 ms
+after them, the 1 Hz status), then drains every frame queued since the last
+drain and hands the batch to ``core.on_frames``; if the tick still has no frame
+at or after it, it waits for the socket to become readable (that frame decides
+the tick) and drains again. On SocketCAN the drain reads the kernel socket
+itself (``gateway.socketcan.FrameReader``: ``recvmsg`` until empty, the
+kernel's SO_TIMESTAMPNS stamps, one ``FrameTable`` per drain); on any other
+python-can interface it calls ``recv(timeout=0)`` until empty. Without a
+pending tick the loop sleeps at most ``DRAIN_PERIOD``.
 
-Receive errors: python-can's asyncio notifier delivers a reader error either
-to ``Listener.on_error`` (thread reader) or to the event loop's exception
-handler (file-descriptor reader), where an awaiting consumer would hang for
-ever. Both paths here set the same failure event, so the loop wakes, logs it
-and ``serve`` returns a non-zero exit code for systemd to restart the service
-(``Restart=on-failure``).
+Decisions are functions of frame time stamps only: ``on_frames`` applies the
+timer rule before each frame exactly as a replay does, and the quiet-bus timer
+(``core.on_time(now)``) speaks only after a drain that emptied the queue and
+``GRACE`` without frames - so a live run and the replay of its record give the
+same outputs, however the frames were batched.
+
+Receive errors (from the drain): ENETDOWN (link down) is counted and ridden
+out; anything else - the interface gone - makes ``serve`` return
+``EXIT_BUS_FAILURE`` for systemd to restart the service (``Restart=on-failure``).
 """
 from __future__ import annotations
 
 import asyncio
 import errno
 import logging
-import select
 import time
-from dataclasses import dataclass
 
 import can
 
 from .config import GatewayConfig
 from .core import GRACE, GatewayCore
 from .sdnotify import SystemdNotifier, WatchdogPolicy
+from .socketcan import DRAIN_LIMIT, ReceiveError, frame_reader, prepare, watch
 
 log = logging.getLogger("gateway.daemon")
 
 EXIT_OK, EXIT_BUS_FAILURE = 0, 75   # 75 = EX_TEMPFAIL: worth a restart
 HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs arrived this recently
+DRAIN_PERIOD = 0.010                # s: the longest sleep while no tick is pending (the output cadence)
+HOUSEKEEPING = 0.1                  # s: watchdog, status and interface checks at least this often
+POLL = 0.001                        # s: re-drain step for a tick waiting for its frame on a bus without a file
+POLL_SPAN = 0.005                   #    descriptor (python-can's virtual bus), for the first POLL_SPAN after it
 
 
 def is_link_down(exc: BaseException) -> bool:
@@ -40,26 +51,6 @@ def is_link_down(exc: BaseException) -> bool:
     (the interface watch reports the state). Anything else - the interface gone - is a bus failure."""
     code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
     return code == errno.ENETDOWN
-
-
-class GatewayListener(can.Listener):
-    """python-can Listener that hands each frame straight to the daemon's handler on the loop's thread
-    (the Notifier runs on the event loop), and turns a receive error into a wake-up of the loop."""
-
-    def __init__(self, handle, fail, loop: asyncio.AbstractEventLoop):
-        self.handle = handle
-        self.fail = fail
-        self.loop = loop
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.handle(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        # may run on the notifier's reader thread
-        if is_link_down(exc):
-            log.warning("receive: %s (link down; waiting for it to come back)", exc)
-            return
-        self.loop.call_soon_threadsafe(self.fail, exc)
 
 
 def acceptance_filters(db) -> list[dict]:
@@ -115,131 +106,199 @@ class Sender:
                     log.warning("transmit refused (%s), %d frames dropped so far (%s)", cause, self.dropped, exc)
 
 
+class Receiver:
+    """Drains a bus: every frame queued since the last drain, at most ``limit`` (a backlog goes in bounded
+    batches). On SocketCAN (and its SeqpacketBus stand-in) from the kernel socket as a ``FrameTable``,
+    elsewhere with python-can's ``recv(timeout=0)``; ``fd`` is what to wait on for the next frame (-1: none)."""
+
+    def __init__(self, bus: can.BusABC, limit: int | None = None):
+        self.bus = bus
+        self.limit = limit or DRAIN_LIMIT
+        self.reader = frame_reader(bus)
+        if self.reader is not None:
+            self.fd = self.reader.fileno()
+        else:
+            try:
+                self.fd = bus.fileno()
+            except (NotImplementedError, AttributeError, OSError, ValueError):
+                self.fd = -1
+        self.path = "kernel socket, batched recvmsg" if self.reader is not None else "python-can recv(timeout=0)"
+
+    def drain(self):
+        """(FrameTable or None, messages, emptied, error): error is the exception that ended the drain early."""
+        if self.reader is not None:
+            try:
+                table, empty = self.reader.drain(self.limit)
+                return table, table.to_messages(), empty, None
+            except ReceiveError as exc:
+                return exc.table, exc.table.to_messages(), True, exc.error
+        msgs: list[can.Message] = []
+        recv = self.bus.recv
+        try:
+            while len(msgs) < self.limit:
+                m = recv(timeout=0)
+                if m is None:
+                    return None, msgs, True, None
+                msgs.append(m)
+        except (can.CanError, OSError) as exc:
+            return None, msgs, True, exc
+        return None, msgs, False, None
+
+
+class Wakeup:
+    """One awaitable wake-up of the loop: at a time-out, when the receive socket becomes readable (only
+    while ``readable`` is asked for: a level-triggered reader left registered would spin while frames wait
+    for the next drain), or when ``poke`` is called (stop)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, fd: int):
+        self.loop = loop
+        self.fd = fd
+        self._fut: asyncio.Future | None = None
+
+    def poke(self) -> None:
+        if self._fut is not None and not self._fut.done():
+            self._fut.set_result(None)
+
+    async def wait(self, timeout: float, readable: bool) -> None:
+        if timeout <= 0:
+            await asyncio.sleep(0)
+            return
+        self._fut = self.loop.create_future()
+        timer = self.loop.call_later(timeout, self.poke)
+        watching = readable and self.fd >= 0
+        if watching:
+            self.loop.add_reader(self.fd, self.poke)
+        try:
+            await self._fut
+        finally:
+            timer.cancel()
+            if watching:
+                self.loop.remove_reader(self.fd)
+            self._fut = None
+
+
 async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, recorder=None,
                 notifier: SystemdNotifier | None = None, on_outputs=None, rcvbuf: int | None = None) -> int:
     """Run until ``stop`` is set (exit 0) or the bus fails (non-zero)."""
     loop = asyncio.get_running_loop()
-    failure: list[BaseException] = []
-    failed = asyncio.Event()
     send = Sender(bus, recorder)
     sd = notifier or SystemdNotifier()
-    state = {"ready": False, "last_input": None, "internal_errors": 0, "closed": False, "last_handled": None,
-             "link_down_errors": 0}
     flush = getattr(recorder, "flush", None)
-
-    def fail(exc: BaseException) -> None:
-        if not failure:
-            failure.append(exc)
-        failed.set()
-
-    def handle(msg: can.Message) -> None:
-        """One received frame: record, process, send. Runs on the loop's thread, never raises."""
-        if state["closed"]:
-            return  # delivered after shutdown began: neither processed nor recorded, so counts agree
-        try:
-            if recorder is not None:
-                recorder(msg)
-            # the timer's rule in arrival time first, exactly as a replay applies it (gateway.replay), so a
-            # daemon working off a backlog takes the same decisions as the replay of its record
-            outs = core.on_time(msg.timestamp) + core.on_message(msg)
-            if outs:
-                send(outs)
-                if on_outputs is not None:
-                    on_outputs(outs)
-            if flush is not None:
-                flush()
-            if core.stats.accepted and not state["ready"]:
-                state["ready"] = True
-                sd.ready("inputs flowing")
-                log.info("inputs flowing; ready")
-            state["last_input"] = time.monotonic() if core.stats.accepted else None
-            state["last_handled"] = time.monotonic()
-        except Exception:  # a bug must not stop the other wheels: count it, log it, go on
-            state["internal_errors"] += 1
-            if state["internal_errors"] <= 10 or state["internal_errors"] % 1000 == 0:
-                log.exception("internal error handling %s (%d so far)", msg, state["internal_errors"])
-
-    previous_handler = loop.get_exception_handler()
-
-    def loop_errors(lp, context):
-        # python-can's file-descriptor reader raises here, not in on_error: without this an awaiting
-        # daemon would never learn that the interface has gone
-        exc = context.get("exception")
-        if isinstance(exc, (can.CanError, OSError)) and is_link_down(exc):
-            state["link_down_errors"] += 1
-            log.warning("receive: %s (link down; waiting for it to come back)", exc)
-        elif isinstance(exc, (can.CanError, OSError)):
-            fail(exc)
-        elif previous_handler is not None:
-            previous_handler(lp, context)
-        else:
-            lp.default_exception_handler(context)
-
-    loop.set_exception_handler(loop_errors)
-    from .socketcan import prepare, watch
     kernel_drops = prepare(bus, rcvbuf)  # SocketCAN: receive buffer for the worst burst, kernel drops
     iface = watch(bus)                   # SocketCAN: link down (resume by itself) or gone (exit, restart)
+    rx = Receiver(bus)
+    log.info("receive path: %s", rx.path)
+    on_table = getattr(core, "on_table", None)
     link = "up"
-    next_link_check = time.monotonic() + 0.2
+    ready = False
+    last_input = last_handled = None     # monotonic instants: a frame once inputs flowed / any frame
+    internal_errors = link_down_errors = 0
+    link_errors_streak = 0
     core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
-    rx = can.Notifier(bus, [GatewayListener(handle, fail, loop)], loop=loop)
     wd_interval = sd.watchdog_interval()
     watchdog = WatchdogPolicy(wd_interval) if wd_interval else None
-    next_status = time.monotonic() + 1.0
-    try:
-        fd = bus.fileno()
-    except (NotImplementedError, AttributeError, OSError):
-        fd = -1
-
-    def pending() -> bool:
-        """Frames waiting in the kernel socket: then the bus is not quiet, however late we got here
-        (a descheduled daemon must not let its timer overtake frames it has not read yet)."""
-        if fd < 0:
-            return False
-        try:
-            return bool(select.select([fd], [], [], 0)[0])
-        except (OSError, ValueError):
-            return False
-
-    waits = {asyncio.ensure_future(stop.wait()), asyncio.ensure_future(failed.wait())}
+    mono = time.monotonic()
+    next_status = mono + 1.0
+    next_link_check = mono + 0.2
+    wake = Wakeup(loop, rx.fd)
+    stop_watch = asyncio.ensure_future(stop.wait())
+    stop_watch.add_done_callback(lambda _: wake.poke())
+    backlog = False
+    pause_fd = False
     code = EXIT_OK
+
+    def emit(outs) -> None:
+        send(outs)
+        if on_outputs is not None:
+            on_outputs(outs)
+
     try:
         while not stop.is_set():
-            # Frames are handled as they arrive (``handle``); this loop only wakes for the timer of a
-            # quiet bus, the watchdog and the status line.
+            # ---- when to drain: at the next tick; past it, on the frame that decides it (or the timer's time)
+            now = time.time()
             due = core.next_due()
-            timeout = 0.1 if due is None else min(0.1, max(0.001, due + GRACE - time.time()))
-            await asyncio.wait(waits, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
-            if failure:
-                log.error("CAN bus failure: %s; exiting so the service manager can restart", failure[0])
-                code = EXIT_BUS_FAILURE
+            readable = False
+            if backlog:
+                timeout = 0.0
+            elif due is None:
+                timeout = DRAIN_PERIOD
+            elif now < due:
+                timeout = due - now
+            else:
+                # the tick waits for its first frame; without one the quiet-bus timer speaks at due + GRACE
+                quiet_at = due + GRACE - now
+                if last_handled is not None:
+                    quiet_at = max(quiet_at, last_handled + GRACE - time.monotonic())
+                if rx.fd >= 0 and not pause_fd:
+                    timeout, readable = max(0.001, quiet_at), True
+                else:
+                    timeout = max(0.001, min(quiet_at, POLL if now - due < POLL_SPAN else DRAIN_PERIOD))
+            await wake.wait(min(timeout, HOUSEKEEPING), readable)
+            if stop.is_set():
                 break
-            # The timer speaks only for a quiet bus: while frames are being handled (even late, from a
-            # backlog in the socket buffer) they emit the ticks themselves, with their own timestamps.
-            handled = state["last_handled"]
-            quiet = (handled is None or time.monotonic() - handled >= GRACE) and not pending()
-            outs = core.on_time(time.time()) if quiet else None
-            if outs:
-                send(outs)
-                if on_outputs is not None:
-                    on_outputs(outs)
-                if flush is not None:
-                    flush()
-            now = time.monotonic()
-            if iface is not None and now >= next_link_check:
-                next_link_check = now + 0.2
+            pause_fd = False
+            # ---- drain, record, process the batch, send
+            table, msgs, empty, error = rx.drain()
+            backlog = not empty
+            if msgs:
+                try:
+                    if recorder is not None:
+                        for m in msgs:
+                            recorder(m)
+                    outs = on_table(table) if on_table is not None and table is not None else core.on_frames(msgs)
+                    if outs:
+                        emit(outs)
+                except Exception:  # a bug must not stop the other wheels: count it, log it, go on
+                    internal_errors += 1
+                    if internal_errors <= 10 or internal_errors % 1000 == 0:
+                        log.exception("internal error handling a batch of %d frames from t=%.6f (%d so far)",
+                                      len(msgs), msgs[0].timestamp, internal_errors)
+                last_handled = time.monotonic()
+                if core.stats.accepted:
+                    last_input = last_handled
+                    if not ready:
+                        ready = True
+                        sd.ready("inputs flowing")
+                        log.info("inputs flowing; ready")
+            if error is not None:
+                if is_link_down(error):
+                    link_down_errors += 1
+                    link_errors_streak += 1
+                    pause_fd = True      # the next wait is on the clock alone: a socket failing again must not spin
+                    if link_errors_streak == 1 or link_down_errors % 1000 == 0:
+                        log.warning("receive: %s (link down; waiting for it to come back)", error)
+                else:
+                    log.error("CAN bus failure: %s; exiting so the service manager can restart", error)
+                    code = EXIT_BUS_FAILURE
+                    break
+            elif msgs:
+                link_errors_streak = 0
+            # ---- the quiet-bus timer: only once the queue is empty and no frame came for GRACE, so that a
+            # daemon working off a backlog lets the frames emit their ticks with their own time stamps
+            if empty and (last_handled is None or time.monotonic() - last_handled >= GRACE):
+                outs = core.on_time(time.time())
+                if outs:
+                    emit(outs)
+            if flush is not None:
+                flush()
+            # ---- housekeeping
+            mono = time.monotonic()
+            if iface is not None and mono >= next_link_check:
+                next_link_check = mono + 0.2
                 state_now = iface.poll()
                 if state_now == "gone":
-                    fail(OSError(f"interface {iface.name} is gone (removed or re-created)"))
-                    continue
+                    log.error("CAN bus failure: interface %s is gone (removed or re-created); exiting so the "
+                              "service manager can restart", iface.name)
+                    code = EXIT_BUS_FAILURE
+                    break
                 if state_now != link:
                     (log.warning if state_now == "down" else log.info)("interface %s is %s", iface.name, state_now)
                     link = state_now
-            last = state["last_input"]
-            if watchdog is not None and watchdog.should_ping(now, last is not None and now - last < HEALTHY_INPUT_AGE):
+            if watchdog is not None and watchdog.should_ping(mono, last_input is not None
+                                                             and mono - last_input < HEALTHY_INPUT_AGE):
                 sd.watchdog()
-            if now >= next_status:
-                next_status = now + 1.0
+            if mono >= next_status:
+                next_status = mono + 1.0
                 if kernel_drops is not None:
                     dropped = kernel_drops.poll()
                     if dropped:
@@ -248,19 +307,15 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 core.report_tx_dropped(send.dropped)
                 sd.status(status_line(core, send))
     finally:
-        state["closed"] = True
-        for w in waits:
-            w.cancel()
+        stop_watch.cancel()
         sd.stopping("stopping")
-        rx.stop()
         if flush is not None:
             flush()
-        loop.set_exception_handler(previous_handler)
         c = core.counters()
         log.info("stopped: received %d, accepted %d, rejected %s, lost %d, sent %d, tx dropped %d, "
                  "internal errors %d, link-down receive errors %d", c["received"], c["accepted"],
-                 c["rejected"] or "{}", c["lost_input_frames"], send.sent, send.dropped, state["internal_errors"],
-                 state["link_down_errors"])
+                 c["rejected"] or "{}", c["lost_input_frames"], send.sent, send.dropped, internal_errors,
+                 link_down_errors)
     return code
 
 

@@ -13,9 +13,15 @@ frame costs a full skb, about 1 KiB of receive buffer, so the default buffer
 """
 from __future__ import annotations
 
+import errno
 import logging
+import select
 import socket
 import struct
+import time
+
+import can
+import numpy as np
 
 log = logging.getLogger("gateway.socketcan")
 
@@ -130,3 +136,180 @@ def watch(bus) -> InterfaceWatch | None:
         return None
     w = InterfaceWatch(str(channel))
     return w if w.ifindex is not None else None
+
+
+# ---------------------------------------------------------------- batched receive: the kernel's can_frame structs
+CAN_MTU, CANFD_MTU = 16, 72
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CANFD_BRS, CANFD_ESI = 0x01, 0x02
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")                                # struct timespec, as python-can reads it
+_ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
+_CAN_FRAME = np.dtype([("can_id", "=u4"), ("len", "u1"), ("flags", "u1"), ("res", "u1"), ("len8_dlc", "u1"),
+                       ("data", "u1", 8)])                      # struct can_frame, CAN_MTU bytes
+_TIMESPEC_DTYPE = np.dtype([("sec", f"=i{struct.calcsize('l')}"), ("nsec", f"=i{struct.calcsize('l')}")])
+_FD_LENGTHS = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 12, 12, 12, 16, 16, 16, 16, 20, 20, 20, 20, 24, 24, 24, 24]
+                       + [32] * 8 + [48] * 16 + [64] * 16, np.int64)   # payload length -> next valid CAN FD length
+DRAIN_LIMIT = 1024      # frames per drain at most: a backlog (3 s at full load) is worked off in bounded batches
+
+
+class ReceiveError(Exception):
+    """A receive failed part-way through a drain: ``table`` holds the frames read before the error."""
+
+    def __init__(self, error: OSError, table):
+        super().__init__(str(error))
+        self.error = error
+        self.table = table
+
+
+def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_flags: list[int], channel):
+    """The received structs as a FrameTable, attribute for attribute what python-can's ``capture_message``
+    makes of each (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept for
+    classic frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp)."""
+    from .offline.frames import FrameTable
+    n = len(frames)
+    if n == 0:
+        return FrameTable.empty()
+    if all(len(f) == CAN_MTU for f in frames):
+        a = np.frombuffer(b"".join(frames), _CAN_FRAME)
+        width, is_fd = 8, np.zeros(n, bool)
+        can_id, ln, len8 = a["can_id"].astype(np.int64), a["len"].astype(np.int64), a["len8_dlc"].astype(np.int64)
+        data = a["data"].copy()
+        fl = np.zeros(n, np.int64)
+    else:     # CAN FD frames among them (a bus opened with fd=True): per frame, rarely on this gateway's inputs
+        width = 64
+        is_fd = np.array([len(f) == CANFD_MTU for f in frames])
+        hdr = [struct.unpack_from("=IBB1xB", f) for f in frames]
+        can_id, ln, fl, len8 = (np.array(col, np.int64) for col in zip(*hdr))
+        data = np.zeros((n, width), np.uint8)
+        for i, f in enumerate(frames):
+            body = f[8:]
+            data[i, :len(body)] = np.frombuffer(body, np.uint8)
+    ln = _FD_LENGTHS[np.minimum(ln, 64)] if (ln > 8).any() else ln
+    dlc = np.where(~is_fd & (ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
+    dlen = np.minimum(ln, np.where(is_fd, 64, 8))            # the bytes the struct really holds
+    data[np.arange(width)[None, :] >= dlen[:, None]] = 0      # zero padded beyond the payload, as FrameTable is
+    fl = np.where(is_fd, fl, 0)
+    ext = (can_id & CAN_EFF_FLAG) != 0
+    if all(s is not None and len(s) >= _TIMESPEC.size for s in stamps):
+        tsp = np.frombuffer(b"".join(s[:_TIMESPEC.size] for s in stamps), _TIMESPEC_DTYPE)
+        ts = tsp["sec"].astype(np.float64) + tsp["nsec"].astype(np.float64) * 1e-9   # python-can's own sum
+    else:     # no kernel stamp (SO_TIMESTAMPNS off): the read instant, as a last resort
+        now = time.time()
+        ts = np.array([now if s is None or len(s) < _TIMESPEC.size else
+                       (lambda v: v[0] + v[1] * 1e-9)(_TIMESPEC.unpack_from(s)) for s in stamps], np.float64)
+    return FrameTable(ts=ts, arb_id=np.where(ext, can_id & 0x1FFFFFFF, can_id & 0x7FF), is_ext=ext,
+                      is_remote=(can_id & CAN_RTR_FLAG) != 0, is_error=(can_id & CAN_ERR_FLAG) != 0, is_fd=is_fd,
+                      brs=(fl & CANFD_BRS) != 0, esi=(fl & CANFD_ESI) != 0,
+                      is_rx=(np.asarray(msg_flags, np.int64) & socket.MSG_DONTROUTE) == 0,
+                      dlc=dlc, dlen=dlen, data=data, chan=np.zeros(n, np.int32), channels=[channel])
+
+
+class FrameReader:
+    """Reads every frame queued on a kernel CAN socket in one go: ``recvmsg`` with MSG_DONTWAIT until the
+    queue is empty (or ``limit`` frames), the SO_TIMESTAMPNS receive stamp of each, and the lot as one
+    ``FrameTable`` (arrays: time stamps, ids, flags, DLC, data) - no ``can.Message`` per frame unless asked
+    (``FrameTable.to_messages``). The socket's own blocking mode is left alone (python-can sends on it)."""
+
+    def __init__(self, sock: socket.socket, channel=None):
+        self.sock = sock
+        self.channel = channel or None
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)   # python-can sets it too; the stand-in needs it
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def drain(self, limit: int = DRAIN_LIMIT):
+        """(FrameTable of the frames read, whether the queue was emptied). Raises ReceiveError carrying the
+        frames read before a failed receive (ENETDOWN: link down; ENODEV: interface gone, ...)."""
+        recv = self.sock.recvmsg
+        frames: list[bytes] = []
+        stamps: list[bytes | None] = []
+        flags: list[int] = []
+        empty = False
+        try:
+            while len(frames) < limit:
+                cf, anc, fl, _ = recv(CANFD_MTU, _ANCILLARY, socket.MSG_DONTWAIT)
+                if not cf:          # the stand-in's peer closed: as an interface gone, nothing more will come
+                    raise OSError(errno.ENODEV, "the peer of the frame socket closed")
+                frames.append(cf)
+                stamps.append(anc[0][2] if anc else None)
+                flags.append(fl)
+        except BlockingIOError:
+            empty = True
+        except OSError as exc:
+            raise ReceiveError(exc, frames_from_structs(frames, stamps, flags, self.channel)) from exc
+        return frames_from_structs(frames, stamps, flags, self.channel), empty
+
+
+def frame_reader(bus) -> FrameReader | None:
+    """A FrameReader on the kernel socket behind ``bus`` when its frames can be read raw exactly as python-can
+    would give them: a SocketcanBus bound to one channel with its acceptance filter in the kernel (else
+    python-can filters in ``recv`` and only ``recv`` may read), or the SeqpacketBus stand-in. None otherwise."""
+    sock = getattr(bus, "socket", None)
+    if isinstance(bus, SeqpacketBus):
+        return FrameReader(bus.socket, bus.channel)
+    if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", -1):
+        return None
+    if not getattr(bus, "channel", ""):
+        return None                             # bound to every interface: the channel comes per frame
+    if getattr(bus, "filters", None) and not getattr(bus, "_is_filtered", False):
+        return None                             # the kernel refused the filter: python-can filters in recv
+    return FrameReader(sock, bus.channel)
+
+
+class SeqpacketBus(can.BusABC):
+    """A stand-in for a SocketCAN socket on a kernel without AF_CAN (benchmarks, tests): one end of an AF_UNIX
+    SOCK_SEQPACKET pair on which every record is a kernel ``struct can_frame`` (16 bytes), received with
+    SO_TIMESTAMPNS stamps - so the daemon's batched reader takes the very path it takes on SocketCAN.
+    ``send`` writes the frame's struct back to the peer, never blocking (a full queue is a CanOperationError,
+    as SocketCAN's ENOBUFS). The peer closing is the interface gone (ENODEV). No acceptance filter (the
+    peer is trusted to send only inputs). ``pair()`` makes one with its peer socket (the ECU side)."""
+
+    def __init__(self, sock: socket.socket, channel: str = "pair", **kwargs):
+        if sock.family != socket.AF_UNIX or sock.type != socket.SOCK_SEQPACKET:
+            raise ValueError("SeqpacketBus needs an AF_UNIX SOCK_SEQPACKET socket")
+        if kwargs.get("can_filters"):
+            raise ValueError("SeqpacketBus has no kernel acceptance filter: its peer must send only inputs")
+        self.socket = sock
+        self.channel = channel
+        self.channel_info = f"can_frame structs on AF_UNIX SOCK_SEQPACKET ({channel})"
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        super().__init__(channel=channel, **kwargs)
+
+    @classmethod
+    def pair(cls, channel: str = "pair", **kwargs) -> tuple["SeqpacketBus", socket.socket]:
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        return cls(a, channel, **kwargs), b
+
+    def fileno(self) -> int:
+        return self.socket.fileno()
+
+    def _recv_internal(self, timeout):
+        from can.interfaces.socketcan.socketcan import capture_message
+        if not select.select([self.socket], [], [], timeout)[0]:
+            return None, False
+        msg = capture_message(self.socket)
+        if msg is not None and not msg.channel:
+            msg.channel = self.channel
+        return msg, False
+
+    def send(self, msg: can.Message, timeout=None) -> None:
+        from can.interfaces.socketcan.socketcan import build_can_frame
+        try:
+            self.socket.send(build_can_frame(msg), socket.MSG_DONTWAIT)
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+
+    def shutdown(self) -> None:
+        self.socket.close()
+        super().shutdown()
+
+
+def can_frame_struct(arbitration_id: int, data: bytes = b"", *, extended: bool = False, remote: bool = False,
+                     error: bool = False, dlc: int | None = None) -> bytes:
+    """A classic ``struct can_frame`` as the kernel delivers it (for the stand-in's peer: ECUs, tests)."""
+    can_id = arbitration_id | (CAN_EFF_FLAG if extended else 0) | (CAN_RTR_FLAG if remote else 0) \
+        | (CAN_ERR_FLAG if error else 0)
+    n = len(data) if dlc is None else dlc
+    return struct.pack("=IBB1xB8s", can_id, min(n, 8), 0, n if n > 8 else 0, bytes(data))

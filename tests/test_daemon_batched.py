@@ -1,0 +1,313 @@
+"""The daemon's batched receive: it drains the bus at the output ticks (SocketCAN: the kernel socket itself,
+``recvmsg`` until empty; elsewhere python-can's ``recv(timeout=0)``) and hands each batch to the core.
+
+Checked on python-can's virtual bus and on the SocketCAN stand-in (``SeqpacketBus``: kernel ``can_frame``
+structs with SO_TIMESTAMPNS stamps on an AF_UNIX SOCK_SEQPACKET pair, read by the very reader SocketCAN gets):
+a live run gives exactly the outputs of the replay of its ``--record``; a burst larger than one drain; a quiet
+bus still emits (invalid) outputs by the timer; the raw reader gives what python-can's ``capture_message`` does.
+"""
+import asyncio
+import math
+import os
+import socket
+import struct
+import threading
+import time
+
+import can
+import pytest
+from can.interfaces.socketcan.socketcan import capture_message
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gateway import daemon
+from gateway.codec import load_dbc
+from gateway.config import GatewayConfig, WheelSpec
+from gateway.core import GRACE, GatewayCore
+from gateway.daemon import acceptance_filters, serve
+from gateway.offline.frames import message_key
+from gateway.outputs import decode_outputs
+from gateway.record import Recorder
+from gateway.replay import replay_frames
+from gateway.sim import generate_frames, make_scenario
+from gateway.sim.ecu import sensors_for
+from gateway.socketcan import SO_TIMESTAMPNS, FrameReader, SeqpacketBus, can_frame_struct
+
+DB = load_dbc()
+
+
+def two_wheels():
+    return GatewayConfig(wheels={"FL": WheelSpec("FL"), "FR": WheelSpec("FR")})
+
+
+class Counting:
+    """The core, with the size of every batch the daemon handed it."""
+
+    def __init__(self, core):
+        self._core = core
+        self.batches = []
+
+    def on_frames(self, msgs):
+        self.batches.append(len(msgs))
+        return self._core.on_frames(msgs)
+
+    def __getattr__(self, name):
+        return getattr(self._core, name)
+
+
+class PairECU:
+    """The peer of a SeqpacketBus: sends frames as kernel structs (paced, or at once), and reads back what the
+    daemon sends (as another node on a SocketCAN bus would)."""
+
+    def __init__(self, peer: socket.socket):
+        self.peer = peer
+        peer.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)   # room for a burst (net.core.wmem_max)
+        peer.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)    # capture_message needs the stamp
+        self.received: list[can.Message] = []
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        self.peer.settimeout(0.05)
+        while not self._stop.is_set():
+            try:
+                m = capture_message(self.peer)
+            except can.CanOperationError:
+                continue   # a time-out
+            except struct.error:
+                return     # the daemon's end closed
+            self.received.append(m)
+
+    def send(self, frames, paced=True):
+        t0, first = time.monotonic(), frames[0].timestamp
+        for m in frames:
+            if paced:
+                d = t0 + (m.timestamp - first) - time.monotonic()
+                if d > 0:
+                    time.sleep(d)
+            self.peer.sendall(can_frame_struct(m.arbitration_id, bytes(m.data)))
+
+    def close(self):
+        self._stop.set()
+        self._reader.join(2)
+
+
+def input_frames(scenario="lock", seconds=1.2, config=None, seed=3):
+    cfg = config or two_wheels()
+    return generate_frames(make_scenario(scenario, seconds), sensors_for(cfg), seed=seed)
+
+
+async def live_run(tmp_path, kind, frames, config, *, paced=True, burst_after=None, stall=0.0, quiet_tail=0.3):
+    """The daemon (``serve``, with --record) on ``kind`` ("virtual" or "pair") fed with ``frames``; returns
+    (core, record, ECU peer or None). ``burst_after``: send the frames at once, while the loop is stalled for
+    ``stall`` s (a descheduled daemon) so that they wait in the queue."""
+    core = Counting(GatewayCore(config))
+    rec = Recorder(tmp_path / "rec", "can0")
+    ecu_peer = None
+    if kind == "virtual":
+        ch = f"batched-{os.getpid()}-{time.monotonic_ns()}"
+        bus = can.Bus(interface="virtual", channel=ch, can_filters=acceptance_filters(core.db))
+        ecu_bus = can.Bus(interface="virtual", channel=ch)
+
+        def send(fr):
+            t0, first = time.monotonic(), fr[0].timestamp
+            for m in fr:
+                if paced:
+                    d = t0 + (m.timestamp - first) - time.monotonic()
+                    if d > 0:
+                        time.sleep(d)
+                ecu_bus.send(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+    else:
+        bus, peer = SeqpacketBus.pair("can0")
+        ecu_peer = PairECU(peer)
+        send = lambda fr: ecu_peer.send(fr, paced)   # noqa: E731
+    stop = asyncio.Event()
+    task = asyncio.create_task(serve(core, bus, stop, recorder=rec))
+    await asyncio.sleep(0.15)
+    sender = threading.Thread(target=send, args=(frames,), daemon=True)
+    sender.start()
+    if stall:
+        time.sleep(stall)            # the loop's thread blocked: frames pile up in the socket / queue
+    while sender.is_alive():
+        await asyncio.sleep(0.05)
+    deadline = time.monotonic() + 20
+    while core.stats.received < len(frames) and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    await asyncio.sleep(quiet_tail)
+    stop.set()
+    assert await asyncio.wait_for(task, 10) == 0
+    rec.close()
+    bus.shutdown()
+    if kind == "virtual":
+        ecu_bus.shutdown()
+    else:
+        await asyncio.sleep(0.1)
+        ecu_peer.close()
+        peer.close()
+    record = [m for f in rec.files() for m in can.LogReader(str(f))]
+    return core, record, ecu_peer
+
+
+def out_key(m):
+    return m.arbitration_id, bytes(m.data), round(m.timestamp, 6)
+
+
+def assert_replay_of_record_gives_the_live_outputs(core, record, config, min_outputs=100):
+    """Replay the record's inputs through a fresh core whose clock starts where the daemon's did: every
+    output up to the last input (after it only the daemon's timer ran) is the daemon's, byte for byte."""
+    # a frame reaching the daemon after the timer spoke for its tick (held > GRACE between its stamp and the
+    # queue; here the stamp is taken as it is queued) is the one case where the replay may differ, by design
+    assert core.stats.late_frames == 0
+    inputs = [m for m in record if m.is_rx]
+    live = [m for m in record if not m.is_rx]
+    assert len(inputs) == core.stats.received
+    rep = GatewayCore(config)
+    rep.start_clock(core.start)
+    replayed = []
+    replay_frames(rep, inputs, replayed.append)
+    last = inputs[-1].timestamp + 1e-7
+    got = [out_key(m) for m in live if m.timestamp <= last]
+    want = [out_key(m) for m in replayed if m.timestamp <= last]
+    assert len(got) > min_outputs
+    first_diff = next((i for i, (a, b) in enumerate(zip(got, want)) if a != b), None)
+    assert got == want, (len(got), len(want), first_diff)
+    assert rep.counters()["received"] == core.counters()["received"]
+    assert rep.counters()["rejected"] == core.counters()["rejected"]
+
+
+@pytest.mark.parametrize("kind", ["virtual", "pair"])
+async def test_live_batched_run_equals_the_replay_of_its_record(tmp_path, kind):
+    cfg = two_wheels()
+    frames = input_frames("lock", 1.5, cfg)
+    core, record, ecu = await live_run(tmp_path, kind, frames, cfg)
+    assert core.stats.received == len(frames)
+    assert max(core.batches) > 1, "the daemon handled the frames one by one"
+    assert len(core.batches) < len(frames) / 2
+    assert_replay_of_record_gives_the_live_outputs(core, record, cfg)
+    # the lock of FL went out, and its frame is stamped with the input that decided it
+    fl = decode_outputs([m for m in record if not m.is_rx], DB)["FL"]
+    assert (fl["locked"] == 1).any()
+    if ecu is not None:   # the stand-in delivered every output to the other node
+        sent = [m for m in record if not m.is_rx]
+        assert [(m.arbitration_id, bytes(m.data)) for m in ecu.received] == \
+            [(m.arbitration_id, bytes(m.data)) for m in sent]
+
+
+@pytest.mark.parametrize("kind", ["virtual", "pair"])
+async def test_burst_larger_than_one_drain(tmp_path, kind, monkeypatch):
+    monkeypatch.setattr(daemon, "DRAIN_LIMIT", 128)
+    cfg = two_wheels()
+    frames = input_frames("constant", 0.5, cfg)[:900]
+    core, record, _ = await live_run(tmp_path, kind, frames, cfg, paced=False, stall=0.4)
+    assert core.stats.received == len(frames) and sum(core.batches) == len(frames)
+    assert max(core.batches) == 128 and sum(b == 128 for b in core.batches) >= 3, core.batches
+    assert_replay_of_record_gives_the_live_outputs(core, record, cfg, min_outputs=20)
+
+
+async def test_quiet_bus_still_emits_invalid_outputs_by_the_timer(tmp_path):
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL")})
+    frames = input_frames("constant", 0.3, cfg)
+    core, record, ecu = await live_run(tmp_path, "pair", frames, cfg, quiet_tail=0.6)
+    out = [m for m in record if not m.is_rx]
+    last_in = max(m.timestamp for m in record if m.is_rx)
+    fl = decode_outputs(out, DB)["FL"]
+    quiet = fl["t"] > last_in + cfg.wheels["FL"].stale_timeout + 2 * GRACE
+    assert quiet.sum() >= 25, "outputs stopped when the bus went quiet"
+    assert (fl["quality"][quiet] == 2).all() and all(math.isnan(v) for v in fl["speed"][quiet])
+    # sent by the timer: stamped GRACE after their tick, one per 10 ms tick, none omitted
+    ticks = fl["t"][quiet] - GRACE
+    assert max(abs(t * 100 - round(t * 100)) for t in ticks) < 1e-3
+    steps = [round((b - a) * 100) for a, b in zip(ticks, ticks[1:])]
+    assert set(steps) == {1}, steps
+    assert core.stats.timer_outputs > 0
+    assert len(ecu.received) == len(out)
+
+
+# ---------------------------------------------------------------- the raw reader against python-can's own
+frame_fields = st.tuples(st.integers(0, 0xFFFFFFFF), st.integers(0, 64), st.integers(0, 255), st.integers(0, 15),
+                         st.binary(min_size=8, max_size=8), st.booleans(), st.binary(min_size=64, max_size=64))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(frame_fields, min_size=1, max_size=40))
+def test_raw_reader_gives_what_capture_message_gives(fields):
+    """Any struct the socket may carry (classic and FD, flags, odd lengths, len8_dlc) gives the very message
+    python-can's SocketcanBus.recv would give: same time stamp (SO_TIMESTAMPNS), id, flags, DLC, data."""
+    raws = []
+    for can_id, ln, fl, len8, data, fd, fd_data in fields:
+        if fd:
+            raws.append(struct.pack("=IBB1xB", can_id, ln, fl, len8) + fd_data)
+        else:
+            raws.append(struct.pack("=IBB1xB", can_id, min(ln, 15), fl, len8) + data)
+    ref_bus, ref_peer = SeqpacketBus.pair("can0")
+    raw_bus, raw_peer = SeqpacketBus.pair("can0")
+    try:
+        for r in raws:
+            ref_peer.send(r)
+            raw_peer.send(r)
+        want = []
+        for _ in raws:
+            m = capture_message(ref_bus.socket)
+            m.channel = "can0"         # SocketcanBus.recv: "default to our own channel"
+            want.append(m)
+        table, empty = FrameReader(raw_bus.socket, "can0").drain()
+        got = table.to_messages()
+        assert empty and len(got) == len(want)
+        for g, w in zip(got, want):
+            assert message_key(g)[1:] == message_key(w)[1:]
+            assert abs(g.timestamp - w.timestamp) < 0.05        # two sends, two stamps: close, not equal
+        # the same stamp bytes give the same float as python-can's sum
+        again = SeqpacketBus.pair("can0")
+        try:
+            again[1].send(raws[0])
+            anc_bus = again[0].socket
+            cf, anc, flags, _ = anc_bus.recvmsg(72, socket.CMSG_SPACE(16), socket.MSG_PEEK)
+            sec, ns = struct.unpack("@ll", anc[0][2])
+            t, _ = FrameReader(anc_bus, "can0").drain()
+            assert t.ts[0] == sec + ns * 1e-9
+        finally:
+            again[0].shutdown()
+            again[1].close()
+    finally:
+        for b, p in ((ref_bus, ref_peer), (raw_bus, raw_peer)):
+            b.shutdown()
+            p.close()
+
+
+def test_link_down_during_a_drain_keeps_the_frames_read_before_it():
+    """A receive error part-way through a drain: the frames already read are handed on, the error with them."""
+    import errno
+
+    from gateway.socketcan import ReceiveError
+
+    class FailingSocket:
+        def __init__(self, sock):
+            self.sock, self.n = sock, 0
+
+        def recvmsg(self, *a):
+            self.n += 1
+            if self.n == 3:
+                raise OSError(errno.ENETDOWN, "Network is down")
+            return self.sock.recvmsg(*a)
+
+        def setsockopt(self, *a):
+            return self.sock.setsockopt(*a)
+
+        def fileno(self):
+            return self.sock.fileno()
+
+    bus, peer = SeqpacketBus.pair("can0")
+    try:
+        for i in range(4):
+            peer.send(can_frame_struct(0x081, bytes([i] * 8)))
+        reader = FrameReader(FailingSocket(bus.socket), "can0")
+        with pytest.raises(ReceiveError) as info:
+            reader.drain()
+        assert len(info.value.table) == 2 and info.value.error.errno == errno.ENETDOWN
+        assert daemon.is_link_down(info.value.error)
+        t, empty = reader.drain()
+        assert len(t) == 2 and empty
+    finally:
+        bus.shutdown()
+        peer.close()
