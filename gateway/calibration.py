@@ -33,7 +33,7 @@ time base. The table is aligned to the edge count of one power-up of the
 sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md).
 
 Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): ``wrap_sincos(est)``
-scales speed and acceleration by ``1 + clock_ppm 1e-6``; ``gateway/pipeline.py`` applies it.
+scales speed and acceleration by ``1 + clock_ppm 1e-6``; the engine's wheel step applies it (``gateway/engine/wheel.py``).
 
 Relative latency of the two sensors of a wheel (``[wheels.POS] sensor_lag_s``, s, positive when the
 Sin-Cos speed lags the tone wheel's): the Sin-Cos/tone-wheel cross-check (fault SENSOR_DISAGREEMENT)
@@ -245,12 +245,15 @@ class EncoderCorrection:
         return self._err is None and not self.clock_ppm
 
     def correct_times(self, edge_count, last_edge_time, frame_time, omega):
-        """Vectorised form of what the wrapper does frame by frame (``omega`` = previous speed, NaN = none)."""
+        """Vectorised form of what the wrapper does frame by frame (``omega`` = the previous frame's speed,
+        NaN where there was no new estimate: the last one before it is used, as the wrapper keeps it)."""
         le = np.asarray(last_edge_time, float) * self._scale
         ft = np.asarray(frame_time, float) * self._scale
         if self._err is not None:
             e = self._err[np.mod(np.asarray(edge_count, np.int64), self.ppr)]
             w = np.asarray(omega, float)
+            last = np.maximum.accumulate(np.where(np.isfinite(w), np.arange(len(w)), -1))
+            w = np.where(last >= 0, w[np.maximum(last, 0)], np.nan)
             ok = np.isfinite(w) & (np.abs(w) > 1e-3)
             le = np.where(ok, le - e / np.where(ok, np.abs(w), 1.0), le)
         return le, ft

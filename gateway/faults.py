@@ -6,7 +6,8 @@ carries the most severe active code; ``GATEWAY_STATUS.Fault<W>`` its class
 (0 ok, 1 degraded, 2 fault, 3 not configured); the log names every change.
 
 Each fault *latches* for ``HOLD_S`` after its condition was last seen, so a
-flickering condition reads as one fault and the recovery is visible.
+flickering condition reads as one fault and the recovery is visible (the latch is
+``gateway.engine.wheel.raise_fault``; this module holds the codes and thresholds).
 """
 from __future__ import annotations
 
@@ -42,34 +43,3 @@ MAX_PLAUSIBLE_SPEED = 500.0
 MAX_PLAUSIBLE_ACCEL = 20000.0
 DISAGREE_ABS, DISAGREE_REL, DISAGREE_TIME = 2.0, 0.10, 0.05
 DISAGREE_MAX_LAG = 0.02  # s: compared only when both values describe instants this close (encoder fast enough)
-
-
-class FaultLatch:
-    """Active faults of one wheel: ``raise_(code, t)`` whenever the condition is seen."""
-
-    def __init__(self):
-        self._last: dict[Fault, float] = {}
-        self._newest = -float("inf")   # latest raise of any fault: a cheap "nothing active" test
-        self.raised: dict[Fault, int] = {f: 0 for f in Fault if f}  # rising edges, for counters
-
-    def raise_(self, code: Fault, t: float) -> bool:
-        new = not self.is_active(code, t)
-        if new:
-            self.raised[code] += 1
-        self._last[code] = t
-        if t > self._newest:
-            self._newest = t
-        return new
-
-    def is_active(self, code: Fault, t: float) -> bool:
-        last = self._last.get(code)
-        return last is not None and t - last <= HOLD_S
-
-    def active(self, t: float) -> list[Fault]:
-        if t - self._newest > HOLD_S:
-            return []
-        return [f for f in SEVERITY if self.is_active(f, t)]
-
-    def code(self, t: float) -> Fault:
-        a = self.active(t)
-        return a[0] if a else Fault.NONE

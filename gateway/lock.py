@@ -1,4 +1,5 @@
-"""Wheel lock detection: a pure state machine, stepped with each new speed estimate.
+"""Wheel lock detection: the thresholds and their reasoning (the detector is ``gateway.engine.wheel.update_lock``,
+stepped with each new speed estimate).
 
 A wheel is *locked* when it (nearly) stops turning while the vehicle still moves.
 
@@ -22,7 +23,6 @@ slip_min_speed = 1.0 m/s
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 
@@ -38,34 +38,3 @@ class LockThresholds:
             raise ValueError(f"need 0 < lock-speed < release-speed, got {self.lock_speed} and {self.release_speed}")
         if self.moving_speed <= 0.5:
             raise ValueError(f"moving-speed must be > 0.5 m/s, got {self.moving_speed}")
-
-
-class LockDetector:
-    def __init__(self, thresholds: LockThresholds | None = None):
-        self.th = thresholds or LockThresholds()
-        self.locked = False
-        self.since: float | None = None
-        self.slip: float = float("nan")
-
-    def update(self, t: float, wheel_linear_speed: float, reference_speed: float | None) -> bool:
-        """Step with the wheel's signed peripheral speed (m/s) and the vehicle reference (m/s or None).
-
-        Returns True when ``locked`` changed."""
-        v = reference_speed
-        w = abs(wheel_linear_speed) if math.isfinite(wheel_linear_speed) else float("nan")
-        if v is not None and math.isfinite(v) and v > self.th.slip_min_speed and math.isfinite(wheel_linear_speed):
-            self.slip = 100.0 * (wheel_linear_speed - v) / v
-        else:
-            self.slip = float("nan")
-        was = self.locked
-        if not math.isfinite(w) or v is None or not math.isfinite(v):
-            pass  # nothing new to decide on: hold the state
-        elif not self.locked:
-            if w < self.th.lock_speed and v > self.th.moving_speed:
-                self.locked, self.since = True, t
-        elif w > self.th.release_speed or v < self.th.moving_speed - 0.5:
-            self.locked, self.since = False, None
-        return self.locked != was
-
-    def locked_time_ms(self, t: float) -> float:
-        return 0.0 if not self.locked or self.since is None else 1000.0 * max(0.0, t - self.since)

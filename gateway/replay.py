@@ -1,16 +1,10 @@
-"""Offline replay: the daemon's pipeline over a recorded log, as fast as possible.
+"""Offline replay: the daemon's engine over a recorded log, as fast as it goes.
 
-Two paths give the same output frames:
-
-* the **streaming path** (``replay_frames``, the reference and the fallback):
-  frames are fed to the same ``GatewayCore`` in log order, with the same timer
-  rule as the daemon (``on_time`` before each frame), so the outputs are those
-  the daemon would have sent, stamped when it would have sent them;
-* the **fast path** (``gateway.offline``, the default of ``replay_log``): the
-  whole log at once with numpy. It runs only where it can guarantee the
-  streaming path's outputs (a healthy log: no fault, nothing rejected, options
-  it supports) and otherwise falls back to the streaming path for the whole
-  log. ``info["path"]`` says which ran, ``info["fallback_reason"]`` why.
+The log is read into columns (``gateway.offline.read_table``: the fast candump reader for ``.log``,
+python-can's readers otherwise) and fed to the very engine the daemon runs (``GatewayCore``), in
+chunks: every frame preceded by the daemon's quiet-bus timer rule, so the outputs are those the daemon
+would have sent, stamped when it would have sent them. The chunk size changes nothing but speed (the
+engine's chunk invariance, tested); ``chunk=1`` is the frame-by-frame drive of a live daemon.
 """
 from __future__ import annotations
 
@@ -18,20 +12,20 @@ import logging
 import time
 from pathlib import Path
 
-import can
-
 from .config import GatewayConfig
 from .core import GatewayCore
+from .offline import read_table, write_outputs
+from .offline.frames import LogFormatError, expected_format, read_messages
+
+CHUNK = 65536   # frames per engine call: large enough that the call costs nothing, small enough for the cache
 
 log = logging.getLogger("gateway.replay")
 
 
 def read_log(path: str | Path):
-    """Frames of any log format python-can reads (chosen by suffix: .log, .asc, .blf, .csv, .trc, .mf4 ...)."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"log {p} does not exist")
-    return can.LogReader(str(p))
+    """Frames of any log format python-can reads (chosen by suffix: .log, .asc, .blf, .csv, .trc, .mf4 ...);
+    an unreadable file raises ``LogFormatError`` naming the file, the line and what was expected."""
+    return read_messages(path)
 
 
 def replay_frames(core: GatewayCore, frames, sink) -> None:
@@ -41,55 +35,62 @@ def replay_frames(core: GatewayCore, frames, sink) -> None:
             sink(out)
 
 
-def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *, streaming: bool = False,
-               info: dict | None = None) -> dict:
+def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *, chunk: int = CHUNK,
+               info: dict | None = None, allow_empty: bool = False, streaming: bool = False) -> dict:
     """Replay ``input_log`` and write only the gateway's output frames to ``output_log``. Returns the counters.
 
-    ``streaming=True`` forces the streaming path; ``info`` (a dict) receives which path ran and why."""
+    ``chunk`` frames go to the engine per call (``streaming=True``: one, as a daemon woken per frame would);
+    ``info`` (a dict) receives the frame counts and the time of each stage. A log without one usable gateway
+    input frame raises ``NoGatewayInput`` (and leaves no output) unless ``allow_empty``."""
     info = {} if info is None else info
-    if not streaming:
-        from .offline import NotEligible, fast_replay_log
-        try:
-            counters = fast_replay_log(input_log, output_log, config, calibration=calibration, info=info)
-            info["path"] = "fast"
-            info["fallback_reason"] = None
-            return counters
-        except NotEligible as exc:
-            info["fallback_reason"] = str(exc)
-            log.info("fast replay not applicable (%s): streaming path", exc)
-        except FileNotFoundError:
-            raise
-        except Exception as exc:   # a defect of the fast path must never cost a result: the reference runs
-            info["fallback_reason"] = f"fast path failed: {type(exc).__name__}: {exc}"
-            log.warning("fast replay failed (%s: %s); streaming path used", type(exc).__name__, exc)
-    else:
-        info["fallback_reason"] = "streaming path requested"
-    info["path"] = "streaming"
+    if streaming:
+        chunk = 1
+    if int(chunk) < 1:
+        raise ValueError(f"chunk must be >= 1 frame, got {chunk!r}")
     t0 = time.perf_counter()
-    counters = replay_log_streaming(input_log, output_log, config, calibration=calibration)
-    info["streaming_s"] = time.perf_counter() - t0
+    tab = read_table(input_log)
+    t1 = time.perf_counter()
+    core = GatewayCore(config, calibration=calibration)
+    t2 = time.perf_counter()
+    parts = [core.on_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
+    t3 = time.perf_counter()
+    if len(tab):
+        c0 = tab.channels[int(tab.chan[0])]
+        channel = c0 if c0 is not None else "can0"
+    else:
+        channel = "can0"
+    ts, ids, data = _concat(parts)
+    lengths = core.output_lengths(ids)
+    counters = _usable(core.counters(), input_log, output_log, allow_empty)
+    write_outputs(ts, ids, data, lengths, output_log, channel)
+    t4 = time.perf_counter()
+    info.update(path="engine", chunk=int(chunk), frames=len(tab), outputs=len(ts),
+                stages={"reading": t1 - t0, "engine_setup": t2 - t1, "engine": t3 - t2, "writing": t4 - t3})
     return counters
 
 
-def replay_log_streaming(input_log, output_log, config: GatewayConfig, calibration=None) -> dict:
-    """The streaming path: python-can's reader, ``replay_frames`` through ``GatewayCore``, python-can's writer."""
-    core = GatewayCore(config, calibration=calibration)
-    channel = None
-    with can.Logger(str(output_log)) as writer:
-        def sink(m):
-            m.channel = channel
-            writer.on_message_received(m)
-        reader = read_log(input_log)
-        try:
-            def frames():
-                nonlocal channel
-                for m in reader:
-                    if channel is None:
-                        channel = m.channel if m.channel is not None else "can0"
-                    yield m
-            replay_frames(core, frames(), sink)
-        finally:
-            stop = getattr(reader, "stop", None)
-            if stop:
-                stop()
-    return core.counters()
+def _concat(parts):
+    import numpy as np
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 8), np.uint8)
+    if len(parts) == 1:
+        return parts[0]
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))
+
+
+class NoGatewayInput(LogFormatError):
+    """The log holds no frame the gateway can use: its outputs would all be "not available"."""
+
+
+def _usable(counters: dict, input_log, output_log, allow_empty: bool) -> dict:
+    if counters["accepted"] or allow_empty:
+        return counters
+    Path(output_log).unlink(missing_ok=True)
+    if not counters["received"]:
+        raise NoGatewayInput(f"{input_log}: no CAN frame in it; expected {expected_format(input_log)} "
+                             "(--allow-empty replays it anyway)")
+    rejected = ", ".join(f"{k} {v}" for k, v in counters["rejected"].items() if v)
+    raise NoGatewayInput(f"{input_log}: none of its {counters['received']} frames is a usable gateway input "
+                         "(SINCOS_<W>, ENC_<W>, VEHICLE_REF of the DBC)" + (f"; rejected: {rejected}" if rejected else "")
+                         + "; a foreign vehicle log needs 'analyze --map' (--allow-empty replays it anyway)")

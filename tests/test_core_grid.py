@@ -34,17 +34,16 @@ def test_a_late_start_lands_on_the_same_ticks(offset, rate):
 
 
 @settings(max_examples=400, deadline=None)
-@given(sec=st.integers(0, 4_000_000_000), ns=st.integers(0, 999_999_999), small=st.floats(-1e3, 1e6))
+@given(sec=st.integers(0, 4_000_000_000), ns=st.integers(0, 999_999_999), small=st.floats(-1e3, 1e6) | st.integers(0, 2**37).map(lambda k: k / 128))
 def test_arrival_times_are_rounded_as_the_record_stores_them(sec, ns, small):
     """The live core must see the arrival time its record will hold: SocketCAN's ns stamp written with
     python-can's ``f"{t:f}"`` and read back (a 1 us disagreement once moved an output across a window
     edge between a vcan run and the replay of its record)."""
     import numpy as np
     from gateway.core import to_microseconds
-    from gateway.offline.engine import to_microseconds_array
     for t in (sec + ns * 1e-9, small):
         stored = float(f"{t:f}")
         assert to_microseconds(t) == stored
         assert to_microseconds(np.float64(t)) == stored   # numpy's round() is not correctly rounded
         assert to_microseconds(stored) == stored               # idempotent on what a log holds
-        assert to_microseconds_array(np.array([t]))[0] == stored
+        assert to_microseconds(t) == round(t, 6)             # ties to even, as Python's decimal rounding

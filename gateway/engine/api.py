@@ -1,16 +1,4 @@
-"""The gateway engine: one compiled implementation of every per-frame rule, fed in chunks of any size.
-
-``Engine(config, db, calibration)`` builds the state arrays from the configuration, the DBC (through
-cantools, the one reader of it) and the calibration; after that every frame goes through the compiled
-stages of ``docs/engine.md`` (decode -> the wheel's step -> due outputs -> encode), entered once each:
-
-* ``feed(ts, arb_id, flags, dlc, dlen, data)`` / ``on_table(FrameTable)``: frames in arrival order, each
-  preceded by the quiet-bus timer rule - the daemon's socket drains and ``replay``'s log chunks;
-* ``on_message(msg)``: one frame without the timer rule; ``on_time(now)``: the timer alone;
-* ``on_frames(msgs)``: python-can messages through ``feed``.
-
-Outputs come back as arrays (``feed``) or ``can.Message`` lists; the same frames whatever the chunking.
-"""
+"""The engine's Python API: ``Engine`` builds the state arrays and drives the compiled stages."""
 from __future__ import annotations
 
 import logging
@@ -177,6 +165,11 @@ class Engine:
         return self.feed(np.ascontiguousarray(table.ts, np.float64), np.ascontiguousarray(table.arb_id, np.int64),
                          flags, np.ascontiguousarray(table.dlc, np.int64), np.ascontiguousarray(table.dlen, np.int64),
                          data)
+
+    def output_lengths(self, ids) -> np.ndarray:
+        """Payload bytes of each output frame (by id, from the DBC)."""
+        lengths = self._lengths
+        return np.fromiter((lengths.get(a, 8) for a in ids.tolist()), np.int64, len(ids))
 
     def _messages(self, ts, ids, data) -> list[can.Message]:
         lengths = self._lengths

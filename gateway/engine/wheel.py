@@ -22,6 +22,8 @@ import numpy as np
 from ._pending import correct_encoder, correct_sincos, ellipse_fit_kernel
 from ..estimators.dispatch_encoder import encoder_reset, encoder_update
 from ..estimators.dispatch_sincos import sincos_estimate, sincos_push, sincos_reset
+from ..estimators.fused import (P_SC_OK, P_SOURCE, POLICY_SIZE, SRC_ENCODER, SRC_NONE, SRC_SINCOS,
+                               fused_on_encoder, fused_on_sincos)
 from ..estimators.kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
 from ..faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, HOLD_S, LOS_RADIUS,
                       MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND)
@@ -38,7 +40,6 @@ RAD_LO, RAD_HI = RADIUS_BAND
 
 QUALITY_VALID, QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_INITIALISING = 0, 1, 2, 3
 MODE_SINCOS, MODE_ENCODER, MODE_FUSED = 0, 1, 2
-SRC_NONE, SRC_SINCOS, SRC_ENCODER = 0, 1, 2
 
 # fault codes (gateway.faults.Fault) as plain ints for the compiled code
 F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE = range(1, 10)
@@ -89,16 +90,16 @@ WI_EN_KIND = 4
 WI_PPR = 5
 WI_SC_VALID = 6
 WI_EN_VALID = 7
-WI_FU_SRC = 8           # SRC_* of the fused estimate (SRC_NONE = none)
-WI_DIS_N = 9
-WI_PREV_VALID = 10
-WI_PREV_COUNT = 11
-WI_LOCKED = 12
-WI_DIAG_N = 13
-WI_DIAG_POS = 14
-WI_ENC_SINCE_SC = 15    # ENC frames since the last Sin-Cos sample (fused policy)
-WI_SC_OK = 16           # fused policy: the Sin-Cos input is healthy
-WI_CNT = 17             # counters, in the order of COUNTER_NAMES
+WI_FUSED = 8            # POLICY_SIZE slots: the fused policy's state (gateway.estimators.fused)
+WI_SC_OK = WI_FUSED + P_SC_OK
+WI_FU_SRC = WI_FUSED + P_SOURCE          # SRC_* of the fused estimate (SRC_NONE = none)
+WI_DIS_N = WI_FUSED + POLICY_SIZE
+WI_PREV_VALID = WI_DIS_N + 1
+WI_PREV_COUNT = WI_PREV_VALID + 1
+WI_LOCKED = WI_PREV_COUNT + 1
+WI_DIAG_N = WI_LOCKED + 1
+WI_DIAG_POS = WI_DIAG_N + 1
+WI_CNT = WI_DIAG_POS + 1            # counters, in the order of COUNTER_NAMES
 COUNTER_NAMES = ("sincos_frames", "encoder_frames", "estimates", "restarts", "bridged_gaps",
                  "implausible_encoder_frames")
 C_SINCOS_FRAMES, C_ENCODER_FRAMES, C_ESTIMATES, C_RESTARTS, C_BRIDGED, C_IMPLAUSIBLE = range(6)
@@ -198,30 +199,9 @@ def _diverged(wf, wi, base, t) -> bool:
 
 @njit
 def _fused_on_sincos(wf, wi):
-    """Fused policy, a Sin-Cos estimate step: Sin-Cos is the output whenever it is healthy, else the fallback."""
-    wi[WI_ENC_SINCE_SC] = 0
-    ok = wi[WI_SC_VALID] == 1 and math.isfinite(wf[WF_SC_EST + EST_SPEED]) and \
-        wf[WF_SC_EST + EST_RADIUS] >= LOS_RADIUS
-    wi[WI_SC_OK] = 1 if ok else 0
-    if ok:
-        wf[WF_FU_EST:WF_FU_EST + EST_SIZE] = wf[WF_SC_EST:WF_SC_EST + EST_SIZE]
-        wi[WI_FU_SRC] = SRC_SINCOS
-    elif wi[WI_EN_VALID] == 1:
-        wf[WF_FU_EST:WF_FU_EST + EST_SIZE] = wf[WF_EN_EST:WF_EN_EST + EST_SIZE]
-        wi[WI_FU_SRC] = SRC_ENCODER
-    else:
-        wi[WI_FU_SRC] = SRC_NONE
-
-
-@njit
-def _fused_on_encoder(wf, wi, new_estimate):
-    """Fused policy, an ENC frame: the tone wheel is the output only while Sin-Cos is unhealthy or silent."""
-    wi[WI_ENC_SINCE_SC] += 1
-    if wi[WI_ENC_SINCE_SC] > FUSED_STALE_FRAMES:
-        wi[WI_SC_OK] = 0          # Sin-Cos samples stopped arriving (ENC frames come every 5 ms)
-    if new_estimate and wi[WI_SC_OK] == 0:
-        wf[WF_FU_EST:WF_FU_EST + EST_SIZE] = wf[WF_EN_EST:WF_EN_EST + EST_SIZE]
-        wi[WI_FU_SRC] = SRC_ENCODER
+    fused_on_sincos(wi[WI_FUSED:WI_FUSED + POLICY_SIZE], wf[WF_FU_EST:WF_FU_EST + EST_SIZE], wi[WI_SC_VALID] == 1,
+                    wf[WF_SC_EST:WF_SC_EST + EST_SIZE], wi[WI_EN_VALID] == 1, wf[WF_EN_EST:WF_EN_EST + EST_SIZE],
+                    LOS_RADIUS)
 
 
 @njit
@@ -330,7 +310,8 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
             _diverged(wf, wi, WF_EN_EST, t)
     wf[WF_EN_ARRIVAL] = t
     if wi[WI_MODE] == MODE_FUSED:
-        _fused_on_encoder(wf, wi, new)
+        fused_on_encoder(wi[WI_FUSED:WI_FUSED + POLICY_SIZE], wf[WF_FU_EST:WF_FU_EST + EST_SIZE], new,
+                         wf[WF_EN_EST:WF_EN_EST + EST_SIZE], FUSED_STALE_FRAMES)
     _check_agreement(wf, wi, t, new)
 
 

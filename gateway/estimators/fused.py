@@ -41,6 +41,60 @@ import numpy as np
 from .base import Estimate
 
 
+from ..engine._jit import njit
+from .kinds import EST_RADIUS, EST_SIZE, EST_SPEED
+
+# the policy's state: int64[POLICY_SIZE]
+P_SC_OK = 0          # the Sin-Cos input is healthy
+P_ENC_SINCE_SC = 1   # ENC frames since the last Sin-Cos sample
+P_SOURCE = 2         # which estimate the fused output holds: SRC_*
+POLICY_SIZE = 3
+SRC_NONE, SRC_SINCOS, SRC_ENCODER = 0, 1, 2
+
+
+@njit
+def fused_on_sincos(p, fu, sc_valid, sc, en_valid, en, los_radius):
+    """Rules 1-2 at a Sin-Cos estimate step: Sin-Cos whenever healthy, else the newest tone-wheel estimate.
+
+    ``sc``/``en`` are the two estimators' newest estimates (EST_* slots, ``*_valid`` whether there is one);
+    the output goes to ``fu`` and its source to ``p[P_SOURCE]``."""
+    p[P_ENC_SINCE_SC] = 0
+    ok = sc_valid and math.isfinite(sc[EST_SPEED]) and sc[EST_RADIUS] >= los_radius
+    p[P_SC_OK] = 1 if ok else 0
+    if ok:
+        fu[:] = sc
+        p[P_SOURCE] = SRC_SINCOS
+    elif en_valid:
+        fu[:] = en
+        p[P_SOURCE] = SRC_ENCODER
+    else:
+        p[P_SOURCE] = SRC_NONE
+
+
+@njit
+def fused_on_encoder(p, fu, new_estimate, en, stale_frames) -> bool:
+    """Rule 2 at an ENC frame: the tone wheel's new estimate is the output only while Sin-Cos is unhealthy
+    or silent (more than ``stale_frames`` ENC frames without a Sin-Cos sample: counted, not timed, since
+    the clocks cannot be compared). True when the output changed to it."""
+    p[P_ENC_SINCE_SC] += 1
+    if p[P_ENC_SINCE_SC] > stale_frames:
+        p[P_SC_OK] = 0
+    if new_estimate and p[P_SC_OK] == 0:
+        fu[:] = en
+        p[P_SOURCE] = SRC_ENCODER
+        return True
+    return False
+
+
+def _as_row(e):
+    from .kinds import EST_ACCEL, EST_STALE, EST_T
+    row = np.full(EST_SIZE, np.nan)
+    if e is not None:
+        row[EST_T], row[EST_SPEED], row[EST_ACCEL], row[EST_RADIUS] = e.t, e.speed, e.accel, e.radius
+        row[EST_STALE] = 1.0 if e.stale else 0.0
+    return row
+
+
 class FusedSinCosEncoder:
     """Sin-Cos primary, tone-wheel cross-check and fallback (``fused``)."""
 
@@ -82,18 +136,18 @@ class FusedSinCosEncoder:
     def reset(self) -> None:
         self.sc.reset()
         self.enc.reset()
-        self._sc_ok = False
+        self._p = np.zeros(POLICY_SIZE, np.int64)
+        self._fu = np.full(EST_SIZE, np.nan)
         self._sc_last: Estimate | None = None
         self._enc_last: Estimate | None = None
         self._bad = 0
-        self._enc_since_sc = 0      # ENC frames since the last Sin-Cos sample
         self.disagreement = False
         self.counters = {"sincos": 0, "fallback": 0, "cross_checks": 0, "disagreeing_checks": 0}
 
     def reset_sincos(self) -> None:
         """The Sin-Cos stream broke (missing samples): restart its estimator; the encoder covers."""
         self.sc.reset()
-        self._sc_ok = False
+        self._p[P_SC_OK] = 0
         self._sc_last = None
         self._bad = 0
 
@@ -104,35 +158,27 @@ class FusedSinCosEncoder:
     def update_encoder(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
         return self._on_encoder(self.enc.update(edge_count, last_edge_time, frame_time), frame_time)
 
-    # The policy, separated from the inner estimators so that ``batch`` can reuse it on their
-    # whole-record outputs.
+    # The policy is the njit pair above - the very code the gateway's wheel step runs for ``fused``.
     def _on_sincos(self, e: Estimate | None) -> Estimate | None:
-        self._enc_since_sc = 0
-        ok = e is not None and math.isfinite(e.speed) and e.radius >= self.los_radius
-        self._sc_ok = ok
-        if ok:
+        fused_on_sincos(self._p, self._fu, e is not None, _as_row(e), self._enc_last is not None,
+                        _as_row(self._enc_last), self.los_radius)
+        if self._p[P_SOURCE] == SRC_SINCOS:
             self._sc_last = e
             self.counters["sincos"] += 1
             return e if e.source == "sincos" else Estimate(e.t, e.speed, e.accel, e.radius, "sincos", e.stale)
-        return self._fallback()
+        return self._enc_last if self._p[P_SOURCE] == SRC_ENCODER else None
 
     def _on_encoder(self, e: Estimate | None, frame_time: float) -> Estimate | None:
-        self._enc_since_sc += 1
-        if self._enc_since_sc > self.stale_frames:
-            self._sc_ok = False          # Sin-Cos samples stopped arriving (ENC frames come every 5 ms)
-        if e is None:
-            return None
-        if e.source != "encoder":
+        if e is not None and e.source != "encoder":
             e = Estimate(e.t, e.speed, e.accel, e.radius, "encoder", e.stale)
-        self._enc_last = e
-        if self._sc_ok:
+        if e is not None:
+            self._enc_last = e
+        if fused_on_encoder(self._p, self._fu, e is not None, _as_row(e), self.stale_frames):
+            self.counters["fallback"] += 1
+            return e
+        if e is not None and self._p[P_SC_OK]:
             self._cross_check(e, frame_time)
-            return None
-        self.counters["fallback"] += 1
-        return e
-
-    def _fallback(self) -> Estimate | None:
-        return self._enc_last
+        return None
 
     def _cross_check(self, e: Estimate, frame_time: float) -> None:
         sc = self._sc_last
