@@ -52,7 +52,7 @@ def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *
     t1 = time.perf_counter()
     core = GatewayCore(config, calibration=calibration)
     t2 = time.perf_counter()
-    parts = [core.on_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
+    parts = [core.process_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
     t3 = time.perf_counter()
     if len(tab):
         c0 = tab.channels[int(tab.chan[0])]

@@ -56,7 +56,7 @@ def _case(name):
     if hostile:
         frames = _hostile(frames)
     tab = FrameTable.from_messages(frames)
-    whole = GatewayCore(cfg).on_table(tab)
+    whole = GatewayCore(cfg).process_table(tab)
     return cfg, tab, whole, GatewayCore(cfg)
 
 
@@ -66,7 +66,7 @@ def _run_chunked(cfg, tab, cuts):
     bounds = [0, *sorted(set(cuts)), len(tab)]
     for a, b in zip(bounds[:-1], bounds[1:]):
         if b > a:
-            parts.append(core.on_table(tab.take(slice(a, b))))
+            parts.append(core.process_table(tab.take(slice(a, b))))
     ts = np.concatenate([p[0] for p in parts])
     ids = np.concatenate([p[1] for p in parts])
     data = np.concatenate([p[2] for p in parts])
@@ -83,7 +83,7 @@ def _same(a, b):
 def test_any_chunking_gives_the_same_outputs_and_counters(name, data):
     cfg, tab, whole, _ = _case(name)
     reference = GatewayCore(cfg)
-    ref_out = reference.on_table(tab)
+    ref_out = reference.process_table(tab)
     _same(ref_out, whole)
     cuts = data.draw(st.lists(st.integers(0, len(tab)), min_size=1, max_size=40))
     out, counters = _run_chunked(cfg, tab, cuts)
@@ -106,7 +106,7 @@ def test_frame_by_frame_messages_equal_one_table():
 def test_hostile_input_is_counted_and_never_crashes():
     cfg, tab, whole, _ = _case("hostile")
     core = GatewayCore(cfg)
-    core.on_table(tab)
+    core.process_table(tab)
     c = core.counters()
     for reason in ("error_frame", "remote_frame", "wrong_dlc", "extended_id", "unknown_input_id", "bad_timestamp",
                    "duplicate"):

@@ -4,10 +4,10 @@
 cantools, the one reader of it) and the calibration; after that every frame goes through the compiled
 stages of ``docs/engine.md`` (decode -> the wheel's step -> due outputs -> encode), entered once each:
 
-* ``feed(ts, arb_id, flags, dlc, dlen, data)`` / ``on_table(FrameTable)``: frames in arrival order, each
+* ``feed(ts, arb_id, flags, dlc, dlen, data)`` / ``process_table(FrameTable)``: frames in arrival order, each
   preceded by the quiet-bus timer rule - the daemon's socket drains and ``replay``'s log chunks;
 * ``on_message(msg)``: one frame without the timer rule; ``on_time(now)``: the timer alone;
-* ``on_frames(msgs)``: python-can messages through ``feed``.
+* ``on_frames(msgs)`` / ``on_table(FrameTable)``: the same, outputs as python-can messages (the daemon).
 
 Outputs come back as arrays (``feed``) or ``can.Message`` lists; the same frames whatever the chunking.
 """

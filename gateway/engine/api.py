@@ -157,8 +157,8 @@ class Engine:
             return np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 8), np.uint8)
         return tuple(np.concatenate([p[k] for p in parts]) for k in range(3))
 
-    def on_table(self, table):
-        """A ``FrameTable`` (a log chunk, a socket drain): the outputs as arrays."""
+    def process_table(self, table):
+        """A ``FrameTable`` (a log chunk, a socket drain) in arrival order: the outputs as (ts, arb_id, data)."""
         flags = (table.is_ext.astype(np.int64) * D.FLAG_EXTENDED | table.is_remote.astype(np.int64) * D.FLAG_REMOTE
                  | table.is_error.astype(np.int64) * D.FLAG_ERROR | table.is_fd.astype(np.int64) * D.FLAG_FD)
         data = table.data if table.data.shape[1] == 8 else np.ascontiguousarray(table.data[:, :8])
@@ -191,6 +191,10 @@ class Engine:
             if b:
                 data[k, :len(b)] = np.frombuffer(b, np.uint8)
         return ts, ids, flags, dlc, dlen, data
+
+    def on_table(self, table) -> list[can.Message]:
+        """A ``FrameTable`` (the daemon's socket drain): the outputs as ``can.Message`` objects."""
+        return self._messages(*self.process_table(table))
 
     def on_frames(self, msgs) -> list[can.Message]:
         """python-can messages in arrival order, each preceded by the timer rule (a batch = frame by frame)."""
