@@ -53,7 +53,8 @@ def test_loss_of_sincos_falls_back_to_the_encoder_and_returns():
     sc_src, en_src = out["sincos"]["source"], out["encoder"]["source"]
     during = (ta > 0.62) & (ta < 0.9)
     assert (sc_src[during] == "encoder").all()                   # update_sincos hands out the encoder value
-    assert (en_src[(fa > 0.62) & (fa < 0.9)] == "encoder").all()
+    en_during = en_src[(fa > 0.62) & (fa < 0.9)]                 # at each MT calculation; None in between
+    assert np.isin(en_during, ("encoder", "")).all() and (en_during == "encoder").sum() >= len(en_during) // 2
     # the fallback values are the encoder's, on its own clock: not comparable with Sin-Cos time
     fb = out["sincos"]["t"][during]
     assert np.all(fb > 1000.0)
@@ -143,5 +144,7 @@ def test_sincos_stream_stopping_falls_back_without_comparing_clocks():
     out = run_fused(f, t[keep], s[keep], c[keep], *enc, sincos_arrival=ta[keep], encoder_arrival=fa)
     src = out["encoder"]["source"]
     assert (src[fa < 0.49] == "").all()
-    assert (src[fa > 0.52] == "encoder").all()      # 3rd ENC frame without a Sin-Cos sample
-    assert np.allclose(out["encoder"]["speed"][fa > 0.52], 40.0, atol=1.0)
+    after = src[fa > 0.52]                            # from the 3rd ENC frame without a Sin-Cos sample:
+    assert (after[1::2] == "encoder").all() or (after[0::2] == "encoder").all()   # each MT calculation
+    sp = out["encoder"]["speed"][fa > 0.52]
+    assert np.allclose(sp[np.isfinite(sp)], 40.0, atol=1.0)

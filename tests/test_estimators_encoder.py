@@ -188,8 +188,9 @@ def test_lock_holds_stale_values():
     after = (fr["t_true"] > 0.8)
     for name in ("mt", "dlmt", "tsa", "tsa-nrls", "notch"):
         out = run(name, fr)
-        assert np.all(out["stale"][after]), name
-        assert np.all(np.isfinite(out["speed"][after])), name
+        held = after & np.isfinite(out["speed"])
+        # a held value at every calculation (each frame for the TSA family, every 2nd for mt/dlmt), stale
+        assert held.sum() >= after.sum() // 2 and np.all(out["stale"][held]), name
     for name in ("m", "t"):
         out = run(name, fr)
         v = out["speed"][after]

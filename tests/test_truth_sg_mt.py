@@ -95,5 +95,7 @@ def test_mt_does_not_see_a_locked_wheel():
     mt = MTMethod.batch(*enc_frames(sc))
     t_lock = sc.lock_time["FL"]
     after = np.arange(len(mt["speed"])) * 0.005 > t_lock + 0.2
-    # the wheel is at 0 but MT keeps its last non-zero value, flagged stale
-    assert np.all(mt["speed"][after] > 1.0) and np.all(mt["stale"][after])
+    # the wheel is at 0 but MT keeps its last non-zero value, flagged stale, at every calculation
+    held = after & np.isfinite(mt["speed"])          # (every 2nd frame: nothing new in between)
+    assert held.sum() >= after.sum() // 2
+    assert np.all(mt["speed"][held] > 1.0) and np.all(mt["stale"][held])

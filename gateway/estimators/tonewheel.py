@@ -48,17 +48,28 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from .base import EncoderEstimator, Estimate
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T, K_DLMT, K_MT
 
 FRAME_PERIOD = 0.005   # s, ENC frame period of the ICD
 
+#: the decorator of every encoder kernel: compiled once, kept on disk (NUMBA_DISABLE_JIT=1: plain Python)
+njit = numba.njit(cache=True, nogil=True)
+
 
 def _check_calc_frames(calc_frames, minimum=1):
-    if int(calc_frames) != calc_frames or calc_frames < minimum:
+    if isinstance(calc_frames, bool) or int(calc_frames) != calc_frames or calc_frames < minimum:
         raise ValueError(f"calc_frames must be an integer >= {minimum}, got {calc_frames!r}")
     return int(calc_frames)
+
+
+def _check_ppr(ppr):
+    if isinstance(ppr, bool) or int(ppr) != ppr or ppr < 1:
+        raise ValueError(f"ppr must be an integer >= 1, got {ppr!r}")
+    return int(ppr)
 
 
 def _hold_frames(n: int, ui: np.ndarray, t, speed, accel) -> dict[str, np.ndarray]:
@@ -89,25 +100,175 @@ class _Holding:
         return Estimate(e.t, e.speed, e.accel, source="encoder", stale=True)
 
 
-class MTMethod(_Holding, EncoderEstimator):
+# ----------------------------------------------------------------------------- the thin Python face
+@njit
+def _emit(out, t, speed, accel, stale):
+    """Write one estimate into ``out`` (slots of kinds.py); encoders have no radius. Returns True."""
+    out[EST_T] = t
+    out[EST_SPEED] = speed
+    out[EST_ACCEL] = accel
+    out[EST_RADIUS] = math.nan
+    out[EST_STALE] = 1.0 if stale else 0.0
+    return True
+
+
+class KernelEncoder(EncoderEstimator):
+    """An encoder estimator whose arithmetic is its module's njit kernel (docs/engine.md).
+
+    Subclasses set ``kind`` (kinds.py), ``_update_kernel`` and ``_reset_kernel`` and adopt the arrays of
+    their module's ``build_<kind>``; ``update`` calls the kernel, ``batch`` the njit driver loop
+    ``dispatch_encoder.encoder_batch`` over the same kernel."""
+
+    kind: int = 0
+    _update_kernel = None     # staticmethod(update_<kind>)
+    _reset_kernel = None      # staticmethod(reset_<kind>)
+
+    def _adopt(self, f: np.ndarray, i: np.ndarray) -> None:
+        self._f, self._i = f, i
+        self._out = np.empty(EST_SIZE)
+
+    def reset(self) -> None:
+        self._reset_kernel(self._f, self._i)
+
+    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
+        # int/float here: one compiled signature, whatever numeric types the caller holds
+        if not self._update_kernel(self._f, self._i, int(edge_count), float(last_edge_time), float(frame_time),
+                                   self._out):
+            return None
+        t, speed, accel, _, stale = self._out.tolist()
+        return Estimate(t, speed, accel, source="encoder", stale=stale != 0.0)
+
+    def run_batch(self, edge_count, last_edge_time, frame_time) -> dict[str, np.ndarray]:
+        """Feed whole arrays from the current state through the njit driver (one row per frame, NaN where
+        ``update`` would have returned None)."""
+        from .dispatch_encoder import encoder_batch   # here: dispatch_encoder imports every kernel module
+        count = np.ascontiguousarray(edge_count, dtype=np.int64)
+        le = np.ascontiguousarray(last_edge_time, dtype=float)
+        ft = np.ascontiguousarray(frame_time, dtype=float)
+        if not len(count) == len(le) == len(ft):
+            raise ValueError(f"edge_count, last_edge_time and frame_time must have one entry per frame, "
+                             f"got {len(count)}, {len(le)}, {len(ft)}")
+        rows = np.empty((len(count), EST_SIZE))
+        encoder_batch(self.kind, self._f, self._i, count, le, ft, rows)
+        return {"t": rows[:, EST_T].copy(), "speed": rows[:, EST_SPEED].copy(),
+                "accel": rows[:, EST_ACCEL].copy(), "radius": rows[:, EST_RADIUS].copy(),
+                "stale": rows[:, EST_STALE] == 1.0}
+
+    @classmethod
+    def batch(cls, edge_count, last_edge_time, frame_time, **params) -> dict[str, np.ndarray]:
+        return cls(**params).run_batch(edge_count, last_edge_time, frame_time)
+
+
+# ----------------------------------------------------------------------------- mt and dlmt
+# state of one mt/dlmt instance: i slots ...
+MT_PPR, MT_CALC, MT_DIVISIONLESS, MT_FRAMES, MT_HAVE_REF, MT_REF_COUNT, MT_REF_VALID, MT_HAVE_LAST = range(8)
+MT_I_SIZE = 8
+# ... and f slots
+MT_INV_TS, MT_REF_TIME, MT_REF_FT, MT_LAST_T, MT_LAST_SPEED, MT_LAST_ACCEL = range(6)
+MT_F_SIZE = 6
+
+
+def build_mt(ppr: int = 48, calc_frames: int = 2, divisionless: bool = False,
+             frame_period: float = FRAME_PERIOD) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``mt`` (or ``dlmt`` with ``divisionless``), as after ``reset_mt``."""
+    ppr = _check_ppr(ppr)
+    calc_frames = _check_calc_frames(calc_frames)
+    if not frame_period > 0:
+        raise ValueError(f"frame_period must be > 0 s, got {frame_period!r}")
+    f = np.zeros(MT_F_SIZE)
+    i = np.zeros(MT_I_SIZE, dtype=np.int64)
+    i[MT_PPR], i[MT_CALC], i[MT_DIVISIONLESS] = ppr, calc_frames, int(bool(divisionless))
+    f[MT_INV_TS] = 1.0 / (calc_frames * float(frame_period))   # dlmt's one stored constant 1 / T_s
+    reset_mt(f, i)
+    return f, i
+
+
+@njit
+def reset_mt(f, i):
+    i[MT_FRAMES] = 0
+    i[MT_HAVE_REF] = 0      # no reference edge yet
+    i[MT_REF_COUNT] = 0
+    i[MT_REF_VALID] = 0     # the first frame's LastEdgeTime may predate any counted edge
+    i[MT_HAVE_LAST] = 0
+    f[MT_REF_TIME] = 0.0
+    f[MT_REF_FT] = 0.0
+    f[MT_LAST_T] = math.nan
+    f[MT_LAST_SPEED] = math.nan
+    f[MT_LAST_ACCEL] = math.nan
+
+
+@njit
+def _mt_set_ref(f, i, edge_count, last_edge_time, frame_time):
+    i[MT_REF_COUNT] = edge_count
+    f[MT_REF_TIME] = last_edge_time
+    f[MT_REF_FT] = frame_time
+
+
+@njit
+def _mt_hold(f, i, out):
+    """A calculation found no new edge: the last value again, marked stale (nothing before the first)."""
+    if not i[MT_HAVE_LAST]:
+        return False
+    return _emit(out, f[MT_LAST_T], f[MT_LAST_SPEED], f[MT_LAST_ACCEL], True)
+
+
+@njit
+def update_mt(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into mt/dlmt; True at a calculation (every ``calc_frames`` frames) with a value."""
+    i[MT_FRAMES] += 1
+    if not i[MT_HAVE_REF]:
+        i[MT_HAVE_REF] = 1
+        _mt_set_ref(f, i, edge_count, last_edge_time, frame_time)
+        return False
+    if i[MT_FRAMES] % i[MT_CALC]:
+        return False                                  # between calculations: nothing new
+    x = edge_count - i[MT_REF_COUNT]
+    t_mt = last_edge_time - f[MT_REF_TIME]
+    if x <= 0 or t_mt <= 0.0:
+        return _mt_hold(f, i, out)                    # no edge in this calculation period
+    if not i[MT_REF_VALID]:
+        # first period with an edge: its last edge is the first trustworthy reference
+        _mt_set_ref(f, i, edge_count, last_edge_time, frame_time)
+        i[MT_REF_VALID] = 1
+        return _mt_hold(f, i, out)
+    if i[MT_DIVISIONLESS]:
+        # dlmt: 1 / T_MT ~ (2 - T_MT / T_s) / T_s, first order about T_s
+        k = 2.0 * math.pi * x / i[MT_PPR] * f[MT_INV_TS]
+        speed = k * (2.0 - t_mt * f[MT_INV_TS])
+    else:
+        speed = 2.0 * math.pi * x / (i[MT_PPR] * t_mt)           # eq. 13
+    t = last_edge_time - 0.5 * t_mt
+    # eq. 12 with the calculation frequency measured between the two updates
+    dt = frame_time - f[MT_REF_FT]
+    accel = (speed - f[MT_LAST_SPEED]) / dt if i[MT_HAVE_LAST] and dt > 0.0 else math.nan
+    _mt_set_ref(f, i, edge_count, last_edge_time, frame_time)
+    i[MT_HAVE_LAST] = 1
+    f[MT_LAST_T], f[MT_LAST_SPEED], f[MT_LAST_ACCEL] = t, speed, accel
+    return _emit(out, t, speed, accel, False)
+
+
+class MTMethod(KernelEncoder):
     """MT method (``mt``), one calculation per ``calc_frames`` ENC frames (default 2 = 100 Hz at 5 ms frames).
 
     omega_MT = 2 pi x / (N T_MT) (eq. 13): x is the number of edges since the last
     calculation period that saw an edge, T_MT the time between that period's last
     edge and the newest edge, N the pulses per revolution. Acceleration by the
-    two-point rule of eq. 12.
+    two-point rule of eq. 12. ``update`` returns None between calculations (nothing new).
 
-    Known failure, kept visible on purpose: when no edge arrives (wheel crawling or
-    locked) MT has nothing new to divide and *holds its last value*; every such
-    output is marked ``stale`` so the pipeline can flag it instead of believing it.
+    Known failure, kept visible on purpose: when a calculation finds no new edge (wheel
+    crawling or locked) MT has nothing to divide and *holds its last value*, marked
+    ``stale`` so the pipeline can flag it instead of believing it.
     """
 
     name = "mt"
+    kind = K_MT
+    _update_kernel = staticmethod(update_mt)
+    _reset_kernel = staticmethod(reset_mt)
 
     def __init__(self, ppr: int = 48, calc_frames: int = 2):
         super().__init__(ppr)
         self.calc_frames = _check_calc_frames(calc_frames)
-        self.reset()
+        self._adopt(*build_mt(self.ppr, self.calc_frames))
 
     @property
     def nominal_delay_s(self) -> float:
@@ -115,113 +276,29 @@ class MTMethod(_Holding, EncoderEstimator):
         # speed that is about half a calculation period (5 ms at 100 Hz).
         return 0.5 * self.calc_frames * FRAME_PERIOD
 
-    def reset(self) -> None:
-        self._ref_count = None   # edge count at the last edge used as reference
-        self._ref_time = None    # ECU time of that edge
-        self._ref_valid = False  # the first frame's LastEdgeTime may predate any counted edge
-        self._frames = 0
-        self._last: Estimate | None = None
-        self._prev_speed = None
-        self._prev_t = None
-
-    def _speed(self, x: int, t_mt: float) -> float:
-        return 2.0 * math.pi * x / (self.ppr * t_mt)          # eq. 13
-
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        self._frames += 1
-        if self._ref_count is None:
-            self._ref_count, self._ref_time, self._ref_frame_time = edge_count, last_edge_time, frame_time
-            return None
-        if self._frames % self.calc_frames:
-            return self._hold()
-        x = edge_count - self._ref_count
-        t_mt = last_edge_time - self._ref_time
-        if x <= 0 or t_mt <= 0:
-            return self._hold()
-        if not self._ref_valid:
-            # first period with an edge: its last edge is the first trustworthy reference
-            self._ref_count, self._ref_time, self._ref_frame_time = edge_count, last_edge_time, frame_time
-            self._ref_valid = True
-            return self._hold()
-        speed = self._speed(x, t_mt)
-        t = last_edge_time - 0.5 * t_mt
-        # eq. 12 with the calculation frequency measured between the two updates
-        accel = float("nan") if self._last is None else \
-            (speed - self._last.speed) / (frame_time - self._ref_frame_time)
-        self._ref_count, self._ref_time, self._ref_frame_time = edge_count, last_edge_time, frame_time
-        self._last = Estimate(t, speed, accel, source="encoder")
-        return self._last
-
-    @classmethod
-    def _batch_speed(cls, x, t_mt, ppr, calc_frames, frame_period):
-        return 2.0 * np.pi * x / (ppr * t_mt)
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, calc_frames: int = 2):
-        return cls._batch(edge_count, last_edge_time, frame_time, ppr, calc_frames, FRAME_PERIOD)
-
-    @classmethod
-    def _batch(cls, edge_count, last_edge_time, frame_time, ppr, calc_frames, frame_period):
-        count = np.asarray(edge_count, dtype=np.int64)
-        le = np.asarray(last_edge_time, dtype=float)
-        ft = np.asarray(frame_time, dtype=float)
-        n = len(count)
-        if n < 2:
-            return _hold_frames(n, np.zeros(0, int), [], [], [])
-        # Calculation points: the first frame (reference only), then every calc_frames-th frame.
-        calc = np.arange(calc_frames - 1, n, calc_frames)
-        calc = calc[calc > 0]
-        pts = np.concatenate(([0], calc))
-        x = np.diff(count[pts])
-        t_mt = np.diff(le[pts])
-        upd = (x > 0) & (t_mt > 0)            # calculation periods that saw an edge
-        first = np.argmax(upd)
-        if upd.any():
-            upd[first] = False                # it only becomes the first trustworthy reference
-        ui = calc[upd]
-        speed = cls._batch_speed(x[upd], t_mt[upd], ppr, calc_frames, frame_period)
-        t = le[ui] - 0.5 * t_mt[upd]
-        ref_ft = np.concatenate(([ft[0]], ft[ui][:-1]))   # frame time of the previous update
-        accel = np.concatenate(([np.nan], np.diff(speed))) / (ft[ui] - ref_ft)
-        if len(accel):
-            accel[0] = np.nan
-        # Between updates every frame holds the last value, marked stale.
-        return _hold_frames(n, ui, t, speed, accel)
-
 
 class DLMTMethod(MTMethod):
     """Divisionless MT method (``dlmt``): MT's x and T_MT, no division by T_MT.
 
     omega = (2 pi x / (N T_s)) (2 - T_MT / T_s), the first-order expansion of eq. 13
     about the nominal calculation period T_s = calc_frames * frame_period (see the
-    module docstring). Same references, holds and eq.-12 acceleration as ``mt``;
-    deliberately *no* correction for periods without edges, so the method's known
-    failure -- large fluctuations (0, then negative values) at low speed, Alcazar
-    Vargas et al. sec. 3.1, Figs. 6-7 -- stays visible.
+    module docstring). Same references, holds and eq.-12 acceleration as ``mt`` (one
+    kernel, ``update_mt``); deliberately *no* correction for periods without edges, so the
+    method's known failure -- large fluctuations (0, then negative values) at low speed,
+    Alcazar Vargas et al. sec. 3.1, Figs. 6-7 -- stays visible.
     """
 
     name = "dlmt"
+    kind = K_DLMT
 
     def __init__(self, ppr: int = 48, calc_frames: int = 2, frame_period: float = FRAME_PERIOD):
         if not frame_period > 0:
             raise ValueError(f"frame_period must be > 0 s, got {frame_period!r}")
         self.frame_period = float(frame_period)
-        super().__init__(ppr, calc_frames)
-        self._inv_ts = 1.0 / (self.calc_frames * self.frame_period)   # the one stored constant
-
-    def _speed(self, x: int, t_mt: float) -> float:
-        k = 2.0 * math.pi * x / self.ppr * self._inv_ts
-        return k * (2.0 - t_mt * self._inv_ts)
-
-    @classmethod
-    def _batch_speed(cls, x, t_mt, ppr, calc_frames, frame_period):
-        inv_ts = 1.0 / (calc_frames * frame_period)
-        return 2.0 * np.pi * x / ppr * inv_ts * (2.0 - t_mt * inv_ts)
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, calc_frames: int = 2,
-              frame_period: float = FRAME_PERIOD):
-        return cls._batch(edge_count, last_edge_time, frame_time, ppr, calc_frames, frame_period)
+        EncoderEstimator.__init__(self, ppr)
+        self.calc_frames = _check_calc_frames(calc_frames)
+        self._adopt(*build_mt(self.ppr, self.calc_frames, divisionless=True, frame_period=self.frame_period))
+        self._inv_ts = float(self._f[MT_INV_TS])
 
 
 class MMethod(_Holding, EncoderEstimator):
