@@ -76,6 +76,11 @@ class Effect:
     def calibration(self, params: dict[str, float], analysis) -> dict:
         return {}
 
+    def implausible(self, params: dict[str, float], analysis) -> list[str]:
+        """Why fitted parameters lie outside what the physical tie allows (empty: plausible). Such a fit is
+        not selected and never calibrated; the text says which input looks wrong (sign, unit, scale)."""
+        return []
+
     def summary(self, params: dict[str, float], sigma: dict[str, float]) -> str:
         return ", ".join(f"{k} = {_pm(params[k], sigma.get(k, math.nan))} {self.units.get(k, '')}".rstrip()
                          for k in self.param_names(None) if k in params)
@@ -286,6 +291,31 @@ class VehicleEffect(Effect):
         raise NotImplementedError
 
 
+def _input(ctx, role, fallback):
+    """The mapped signal behind a role, for messages that say which input looks wrong."""
+    name = getattr(getattr(ctx, "data", None), "inputs", {}).get(role)
+    return f"{role} ({name})" if name else fallback
+
+
+# plausible ranges of the vehicle effects' physical parameters (issue 11 point 4)
+MAX_RADIUS_CHANGE = 0.08            # rolling radius against the configured one, relative
+TRACK_RANGE = (0.8, 2.5)            # m, passenger cars to trucks
+WHEELBASE_RANGE = (1.5, 4.5)        # m
+SLIP_RANGE = (-0.002, 0.02)         # 1/(m/s^2): slip grows with the force; a driven tyre 0.1-1 % per m/s^2
+LOAD_RANGE = (-0.001, 0.005)        # 1/(m/s^2): the loaded outer tyre turns faster, ~0.1 % per m/s^2
+MAX_DELAY = 0.5                     # s, signal latencies
+MAX_GROWTH = 2e-5                   # 1/(m/s)^2: tyres grow 1-3 % at 55 m/s
+
+
+def _unit_hint(ratio):
+    for name, f in (("km/h vs m/s", 3.6), ("mph vs m/s", 2.237), ("mph vs km/h", 1.609), ("deg vs rad", 57.3),
+                    ("rpm vs rad/s", 9.549)):
+        for r, how in ((f, "too large"), (1 / f, "too small")):
+            if abs(ratio / r - 1) < 0.06:
+                return f"{how} by about {f:g} ({name}): a unit looks wrong"
+    return None
+
+
 class RollingRadius(VehicleEffect):
     name = "rolling_radius"
     tied_to = ("each wheel's effective rolling radius (tyre size, pressure, wear, load) against the radius "
@@ -303,6 +333,17 @@ class RollingRadius(VehicleEffect):
     def summary(self, params, sigma):
         return ", ".join(f"{k[6:]} {1e2 * params[k]:+.3f} ± {1e2 * sigma.get(k, math.nan):.3f} %"
                          for k in params if k.startswith("scale_"))
+
+    def implausible(self, params, ctx):
+        out = []
+        for k, v in params.items():
+            if k.startswith("scale_") and abs(v) > MAX_RADIUS_CHANGE:
+                w = k[6:]
+                hint = _unit_hint(1 + v) or "its scale looks wrong (or it is not this wheel's speed)"
+                out.append(f"{w} speed {1 + v:.3f} x the reference: beyond a tyre's +-{MAX_RADIUS_CHANGE:.0%} "
+                           f"rolling-radius change; {_input(ctx, 'wheel speed ' + w, 'the wheel speed ' + w)} is "
+                           f"{hint}")
+        return out
 
 
 class Cornering(VehicleEffect):
@@ -326,6 +367,23 @@ class Cornering(VehicleEffect):
         # |V - yaw y_w| with y_w = +-half track (left +): magnitudes, so the sign follows the travel direction
         return ctx.per_axle(0.5 * ctx.side_sign * ctx.yaw * ctx.direction)
 
+    def implausible(self, params, ctx):
+        out = []
+        yaw = _input(ctx, "yaw_rate", "the yaw rate")
+        for k, v in params.items():
+            if TRACK_RANGE[0] <= v <= TRACK_RANGE[1]:
+                continue
+            if v < 0:
+                why = (f"{yaw}: its sign looks wrong (positive must be turning left, counter-clockwise seen "
+                       "from above; scale = -1), or the left and right wheel speeds are swapped")
+                if -TRACK_RANGE[1] <= v <= -TRACK_RANGE[0]:
+                    why += f" - with the sign flipped the track would be a plausible {-v:.2f} m"
+            else:
+                why = f"{yaw} is " + (_unit_hint(v / 1.6) or f"off in scale (about {v / 1.6:.2f} x what a 1.6 m "
+                                      "track needs)")
+            out.append(f"{k.replace('_', ' ')} {v:.3f} m outside {TRACK_RANGE[0]}-{TRACK_RANGE[1]} m: {why}")
+        return out
+
 
 class SteeredAxlePath(VehicleEffect):
     name = "axle_path_radius"
@@ -344,6 +402,17 @@ class SteeredAxlePath(VehicleEffect):
 
     def columns(self, ctx):
         return ctx.per_axle(ctx.yaw ** 2 / (2 * np.maximum(np.abs(ctx.V), 0.5)))
+
+    def implausible(self, params, ctx):
+        d = params.get("path_front", 0.0) - params.get("path_rear", 0.0)
+        lo, hi = WHEELBASE_RANGE
+        if lo * lo <= d <= hi * hi:
+            return []
+        if d < 0:
+            return [f"front - rear = {d:.2f} m^2 < 0: the rear axle on the larger radius - front and rear wheel "
+                    "speeds look swapped"]
+        return [f"wheelbase {math.sqrt(d):.2f} m outside {lo}-{hi} m: "
+                f"{_input(ctx, 'yaw_rate', 'the yaw rate')} looks off in scale or unit"]
 
     def summary(self, params, sigma):
         d = params.get("path_front", 0.0) - params.get("path_rear", 0.0)
@@ -374,6 +443,13 @@ class LateralLoadTransfer(VehicleEffect):
         # outer side (right in a left turn, yaw > 0 forward) faster: + side x a_lat x V, a_lat = yaw V
         return ctx.per_axle(ctx.side_sign * ctx.yaw * ctx.direction * ctx.V * np.abs(ctx.V))
 
+    def implausible(self, params, ctx):
+        lo, hi = LOAD_RANGE
+        return [f"{k.replace('_', ' ')} {v:.2e} per m/s^2 outside {lo:g} to {hi:g}: "
+                + ("the inner tyre turning faster: " + _input(ctx, "yaw_rate", "the yaw rate") + " sign looks wrong"
+                   if v < lo else "more than a tyre's loaded radius changes")
+                for k, v in params.items() if not lo <= v <= hi]
+
 
 class SlipVsAccel(VehicleEffect):
     name = "longitudinal_slip"
@@ -388,6 +464,31 @@ class SlipVsAccel(VehicleEffect):
 
     def columns(self, ctx):
         return ctx.per_axle(ctx.V * ctx.ax)
+
+    def implausible(self, params, ctx):
+        lo, hi = SLIP_RANGE
+        mapped = getattr(ctx, "ax_source", "") == "accel_long"
+        out = []
+        if not getattr(ctx, "has_reference", True):
+            # against the mean of the wheels only the front/rear difference is identified
+            d = params.get("slip_front", 0.0) - params.get("slip_rear", 0.0)
+            if abs(d) > hi:
+                out.append(f"front - rear slip {d:.2e} per m/s^2 beyond {hi:g}: more than tyres slip; "
+                           f"{_input(ctx, 'accel_long', 'the longitudinal acceleration')} looks off in scale")
+            return out
+        for k, v in params.items():
+            if lo <= v <= hi:
+                continue
+            if v < lo:
+                why = (f"{_input(ctx, 'accel_long', 'the longitudinal acceleration')}: its sign looks wrong (it "
+                       "must be positive when the speed rises; scale = -1)" if mapped else
+                       "the wheels are slower than the reference while accelerating: the reference or the "
+                       "wheel speeds lag (a delay), or front and rear are swapped")
+            else:
+                why = ((_input(ctx, "accel_long", "the longitudinal acceleration") + " is " +
+                        (_unit_hint(v / 0.005) or "off in scale")) if mapped else "more than tyres slip")
+            out.append(f"{k.replace('_', ' ')} {v:.2e} per m/s^2 outside {lo:g} to {hi:g}: {why}")
+        return out
 
 
 class SignalDelay(VehicleEffect):
@@ -405,6 +506,13 @@ class SignalDelay(VehicleEffect):
     def columns(self, ctx):
         return -ctx.dV[:, None]
 
+    def implausible(self, params, ctx):
+        v = params.get("delay", 0.0)
+        if abs(v) <= MAX_DELAY:
+            return []
+        return [f"delay {v * 1e3:.0f} ms beyond {MAX_DELAY * 1e3:.0f} ms: the reference and the wheel speeds are "
+                "not the same motion (a scale or unit of the reference looks wrong, or it is another signal)"]
+
 
 class RadiusGrowth(VehicleEffect):
     name = "radius_growth"
@@ -419,6 +527,12 @@ class RadiusGrowth(VehicleEffect):
 
     def columns(self, ctx):
         return ctx.per_axle(ctx.V ** 3)
+
+    def implausible(self, params, ctx):
+        lim = MAX_GROWTH if getattr(ctx, "has_reference", True) else 2 * MAX_GROWTH   # relative: front - rear
+        return [f"{k.replace('_', ' ')} {v:.2e} per (m/s)^2 beyond {lim:g} (2 % at 30 m/s): more than a "
+                "tyre grows; a speed signal's scale looks speed-dependent (another signal?)"
+                for k, v in params.items() if abs(v) > lim]
 
 
 for _e in (SinCosOffset(), SinCosGain(), SinCosQuadrature(), ChannelDelay(), ElectricalHarmonic(3),

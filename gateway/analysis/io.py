@@ -27,12 +27,20 @@ class Frames:
     t: np.ndarray        # arrival time, s
     data: np.ndarray     # uint8 (n, 8), zero padded
     dlc: np.ndarray      # int
+    channel: np.ndarray | None = None   # str per frame: the bus it was logged on (python-can's channel)
 
     def __len__(self):
         return len(self.t)
 
+    def buses(self) -> list[str]:
+        return np.unique(self.channel).tolist() if self.channel is not None else []
 
-_CANDUMP = re.compile(rb"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]{1,8})#([0-9A-Fa-f]*)(?:\s+[RT])?\s*$", re.M)
+    def on_bus(self, bus: str) -> "Frames":
+        keep = self.channel == bus
+        return Frames(self.t[keep], self.data[keep], self.dlc[keep], self.channel[keep])
+
+
+_CANDUMP = re.compile(rb"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]{1,8})#([0-9A-Fa-f]*)(?:\s+[RT])?\s*$", re.M)
 
 
 _HEX = np.full(256, 255, dtype=np.uint8)
@@ -120,7 +128,17 @@ def _read_candump_numpy(raw: bytes) -> dict[int, Frames] | None:
     if np.any(nib == 255):
         return None
     data = (nib[:, 0::2] << 4 | nib[:, 1::2]).astype(np.uint8)
-    return _group(t, ids, data, dlc)
+    # channel: the field between ") " and " ID#", as codes of its (few) distinct byte strings
+    c0 = close + 2
+    c1 = hashes - id_len - 1
+    clen = c1 - c0
+    if np.any(buf[close + 1] != 32) or clen.min() < 1 or clen.max() > 32:
+        return None
+    W = int(clen.max())
+    cmat = np.where(np.arange(W)[None, :] < clen[:, None], buf[np.minimum(c0[:, None] + np.arange(W), len(buf) - 1)], 0)
+    uniq, code = np.unique(np.ascontiguousarray(cmat).view(f"V{W}").reshape(-1), return_inverse=True)
+    names = np.array([bytes(u).rstrip(b"\0").decode("ascii", "replace") for u in uniq])
+    return _group(t, ids, data, dlc, names[code.reshape(-1)])
 
 
 def _read_candump(path: Path) -> dict[int, Frames] | None:
@@ -135,24 +153,24 @@ def _read_candump(path: Path) -> dict[int, Frames] | None:
         return None
     if not found:
         return {}
-    ts, ids, datas = zip(*found)
+    ts, chans, ids, datas = zip(*found)
     t = np.array(ts, dtype=float)
     # ids longer than 3 hex digits are extended: the gateway never uses them; keep them apart by +2^29
     id_arr = np.array([int(i, 16) + (1 << 29 if len(i) > 3 else 0) for i in ids], dtype=np.int64)
     dlc = np.fromiter((len(d) // 2 for d in datas), dtype=np.int64, count=len(datas))
     padded = b"".join(d.ljust(16, b"0")[:16] for d in datas)
     data = np.frombuffer(bytes.fromhex(padded.decode()), dtype=np.uint8).reshape(-1, 8)
-    return _group(t, id_arr, data, dlc)
+    return _group(t, id_arr, data, dlc, np.array([c.decode("ascii", "replace") for c in chans]))
 
 
-def _group(t, ids, data, dlc) -> dict[int, Frames]:
+def _group(t, ids, data, dlc, channel) -> dict[int, Frames]:
     order = np.argsort(ids, kind="stable")
     ids_s = ids[order]
     cuts = np.flatnonzero(np.diff(ids_s)) + 1
     out = {}
     for part in np.split(order, cuts):
         if len(part):
-            out[int(ids[part[0]])] = Frames(t[part], data[part], dlc[part])
+            out[int(ids[part[0]])] = Frames(t[part], data[part], dlc[part], channel[part])
     return out
 
 
@@ -160,7 +178,8 @@ def read_frames(path: str | Path) -> dict[int, Frames]:
     """Every classic data frame of a log (any python-can format), grouped by arbitration id.
 
     Extended ids are keyed with ``+ 2**29`` so they never alias an 11-bit id;
-    error, remote and FD frames are skipped."""
+    error, remote and FD frames are skipped. Each frame keeps its channel (``Frames.channel``,
+    "" when the format has none): the same id on two buses is two different messages."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"log {p} does not exist")
@@ -169,7 +188,7 @@ def read_frames(path: str | Path) -> dict[int, Frames]:
         if fast is not None:
             return fast
     import can
-    ts, ids, rows, dlcs = [], [], [], []
+    ts, ids, rows, dlcs, chans = [], [], [], [], []
     reader = can.LogReader(str(p))
     try:
         for m in reader:
@@ -180,6 +199,7 @@ def read_frames(path: str | Path) -> dict[int, Frames]:
             d = bytes(m.data)[:8]
             rows.append(d.ljust(8, b"\0"))
             dlcs.append(len(d))
+            chans.append("" if m.channel is None else str(m.channel))
     finally:
         stop = getattr(reader, "stop", None)
         if stop:
@@ -187,7 +207,8 @@ def read_frames(path: str | Path) -> dict[int, Frames]:
     if not ts:
         return {}
     data = np.frombuffer(b"".join(rows), dtype=np.uint8).reshape(-1, 8)
-    return _group(np.asarray(ts, float), np.asarray(ids, np.int64), data, np.asarray(dlcs, np.int64))
+    return _group(np.asarray(ts, float), np.asarray(ids, np.int64), data, np.asarray(dlcs, np.int64),
+                  np.asarray(chans, dtype=str))
 
 
 # ---------------------------------------------------------------- signals

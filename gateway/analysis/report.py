@@ -68,14 +68,19 @@ def calibration_dict(result, sensor_ctx, vctx):
                                                          "cross-check compares matching instants")
     info = {}
     for va, vsel, _ in vctx:
+        bad = getattr(vsel, "implausible_final", {})
         for e in vsel.active:
-            if e.name == "rolling_radius" and va.has_reference:
+            if e.name in bad:
+                continue      # outside its physical range: an input is wrong, nothing to calibrate
+            if e.name == "rolling_radius" and va.has_reference and not getattr(va, "ref_from_wheels", False):
                 for w in va.wheels:
                     k = f"scale_{w}"
                     cal["wheels"].setdefault(w, {})["radius_scale"] = 1.0 + float(vsel.fit_all.params[k])
                     comments[f"wheels.{w}.radius_scale"] = (f"effective rolling radius / configured, against "
                                                              f"{va.ref_name} (informational)")
         for e in vsel.active:
+            if e.name in bad:
+                continue
             for k, v in vsel.fit_all.params.items():
                 if k in e.param_names(va):
                     info[f"{va.kind}.{k}"] = float(v)
@@ -263,6 +268,79 @@ def plot_vehicle(out: Path, va, vsel):
 
 
 # ---------------------------------------------------------------- markdown
+def _reading_section(result):
+    """How a foreign log was read: buses (used / ignored), what the DBC loader dropped, unit notes."""
+    L = []
+    buses = result.get("buses") or {}
+    notes = result.get("notes") or []
+    if not buses and not notes:
+        return L
+    L += ["## Reading the log", ""]
+    if buses:
+        L.append("The same id on two buses is two messages: each mapped message is read from one bus only "
+                 "(`bus` in the map; default the only bus it occurs on).")
+        L.append("")
+        L.append("| bus | frames | used (message: signals) | ignored ids |")
+        L.append("|---|---|---|---|")
+        for bus, d in buses.items():
+            used = "; ".join(f"{m}: {', '.join(sg)}" for m, sg in d["used"].items()) or "nothing"
+            ign = d["ignored"]
+            ign_txt = (", ".join(ign[:12]) + (f" and {len(ign) - 12} more" if len(ign) > 12 else "")) if ign else "none"
+            L.append(f"| {bus} | {d['frames']} | {used} | {len(ign)}: {ign_txt} |")
+        L.append("")
+    for n in notes:
+        L.append(f"* {n}")
+    if notes:
+        L.append("")
+    return L
+
+
+def _vehicle_checks(v):
+    """The vehicle analysis' judgement of its inputs: bandwidth, reference, signs/scales, implausible fits."""
+    L = []
+    band = v.get("band") or {}
+    if band.get("applied"):
+        L.append(f"* **Bandwidth**: every signal (wheels, reference, yaw rate, accelerations) was low-passed "
+                 f"zero-phase at {band['band_hz']:g} Hz and decimated {band['from_hz']:.0f} -> "
+                 f"{band['rate_hz']:.0f} Hz before the fit and the held-out test, both sides of the model alike: "
+                 "vehicle effects live there, the signals' quantisation noise does not.")
+    rc = v.get("reference_check")
+    if rc:
+        how = ("declared in the map" if rc.get("declared") is not None else "found from the data")
+        if rc["from_wheels"]:
+            L.append(f"* **Reference**: {v['reference']} = {rc['scale']:.4f} x the {rc['wheels']} mean (lag "
+                     f"{rc['lag_s'] * 1e3:+.0f} ms, residual {rc['relative_residual']:.2%} of speed, its "
+                     f"content above 5 Hz correlates {rc['noise_correlation']:+.2f} with the wheels'"
+                     + (": it carries their measurement noise" if rc.get("found") else "") +
+                     f") - derived from the wheels ({how}): a speedometer that reads "
+                     f"{(rc['scale'] - 1):+.2%}. A common scale of all wheels is the reference's, not the tyres': "
+                     "the reference was divided by it, so only differences between the wheels are fitted, and no "
+                     "radius_scale is written.")
+        else:
+            L.append(f"* **Reference**: {v['reference']} is an independent measurement ({how}: best match "
+                     f"{rc['scale']:.4f} x the {rc['wheels']} mean, residual {rc['relative_residual']:.2%}, "
+                     f"shared noise {rc['noise_correlation']:+.2f}); a common scale of the wheels against it is "
+                     "the tyres'.")
+    for c in v.get("input_checks") or []:
+        L.append(f"* **Input check** {c['input']} against {c['against']}: correlation {c['correlation']:+.2f}, "
+                 f"slope {c['slope']:.3f} - {c['verdict']}" + ("" if c["ok"] else
+                 (" (d(speed)/dt used for the slip instead)" if c["input"] == "accel_long" else "")) + ".")
+    for r in v.get("implausible") or []:
+        L.append(f"* **Rejected as physically implausible**: `{r['name']}` (held-out gain {r['heldout_gain']:.1%}): "
+                 + "; ".join(r["problems"]) + ". Not added, not in calibration.toml.")
+    for e in v.get("effects", []):
+        if e.get("implausible"):
+            L.append(f"* `{e['name']}` refitted on the whole log is implausible: " + "; ".join(e["implausible"]) +
+                     ". Not in calibration.toml.")
+    joint = sorted({tuple(sorted((e["name"], e["joint_with"]))) for e in v.get("effects", []) if e.get("joint_with")})
+    for a, b in joint:
+        L.append(f"* **Joint selection**: `{a}` and `{b}` were added together - neither paid alone on held-out "
+                 "time (each absorbs the other's signature on the training blocks), together they do.")
+    if L:
+        L.append("")
+    return L
+
+
 def _effects_table(effects):
     if not effects:
         return "_No effect earned its place: the nominal model is kept._\n"
@@ -335,6 +413,7 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                      f"{d['uncertainty']['sincos_lag_s'] * 1e3:.2f} ms, held-out gain {d['heldout_gain']:.1%} "
                      f"(needs >= 2 %, z >= 3 and 5 sigma).")
         L.append("")
+    L += _reading_section(result)
     L.append("## Method")
     L.append("")
     L.append("* **Nominal model** = what the gateway assumes: Sin-Cos `Sin = A sin th, Cos = A cos th`; tone-wheel "
@@ -346,7 +425,10 @@ def write_markdown(out: Path, result, plots_by_key, specs):
     L.append("* **Selection**: greedy forward, largest held-out gain first; an effect is added only if its held-out "
              "gain is >= 2 %, consistent over held-out batches (z >= 3 on the batch log-ratios of squared error) and "
              "its parameters differ from 'absent' (Wald test, p < 1e-4); a Sin-Cos effect must in addition reduce the "
-             "held-out *radius* residual (true motion never distorts the circle). Parameter uncertainties are LS "
+             "held-out *radius* residual (true motion never distorts the circle); every fitted physical parameter must "
+             "lie in its plausible range (e.g. track 0.8-2.5 m, rolling radius +-8 %, latencies up to 500 ms). For "
+             "the (linear) vehicle model, when no single effect pays, every pair is tried jointly by the same rules. "
+             "Parameter uncertainties are LS "
              "covariances widened by a block-robust estimate; the parameters shown are refitted on the whole log "
              "(what calibration.toml carries); held-out gains and errors come from the train-only fit.")
     L.append("* **Physical tie**: every catalogued effect is locked to the sensor's channels, angle or clock, or is "
@@ -388,6 +470,7 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                  "for all wheels:")
         L.append("")
         L.append(_effects_table(v["effects"]))
+        L += _vehicle_checks(v)
         L.append("| wheel | metric (held-out) | nominal | with effects | ratio |")
         L.append("|---|---|---|---|---|")
         for w, sens in result["wheels"].items():

@@ -20,12 +20,13 @@ from ..estimators import ESTIMATORS
 from .common import block_edges, choose_blocks, rms
 from .effects import REGISTRY, ToneWheelEffect, effects_for
 from .io import gateway_inputs, read_frames
-from .mapping import load_map, vehicle_from_map
+from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_map
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
 from .pair import relative_delay
 from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
-from .vehicle import VehicleAnalysis, VehicleData
+from .selection import MIN_GAIN
+from .vehicle import VehicleAnalysis, VehicleData, reference_from_wheels
 
 
 def _specs(wheel_specs, present):
@@ -311,12 +312,26 @@ def _vehicle_entry(va, sel):
     after = va.metrics_by_wheel(final, ft)
     findings, spectra = vehicle_structure(va.series(final, ft), va.wheels)
     shared = []
+    sel.implausible_final = {}
     for e in final:
         p, s = fa.of(e, va)
         gain, z = sel.gains[e.name]
-        shared.append({"name": e.name, "params": p, "uncertainty": s, "heldout_gain": gain, "heldout_z": z,
-                       "tied_to": e.tied_to, "signature": e.signature, "corrects": e.corrects,
-                       "action": e.action, "summary": e.summary(p, s)})
+        item = {"name": e.name, "params": p, "uncertainty": s, "heldout_gain": gain, "heldout_z": z,
+                "tied_to": e.tied_to, "signature": e.signature, "corrects": e.corrects,
+                "action": e.action, "summary": e.summary(p, s)}
+        if e.name in sel.joint:
+            item["joint_with"] = sel.joint[e.name]
+        bad = e.implausible(p, va)
+        if bad:      # plausible on the training blocks, not on the whole log: reported, never calibrated
+            item["implausible"] = bad
+            sel.implausible_final[e.name] = bad
+        shared.append(item)
+    # effects that would have paid but whose parameters are physically impossible: which input looks wrong
+    rejected = {}
+    for t in sel.trials:
+        if t.implausible and t.gain >= MIN_GAIN and t.effect.name not in rejected:
+            rejected[t.effect.name] = {"name": t.effect.name, "heldout_gain": t.gain, "z": t.z,
+                                       "params": t.params, "problems": t.implausible}
     per_wheel = {}
     for w in va.wheels:
         mine = []
@@ -334,9 +349,11 @@ def _vehicle_entry(va, sel):
         per_wheel[w] = {"effects": mine, "error_before": before[w], "error_after": after[w], "unexplained": text,
                         "findings": _jsonable(fw)}
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
-               "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
+               "wald_limit": t.wald_limit, "eligible": t.eligible, "implausible": t.implausible}
+              for t in sel.trials]
     return per_wheel, {"effects": shared, "trials": trials, "reference": va.ref_name,
-                       "rows": int(len(va.y)), "wheels": va.wheels}, spectra
+                       "rows": int(len(va.y)), "wheels": va.wheels,
+                       "implausible": _jsonable(list(rejected.values()))}, spectra
 
 
 def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, blocks=None, plots=True,
@@ -352,13 +369,16 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
     analyses, selections = {}, {}
     vd = None
     if map_file:
-        import cantools
         m = load_map(map_file)
         dbc_path = dbc or m.get("dbc")
         if not dbc_path:
             raise ValueError("--map needs a DBC: give --dbc or dbc = ... in the map")
-        db = cantools.database.load_file(str(dbc_path), strict=False)
-        vd = vehicle_from_map(frames, db, m)
+        db, dbc_warnings = load_foreign_dbc(dbc_path, mapped_signals(m))
+        for w_ in dbc_warnings:
+            say(f"warning: {w_}")
+        vd = vehicle_from_map(frames, db, m, notes=dbc_warnings)
+        result["buses"] = vd.buses
+        result["notes"] = list(vd.notes)
         t0, dur = float(vd.t[0]), float(vd.t[-1] - vd.t[0])
         n_blocks = choose_blocks(dur, blocks)
         edges = block_edges(t0, t0 + dur, n_blocks)
@@ -471,16 +491,30 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
     vctx = []
     if vd is not None:
         modes = [False] + ([True] if vd.ref is not None else [])
+        ref_check = reference_from_wheels(vd) if vd.ref is not None else None
+        if ref_check is not None:
+            say(f"reference {vd.ref_name}: {ref_check['scale']:.4f} x the {ref_check['wheels']} mean "
+                f"(lag {ref_check['lag_s'] * 1e3:+.0f} ms, residual {ref_check['relative_residual']:.2%}, shared "
+                f"noise {ref_check['noise_correlation']:+.2f}): "
+                + ("derived from the wheels" if ref_check["from_wheels"] else "an independent measurement"))
         for against_ref in modes:
             if not against_ref and len(vd.speed) < 2:
                 continue
-            va = VehicleAnalysis(vd, edges, against_reference=against_ref)
+            from_wheels = bool(against_ref and ref_check is not None and ref_check["from_wheels"])
+            va = VehicleAnalysis(vd, edges, against_reference=against_ref,
+                                 ref_scale=ref_check["scale"] if from_wheels else 1.0)
+            va.ref_check = ref_check if against_ref else None
+            va.ref_from_wheels = from_wheels
             if not (va.pieces("train") and va.pieces("test") and len(va.y) > 100):
                 say(f"{va.kind}: not enough moving time for a train/held-out split")
                 continue
             say(f"{va.kind}: selecting effects (V = {va.ref_name})")
             vsel = select(va, effects_for("vehicle"), log=say)
             per_wheel, shared, vspectra = _vehicle_entry(va, vsel)
+            shared["band"] = _jsonable(va.band)
+            shared["input_checks"] = _jsonable(va.input_checks)
+            if va.ref_check is not None:
+                shared["reference_check"] = _jsonable(va.ref_check)
             for w, e in per_wheel.items():
                 result["wheels"].setdefault(w, {})[va.kind] = e
             result.setdefault("vehicle", None)

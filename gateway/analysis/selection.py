@@ -17,8 +17,15 @@ effect is eligible when
   residual, which true wheel motion never shows), and makes none in ``Effect.not_worse_on``
   clearly worse (Sin-Cos effects: the angle - a correction that distorts the angle is wrong).
 
+* its fitted parameters are physically plausible (``Effect.implausible``: e.g. a track width of
+  0.8-2.5 m; outside, the text says which input looks wrong and the effect is not added).
+
 The eligible effect with the largest gain is added; rounds continue until none
-is eligible. The search never adds an effect the held-out data do not support,
+is eligible. When no single effect is eligible, an analysis with ``pair_search``
+(the linear vehicle model) tries every pair of the remaining effects jointly,
+judged by the same rules (each member's Wald test and plausibility): effects that
+only pay together - each alone absorbs the other's signature on the training
+blocks and loses on held-out time - are then added together. The search never adds an effect the held-out data do not support,
 and what is left is handed to ``structure.py`` to say whether it is unstructured.
 """
 from __future__ import annotations
@@ -43,6 +50,8 @@ class Trial:
     wald_limit: float
     eligible: bool
     round: int
+    implausible: list = field(default_factory=list)
+    params: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -52,9 +61,78 @@ class Selection:
     trials: list = field(default_factory=list)
     fit_train: object = None
     fit_all: object = None
+    joint: dict = field(default_factory=dict)        # effect name -> the partner it was added with
+
+
+class Joint:
+    """Two effects tried together (they may only pay together: each alone absorbs the other's signature on
+    the training blocks and loses on held-out time)."""
+
+    def __init__(self, a, b):
+        self.members = (a, b)
+        self.name = f"{a.name} + {b.name}"
+        self.channel = a.channel
+        self.also_on = tuple(dict.fromkeys((*getattr(a, "also_on", ()), *getattr(b, "also_on", ()))))
+        self.not_worse_on = tuple(dict.fromkeys((*getattr(a, "not_worse_on", ()), *getattr(b, "not_worse_on", ()))))
+
+
+def _try(analysis, sel, group, current, min_gain, min_z, log, rnd):
+    """Fit ``sel.active + group`` on the train blocks and judge it on the held-out ones -> Trial and state."""
+    label = group[0] if len(group) == 1 else Joint(*group)
+    try:
+        f = analysis.fit(sel.active + list(group), "train") if len(group) > 1 else \
+            group[0].fit(analysis, sel.active, "train")
+    except (ValueError, RuntimeError, ArithmeticError) as exc:   # numerically impossible: not eligible
+        if log:
+            log(f"  {label.name}: fit failed ({exc})")
+        return None
+    channel = group[0].channel
+    r_new = analysis.residual(sel.active + list(group), f, channel, "test")
+    r_old = current[channel]
+    if len(r_new) != len(r_old) or len(r_new) == 0:
+        return None
+    floors = getattr(analysis, "floors", {})
+    gain, z = heldout_test(r_old, r_new, floor=floors.get(channel, 0.0))
+    walds = [(f.wald(c, analysis), float(chi2.isf(WALD_P, max(len(c.param_names(analysis)), 1)))) for c in group]
+    wald, limit = min(walds, key=lambda wl: wl[0] / wl[1])
+    ok = gain >= min_gain and z >= min_z and all(w >= lim for w, lim in walds)
+    also = ""
+    for ch in label.also_on:
+        g2, z2 = heldout_test(current[ch], analysis.residual(sel.active + list(group), f, ch, "test"),
+                              floor=floors.get(ch, 0.0))
+        ok = ok and g2 >= min_gain / 2 and z2 >= min_z
+        also += f" [{ch}: {g2:+.4f} z {z2:.1f}]"
+    for ch in label.not_worse_on:
+        g3, z3 = heldout_test(current[ch], analysis.residual(sel.active + list(group), f, ch, "test"),
+                              floor=floors.get(ch, 0.0))
+        if g3 < -min_gain and z3 <= -min_z:
+            ok = False
+            also += f" [{ch} worse: {g3:+.4f} z {z3:.1f}]"
+    problems, params = [], {}
+    for c in group:
+        p, _ = f.of(c, analysis)
+        params.update(p)
+        problems += c.implausible(p, analysis)
+    if problems:
+        ok = False
+        also += " [implausible: " + "; ".join(problems) + "]"
+    confirm = getattr(analysis, "confirms", None)
+    if ok and confirm is not None and len(group) == 1:
+        # evidence outside the gain: e.g. a radius-only fit must also explain the angle (model.py)
+        good, share, zc = confirm(sel.active, group[0], f)
+        if share == share:   # not NaN: the check applied
+            also += f" [angle confirms {share:+.2f} z {zc:.1f}]"
+        ok = ok and good
+    trial = Trial(label, gain, z, wald, limit, ok, rnd, problems, params)
+    if log:
+        log(f"  round {rnd} {label.name}: held-out gain {gain:+.4f} z {z:.1f} wald {wald:.1f}/{limit:.1f}"
+            f"{also}{' eligible' if ok else ''}")
+    return trial, f, r_new
 
 
 def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Selection:
+    """Forward selection on held-out gain; when no single effect is eligible and the analysis allows it
+    (``pair_search``: cheap linear fits), every pair of the remaining effects is tried jointly."""
     sel = Selection()
     cands = [c for c in candidates if c.applicable(analysis)]
     fit = analysis.fit([], "train")
@@ -64,54 +142,35 @@ def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Se
     while True:
         rnd += 1
         best = None
-        for c in cands:
-            if c in sel.active:
+        rest = [c for c in cands if c not in sel.active]
+        for c in rest:
+            got = _try(analysis, sel, [c], current, min_gain, min_z, log, rnd)
+            if got is None:
                 continue
-            try:
-                f = c.fit(analysis, sel.active, "train")
-            except (ValueError, RuntimeError, ArithmeticError) as exc:   # numerically impossible: not eligible
-                if log:
-                    log(f"  {c.name}: fit failed ({exc})")
-                continue
-            r_new = analysis.residual(sel.active + [c], f, c.channel, "test")
-            r_old = current[c.channel]
-            if len(r_new) != len(r_old) or len(r_new) == 0:
-                continue
-            gain, z = heldout_test(r_old, r_new, floor=getattr(analysis, "floors", {}).get(c.channel, 0.0))
-            k = len(c.param_names(analysis))
-            wald = f.wald(c, analysis)
-            limit = float(chi2.isf(WALD_P, max(k, 1)))
-            ok = gain >= min_gain and z >= min_z and wald >= limit
-            also = ""
-            for ch in getattr(c, "also_on", ()):
-                g2, z2 = heldout_test(current[ch], analysis.residual(sel.active + [c], f, ch, "test"),
-                                      floor=getattr(analysis, "floors", {}).get(ch, 0.0))
-                ok = ok and g2 >= min_gain / 2 and z2 >= min_z
-                also += f" [{ch}: {g2:+.4f} z {z2:.1f}]"
-            for ch in getattr(c, "not_worse_on", ()):
-                g3, z3 = heldout_test(current[ch], analysis.residual(sel.active + [c], f, ch, "test"),
-                                      floor=getattr(analysis, "floors", {}).get(ch, 0.0))
-                if g3 < -min_gain and z3 <= -min_z:
-                    ok = False
-                    also += f" [{ch} worse: {g3:+.4f} z {z3:.1f}]"
-            confirm = getattr(analysis, "confirms", None)
-            if ok and confirm is not None:
-                # evidence outside the gain: e.g. a radius-only fit must also explain the angle (model.py)
-                good, share, zc = confirm(sel.active, c, f)
-                if share == share:   # not NaN: the check applied
-                    also += f" [angle confirms {share:+.2f} z {zc:.1f}]"
-                ok = ok and good
-            sel.trials.append(Trial(c, gain, z, wald, limit, ok, rnd))
-            if log:
-                log(f"  round {rnd} {c.name}: held-out gain {gain:+.4f} z {z:.1f} wald {wald:.1f}/{limit:.1f}"
-                    f"{also}{' eligible' if ok else ''}")
-            if ok and (best is None or gain > best[1]):
-                best = (c, gain, z, f, r_new)
+            trial, f, r_new = got
+            sel.trials.append(trial)
+            if trial.eligible and (best is None or trial.gain > best[0].gain):
+                best = (trial, [c], f)
+        if best is None and getattr(analysis, "pair_search", False):
+            for i, a in enumerate(rest):
+                for b in rest[i + 1:]:
+                    if a.channel != b.channel:
+                        continue
+                    got = _try(analysis, sel, [a, b], current, min_gain, min_z, log, rnd)
+                    if got is None:
+                        continue
+                    trial, f, r_new = got
+                    sel.trials.append(trial)
+                    if trial.eligible and (best is None or trial.gain > best[0].gain):
+                        best = (trial, [a, b], f)
         if best is None:
             break
-        c, gain, z, f, r_new = best
-        sel.active.append(c)
-        sel.gains[c.name] = (gain, z)
+        trial, group, f = best
+        for c in group:
+            sel.active.append(c)
+            sel.gains[c.name] = (trial.gain, trial.z)
+        if len(group) == 2:
+            sel.joint[group[0].name], sel.joint[group[1].name] = group[1].name, group[0].name
         fit = f
         for ch in current:
             current[ch] = analysis.residual(sel.active, fit, ch, "test")

@@ -8,14 +8,26 @@ the effects of the catalogue (``effects.VehicleEffect``): rolling radius per
 wheel, cornering with a fitted track width per axle, longitudinal slip per axle
 against acceleration, a signal delay, tyre growth with speed. Fitted by linear
 least squares on train blocks, judged on held-out blocks.
+
+Bandwidth. Vehicle effects live below a few hertz, while foreign wheel-speed signals come at 50-100 Hz with
+coarse quantisation (0.0155 m/s, a yaw rate in 0.244 deg/s steps): judged per raw sample, the quantisation
+noise swamps them. Every signal (wheels, reference, yaw rate, accelerations) is therefore low-passed zero-phase
+(Butterworth, ``BAND_HZ``) and decimated to ``RATE_HZ`` before the fit and the held-out test - both sides of
+the model alike.
+
+Reference from the wheels. A vehicle SPEED signal is often a speedometer computed from the wheel speeds, not
+an independent measurement: a common scale of all wheels against it is then the reference's, not the tyres'.
+``reference_from_wheels`` finds that from the data (the reference follows a fixed multiple of an axle's or all
+wheels' mean, sharing even their measurement noise); the reference is then rescaled to the wheels and the
+factor reported as the reference's.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import butter, savgol_filter, sosfiltfilt
 
 from .common import ls_covariance, lstsq, make_pieces, rms
 from .effects import VehicleEffect
@@ -37,6 +49,145 @@ class VehicleData:
     ref_name: str = "VEHICLE_REF"
     min_speed: float = 2.0                # m/s: below, wheel-speed signals (and slip) are not meaningful
     direction: np.ndarray | None = None   # +1 forward, -1 reversing (wheel speeds are magnitudes)
+    accel_lat: np.ndarray | None = None   # m/s^2, positive to the left (a check of the yaw rate's sign)
+    steer: np.ndarray | None = None       # rad at the steering wheel, positive to the left (sign check)
+    ref_from_wheels: bool | None = None   # declared in the map: True speedometer, False independent, None: find out
+    inputs: dict = field(default_factory=dict)   # role -> mapped "MESSAGE.SIGNAL" (for the report's hints)
+    buses: dict = field(default_factory=dict)    # bus -> what was used and ignored
+    notes: list = field(default_factory=list)
+
+
+BAND_HZ = 2.0        # vehicle effects (speed, acceleration, turns) live below this
+RATE_HZ = 10.0       # decimated rate of the vehicle analysis
+MIN_SAMPLES = 400    # a short log is decimated less
+
+
+def _lowpass_runs(x, fs, fc):
+    """Zero-phase low-pass of the finite runs of ``x`` (NaN gaps kept; runs too short to filter -> NaN)."""
+    out = np.full(len(x), np.nan)
+    ok = np.isfinite(x)
+    if not ok.any():
+        return out
+    sos = butter(4, fc / (fs / 2), output="sos")
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], ok.astype(np.int8), [0]))))
+    pad = 3 * (2 * len(sos) + 1)
+    for a, b in zip(edges[0::2], edges[1::2]):
+        if b - a > pad + 1:
+            out[a:b] = sosfiltfilt(sos, x[a:b], padlen=min(pad * 4, b - a - 1))
+    return out
+
+
+def band_limited(data: "VehicleData", band_hz=BAND_HZ, rate_hz=RATE_HZ) -> tuple["VehicleData", dict]:
+    """``data`` low-passed (zero phase, every signal alike) and decimated to about ``rate_hz``."""
+    t = np.asarray(data.t, float)
+    if len(t) < 20:
+        return data, {"applied": False}
+    dt = float(np.median(np.diff(t)))
+    fs = 1.0 / dt if dt > 0 else 0.0
+    if fs < 2.5 * band_hz:
+        return data, {"applied": False, "rate_hz": fs}
+    # a regular grid (log time stamps jitter) that the filter can treat as uniformly sampled
+    grid = np.arange(t[0], t[-1], dt)
+
+    def lp(x):
+        if x is None:
+            return None
+        x = np.asarray(x, float)
+        xi = np.interp(grid, t, np.where(np.isfinite(x), x, 0.0))
+        bad = np.interp(grid, t, (~np.isfinite(x)).astype(float)) > 0
+        xi[bad] = np.nan
+        return _lowpass_runs(xi, fs, band_hz)
+
+    # decimate to rate_hz, but keep at least MIN_SAMPLES for the split of a short log
+    q = max(1, min(int(round(fs / rate_hz)), len(grid) // MIN_SAMPLES))
+    pick = slice(0, None, q)
+    speeds = {w: lp(v)[pick] for w, v in data.speed.items()}
+    direction = None
+    if data.direction is not None:
+        i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 1)
+        direction = np.asarray(data.direction, float)[i][pick]
+    out = VehicleData(grid[pick], speeds, data.radius, None if data.ref is None else lp(data.ref)[pick],
+                      None if data.yaw is None else lp(data.yaw)[pick],
+                      None if data.ax is None else lp(data.ax)[pick], data.source, data.ref_name, data.min_speed,
+                      direction, None if data.accel_lat is None else lp(data.accel_lat)[pick],
+                      None if data.steer is None else lp(data.steer)[pick], data.ref_from_wheels, data.inputs,
+                      data.buses, data.notes)
+    return out, {"applied": True, "from_hz": fs, "band_hz": band_hz, "rate_hz": fs / q}
+
+
+REF_LAGS = 0.3        # s: the speedometer's own filter delay searched over +- this
+REF_SHARED_NOISE = 0.3   # correlation of the high-passed signals above which the reference shares the wheels' noise
+REF_MAX_RESIDUAL = 0.01  # relative RMS of reference - k x wheel mean for a fixed function of the wheels
+
+
+REF_NOISE_HZ = 5.0     # above this a vehicle's speed has no content of its own: what is there is noise
+
+
+def _highpass(x, dt):
+    """The part of ``x`` above ``REF_NOISE_HZ`` (zero phase): measurement noise and quantisation only."""
+    fs = 1.0 / dt
+    if fs < 2.5 * REF_NOISE_HZ or len(x) < 60:
+        return np.zeros_like(x)
+    return sosfiltfilt(butter(4, REF_NOISE_HZ / (fs / 2), btype="highpass", output="sos"), x)
+
+
+def reference_from_wheels(data: "VehicleData") -> dict | None:
+    """Is the reference a fixed multiple of the wheels' mean (a speedometer)? On the raw samples: the best
+    axle (or all wheels), scale and lag; the relative residual; and the correlation of the two signals'
+    high-passed parts (measurement noise: an independent reference does not share the wheels')."""
+    if data.ref is None or len(data.speed) < 2 or len(data.t) < 50:
+        return None
+    if data.source != "map" and data.ref_from_wheels is None:
+        # a gateway log's wheel speeds are zero-phase references of its sensors, smooth by construction:
+        # their high-frequency part is no measurement noise a speedometer could share
+        return None
+    t = np.asarray(data.t, float)
+    dt = float(np.median(np.diff(t)))
+    ref = np.asarray(data.ref, float)
+    sets = {"front axle": ("FL", "FR"), "rear axle": ("RL", "RR"), "all wheels": ("FL", "FR", "RL", "RR")}
+    cands = []
+    for label, ws in sets.items():
+        ws = [w for w in ws if w in data.speed]
+        if len(ws) < 2:      # one wheel against a reference is always "a ratio": nothing to tell
+            continue
+        with np.errstate(all="ignore"):
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                m = np.nanmean(np.column_stack([data.speed[w] for w in ws]), axis=1)
+        good = np.isfinite(m) & np.isfinite(ref)
+        if good.sum() < 50:
+            continue
+        tg, mg, rg = t[good], m[good], ref[good]
+        hp_r = _highpass(rg, dt)
+        hp_m = _highpass(mg, dt)
+        moving = rg > data.min_speed
+        if moving.sum() < 50:
+            continue
+        for lag in np.arange(-REF_LAGS, REF_LAGS + dt / 2, dt):
+            ms = np.interp(tg - lag, tg, mg)
+            hs = np.interp(tg - lag, tg, hp_m)
+            sel = moving & (tg - lag >= tg[0]) & (tg - lag <= tg[-1])
+            k = float(np.sum(rg[sel] * ms[sel]) / max(np.sum(ms[sel] ** 2), 1e-12))
+            res = rms(rg[sel] - k * ms[sel]) / max(rms(rg[sel]), 1e-9)
+            sa, sb = hp_r[sel], hs[sel]
+            den = math.sqrt(float(np.sum(sa * sa) * np.sum(sb * sb)))
+            corr = float(np.sum(sa * sb) / den) if den > 0 else 0.0
+            cands.append({"wheels": label, "scale": k, "lag_s": float(lag), "relative_residual": float(res),
+                          "noise_correlation": corr})
+    if not cands:
+        return None
+    shared = [c for c in cands if c["noise_correlation"] >= REF_SHARED_NOISE
+              and c["relative_residual"] <= REF_MAX_RESIDUAL]
+    # a speedometer: the match that shares most noise; otherwise the closest match (for a declared one)
+    best = max(shared, key=lambda c: c["noise_correlation"]) if shared else \
+        min(cands, key=lambda c: c["relative_residual"])
+    found = bool(shared)
+    declared = data.ref_from_wheels
+    best["from_wheels"] = bool(found) if declared is None else bool(declared)
+    best["declared"] = declared
+    best["found"] = bool(found)
+    return best
 
 
 def _derivative(t, v):
@@ -54,10 +205,19 @@ class VehicleAnalysis:
     kind = "wheel_speed"
     channels = ("wheels",)
     floors = {"wheels": 0.0}
+    pair_search = True       # linear fits are cheap: try effects that only pay together
 
-    def __init__(self, data: VehicleData, edges, against_reference: bool = False):
+    def __init__(self, data: VehicleData, edges, against_reference: bool = False, band: bool = True,
+                 ref_scale: float = 1.0):
         """``against_reference``: V = the reference speed; otherwise V = the mean of the wheels at each
-        instant, so that the residual is purely *between* the wheels."""
+        instant, so that the residual is purely *between* the wheels. ``band``: low-pass and decimate every
+        signal to the vehicle's bandwidth first. ``ref_scale``: the reference is divided by it (a
+        speedometer's own scale, found by ``reference_from_wheels``)."""
+        self.raw_data = data
+        data, self.band = band_limited(data) if band else (data, {"applied": False})
+        if data.ref is not None and ref_scale != 1.0:
+            data = replace(data, ref=np.asarray(data.ref, float) / ref_scale)
+        self.ref_scale = ref_scale
         self.data = data
         self.wheels = [w for w in ("FL", "FR", "RL", "RR") if w in data.speed]
         t = data.t
@@ -81,6 +241,12 @@ class VehicleAnalysis:
             valid &= np.isfinite(data.yaw)
         if data.ax is not None:
             valid &= np.isfinite(data.ax)
+        self.input_checks = self._input_checks(t, Vf, dV, valid)
+        self.ax_source = "accel_long" if data.ax is not None else "d(speed)/dt"
+        if any(c["input"] == "accel_long" and not c["ok"] for c in self.input_checks):
+            # a mapped acceleration that does not follow the speed would put its own error into the slip
+            ax = dV
+            self.ax_source = "d(speed)/dt (the mapped accel_long fails its check)"
         self.time_idx = np.flatnonzero(valid)
         nt = len(self.time_idx)
         nw = len(self.wheels)
@@ -98,12 +264,54 @@ class VehicleAnalysis:
         self.axles = [a for a in ("front", "rear") if any(AXLE[w] == a for w in self.wheels)]
         self.row_axle = np.array([self.axles.index(AXLE[w]) for w in self.wheels])[self.row_wheel]
         # pieces over time (shared by all wheels); each piece lists the rows of all wheels at those times
-        tp = make_pieces(t[self.time_idx], None, edges, min_len=10)
+        tp = make_pieces(t[self.time_idx], None, edges, min_len=5)
         self._pieces = []
         for p in tp:
             rows = np.concatenate([p.sel + j * nt for j in range(nw)])
             p.sel = np.sort(rows)
             self._pieces.append(p)
+
+    def _input_checks(self, t, V, dV, valid):
+        """Signs and scales of the mapped vehicle signals against what the wheels show (point 4 of issue 11):
+        a longitudinal acceleration must follow d(speed)/dt, a yaw rate the lateral acceleration / V and the
+        steering angle. Each check: the input, what it was compared with, correlation, slope, verdict."""
+        d = self.data
+        out = []
+        m = valid & (np.abs(V) > d.min_speed)
+        if m.sum() < 20:
+            return out
+
+        def check(role, x, ref, what, unit_ok=(0.7, 1.4), slope_check=True):
+            x, ref = np.asarray(x, float)[m], np.asarray(ref, float)[m]
+            ok = np.isfinite(x) & np.isfinite(ref)
+            x, ref = x[ok], ref[ok]
+            if len(x) < 20 or np.std(ref) == 0 or np.std(x) == 0:
+                return
+            c = float(np.corrcoef(x, ref)[0, 1])
+            slope = float(np.sum((x - x.mean()) * (ref - ref.mean())) / np.sum((ref - ref.mean()) ** 2))
+            name = d.inputs.get(role, role)
+            if c < -0.3:
+                verdict = f"{role} ({name}) runs against {what}: its sign looks wrong (scale = -1)"
+            elif c < 0.3:
+                verdict = f"{role} ({name}) barely follows {what}: another signal, or a wrong mapping"
+            elif slope_check and not unit_ok[0] <= slope <= unit_ok[1]:
+                from .effects import _unit_hint
+                verdict = (f"{role} ({name}) is {slope:.2f} x {what}: " +
+                           (_unit_hint(slope) or "its scale looks wrong"))
+            else:
+                verdict = "consistent"
+            out.append({"input": role, "signal": name, "against": what, "correlation": c, "slope": slope,
+                        "ok": verdict == "consistent", "verdict": verdict})
+
+        if d.ax is not None:
+            check("accel_long", d.ax, dV, "d(speed)/dt", unit_ok=(0.8, 1.25))
+        if d.yaw is not None and d.accel_lat is not None:
+            check("yaw_rate", np.asarray(d.yaw) * V * (d.direction if d.direction is not None else 1.0),
+                  d.accel_lat, "lateral acceleration / speed", unit_ok=(0.7, 1.4))
+        if d.yaw is not None and d.steer is not None:
+            check("yaw_rate", np.asarray(d.yaw) * (d.direction if d.direction is not None else 1.0), d.steer,
+                  "the steering angle", slope_check=False)
+        return out
 
     # -------------------------------------------------------- the context effects build columns from
     def has_side(self, s):
