@@ -1,4 +1,4 @@
-"""Offline benchmark: ``can-gateway replay`` (fast path vs the streaming path) and ``can-gateway analyze``.
+"""Offline benchmark: ``can-gateway replay`` (the engine on the whole log, and in daemon-sized chunks) and ``analyze``.
 
     .venv/bin/python benchmarks/offline.py --json PATH [--quick] [--no-analyze] [--no-baseline]
 
@@ -10,13 +10,13 @@ main log 1 minute).
 
 Measured in the same run (ratios hold on a noisy machine):
 
-replay (fast)     ``gateway.replay.replay_log`` (the default path of ``can-gateway replay``)
-                  on the main log, candump in, candump out; best of ``REPEAT`` runs, wall clock
-                  end to end (read, decode, estimate, schedule/encode outputs, write) and CPU
-                  (``time.process_time``), plus the stages as the fast path times them.
-baseline          the streaming path: ``replay_log(..., streaming=True)`` = python-can's
-                  ``LogReader`` -> ``replay_frames`` through ``GatewayCore`` -> python-can's
-                  writer, on the same log; its output file must be byte-identical to the fast one.
+replay            ``gateway.replay.replay_log`` (what ``can-gateway replay`` runs: the one engine, the
+                  log in chunks of 65,536 frames) on the main log, candump in, candump out; best of
+                  ``REPEAT`` runs, wall clock end to end (read, engine, write) and CPU
+                  (``time.process_time``), plus the stages; ``engine_us_per_frame`` = engine stage / frames.
+baseline          the same engine fed as the daemon feeds it, one 10 ms drain (29 frames) per call
+                  (``replay_log(..., chunk=29)``), on the same log; its output file must be
+                  byte-identical (chunk invariance).
 linearity         fast replay at each length: seconds per million frames; a least-squares
                   fit time = fixed + per_frame * frames.
 analyze           ``can-gateway analyze LOG --report DIR`` as a subprocess (default options, plots
@@ -42,19 +42,20 @@ import benchlogs  # noqa: E402
 from realtime import machine  # noqa: E402
 
 REPEAT = 3
-GOALS = {"replay_frames_per_s": 300_000, "analyze_s": 60.0}
+GOALS = {"replay_frames_per_s": 800_000, "engine_us_per_frame": 3.0, "analyze_s": 60.0}
+DRAIN_FRAMES = 29   # frames of one 10 ms drain at full load (2,900 frames/s)
 
 
-def timed_replay(log, out, streaming=False):
+def timed_replay(log, out, chunk=None):
     from gateway.config import GatewayConfig
     from gateway.replay import replay_log
     info: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
-    counters = replay_log(log, out, GatewayConfig(), streaming=streaming, info=info)
+    counters = replay_log(log, out, GatewayConfig(), info=info, **({"chunk": chunk} if chunk else {}))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"wall_s": wall, "cpu_s": cpu, "frames": counters["received"], "outputs": sum(counters["sent"].values()),
-            "path": info.get("path"), "fallback_reason": info.get("fallback_reason"),
-            "stages_s": info.get("stages"), "stages_cpu_s": info.get("stages_cpu")}, counters
+            "path": info.get("path"), "chunk": info.get("chunk"), "stages_s": info.get("stages"),
+            "engine_us_per_frame": 1e6 * info["stages"]["engine"] / max(1, counters["received"])}, counters
 
 
 def best_of(log, out, n):
@@ -99,16 +100,15 @@ def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
         log(f"fast replay of the {main_minutes:g}-minute log ({main_log.stat().st_size / 1e6:.0f} MB) x{REPEAT} ...")
         best, runs = best_of(main_log, tmp / "fast.log", REPEAT)
         log(f"  {fps(best):,.0f} frames/s end to end (wall), {best['frames'] / best['cpu_s']:,.0f} per CPU s; "
-            f"path {best['path']}")
+            f"engine {best['engine_us_per_frame']:.2f} us per frame")
         res["replay"] = {**best, "frames_per_s": fps(best), "frames_per_cpu_s": best["frames"] / best["cpu_s"],
                          "runs_wall_s": [r["wall_s"] for r in runs]}
-        st, stc = best["stages_s"] or {}, best["stages_cpu_s"] or {}
-        res["stages"] = {k: {"wall_s": st[k], "cpu_s": stc.get(k), "frames_per_s": best["frames"] / st[k]}
-                         for k in st}
-        # ---------------------------------------------------------------- baseline: the streaming path
+        st = best["stages_s"] or {}
+        res["stages"] = {k: {"wall_s": st[k], "frames_per_s": best["frames"] / st[k] if st[k] else None} for k in st}
+        # ---------------------------------------------------------------- baseline: daemon-sized chunks
         if baseline:
-            log("streaming replay (baseline) of the same log ...")
-            b, _ = timed_replay(main_log, tmp / "stream.log", streaming=True)
+            log(f"replay in daemon-sized chunks ({DRAIN_FRAMES} frames per engine call) of the same log ...")
+            b, _ = timed_replay(main_log, tmp / "stream.log", chunk=DRAIN_FRAMES)
             b["frames_per_s"] = fps(b)
             b["frames_per_cpu_s"] = b["frames"] / b["cpu_s"]
             b["outputs_identical_to_fast"] = filecmp.cmp(tmp / "fast.log", tmp / "stream.log", shallow=False)
@@ -153,6 +153,7 @@ def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
         "replay_frames_per_s": res["replay"]["frames_per_s"],
         "replay_frames_per_cpu_s": res["replay"]["frames_per_cpu_s"],
         "replay_path": res["replay"]["path"],
+        "engine_us_per_frame": res["replay"]["engine_us_per_frame"],
         "analyze_s": res.get("analyze", {}).get("analyze_s"),
         "log_minutes": main_minutes,
         "frames": res["replay"]["frames"],
@@ -165,7 +166,8 @@ def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
         "replay": res["replay"],
         "analyze": res.get("analyze"),
         "goals": {
-            "replay_ge_300k_frames_per_s": res["replay"]["frames_per_s"] >= GOALS["replay_frames_per_s"],
+            "replay_ge_800k_frames_per_s": res["replay"]["frames_per_s"] >= GOALS["replay_frames_per_s"],
+            "engine_le_3us_per_frame": res["replay"]["engine_us_per_frame"] <= GOALS["engine_us_per_frame"],
             "analyze_10min_under_60s": (res.get("analyze") or {}).get("analyze_s") is not None and
             res["analyze"]["analyze_s"] < GOALS["analyze_s"] if analyze else None,
             "linear_within_25pct": abs(res["linearity"]["cpu_per_frame_ratio_longest_to_middle"] - 1) <= 0.25,

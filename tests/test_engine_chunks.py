@@ -26,12 +26,13 @@ def _hostile(frames):
     frames = F.encoder_jump(frames, "RR", 0.70, 0.72, 5000)           # implausible encoder
     frames = F.duplicate(frames, "ENC_FL", 0.80, 0.90)
     frames = F.babble(frames, 0.20, 0.30, 2000.0)
-    extra = [can.Message(timestamp=0.33, arbitration_id=0x081, is_error_frame=True),
-             can.Message(timestamp=0.34, arbitration_id=0x082, is_remote_frame=True, dlc=8),
-             can.Message(timestamp=0.35, arbitration_id=0x083, data=b"\x01\x02"),
+    std = dict(is_extended_id=False)   # python-can's default is an extended id
+    extra = [can.Message(timestamp=0.33, arbitration_id=0x081, is_error_frame=True, **std),
+             can.Message(timestamp=0.34, arbitration_id=0x082, is_remote_frame=True, dlc=8, **std),
+             can.Message(timestamp=0.35, arbitration_id=0x083, data=b"\x01\x02", **std),
              can.Message(timestamp=0.36, arbitration_id=0x084, is_extended_id=True, data=bytes(8)),
-             can.Message(timestamp=0.37, arbitration_id=0x08E, data=bytes(8)),
-             can.Message(timestamp=float("nan"), arbitration_id=0x080, data=bytes(8))]
+             can.Message(timestamp=0.37, arbitration_id=0x08E, data=bytes(8), **std),
+             can.Message(timestamp=float("nan"), arbitration_id=0x080, data=bytes(8), **std)]
     frames = sorted(frames + extra, key=lambda m: m.timestamp if m.timestamp == m.timestamp else 0.335)
     # a quiet bus for 0.2 s: the timer rule speaks inside a chunk as it would between two
     return [m for m in frames if not 1.10 <= m.timestamp < 1.30]

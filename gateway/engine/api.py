@@ -130,6 +130,23 @@ class Engine:
         self.kernel_drops = 0
         self.tx_dropped = 0
 
+    # ------------------------------------------------------------ start-up
+    def warm_up(self) -> float:
+        """Compile (first start after install) or load from numba's cache every compiled entry point, on a
+        throwaway engine of the same configuration, so that the first real frame costs what any frame costs.
+        Returns the seconds it took. The daemon calls it before it opens the bus (READY=1 comes after)."""
+        import time
+        t0 = time.perf_counter()
+        twin = type(self)(self.config, db=self.db)
+        sc = self.db.get_message_by_name("SINCOS_FL")
+        frame = can.Message(timestamp=1.0, arbitration_id=sc.frame_id, is_extended_id=False, data=bytes(8))
+        twin.on_frames([frame])
+        twin.on_message(can.Message(timestamp=1.001, arbitration_id=sc.frame_id, is_extended_id=False,
+                                    data=bytes(8)))
+        twin.on_time(2.5)
+        twin.counters()
+        return time.perf_counter() - t0
+
     # ------------------------------------------------------------ the compiled calls
     def _args(self):
         d, s = self.dec_tables, self.dec_state
