@@ -1,46 +1,61 @@
 """Real-time benchmark: the daemon at full load, fed by simulated ECUs in another process.
 
-    .venv/bin/python benchmarks/realtime.py --json PATH [--seconds S] [--quick] [--interface virtual|socketcan]
+    .venv/bin/python benchmarks/realtime.py --json PATH [--seconds S] [--quick]
+        [--interface socketpair|socketcan|virtual] [--second-row virtual|socketpair|socketcan|none]
 
-Set-up (per measured daemon, gateway and naive baseline, in the same run):
+Set-up (per measured daemon - gateway, naive baseline, floor - in the same run, each in a fresh process):
 
-    ECU process                       daemon process
-    -----------                       --------------
-    generate_frames (4 wheels, both   bridge thread: reads the socket, puts each frame on
-    sensors, VEHICLE_REF: ~2,900/s)   python-can's virtual bus as its own bus node (the
-    paced in real time  --socket-->   arrival time stamp is set there, by python-can)
-                                      daemon: gateway.daemon.serve(core, bus, ...) on its own
-                                      virtual-bus handle with the acceptance filter, asyncio
-                                      loop + python-can's Notifier, exactly as ``run``
+    ECU process                         daemon process
+    -----------                         --------------
+    generate_frames (4 wheels, both     gateway.daemon.serve(core, bus, ...), exactly as ``run``:
+    sensors, VEHICLE_REF: ~2,900/s)     the asyncio loop drains the bus at the output ticks and
+    paced in real time  --frames-->     hands each batch to ``core.on_frames``
 
-python-can's ``virtual`` interface only connects handles inside one process, hence the
-bridge. With ``--interface socketcan`` (channel from ``$GATEWAY_VCAN``, e.g. vcan0) the ECU
-process sends on the kernel interface directly and there is no bridge.
+``--interface socketpair`` (the default; this kernel has no AF_CAN): each frame is a kernel
+``struct can_frame`` sent on its own AF_UNIX SOCK_SEQPACKET pair; the daemon's end is a
+``gateway.socketcan.SeqpacketBus`` with SO_TIMESTAMPNS, so the kernel stamps each frame as it is
+queued and the daemon reads it with the very reader it uses on SocketCAN (``FrameReader``:
+``recvmsg`` until empty, one ``FrameTable`` per drain). The daemon's outputs go back on the pair
+and the ECU process reads them (another node). This is the in-process route: ``serve`` itself on a
+stand-in bus, not the ``run`` command (which cannot open a socketpair).
+``--interface socketcan`` (channel from ``$GATEWAY_VCAN``, e.g. vcan0): the ECU process sends on
+the kernel interface, the daemon opens python-can's SocketcanBus with the acceptance filter - the
+same reader on the real AF_CAN socket.
+``--interface virtual``: python-can's virtual bus only connects handles inside one process, so a
+bridge thread in the daemon process reads a socketpair and puts each frame on the virtual bus as
+its own node (the arrival stamp is set there, by python-can); the daemon drains with
+``recv(timeout=0)``. ``--second-row`` measures the gateway and the floor again on a second
+interface in the same run (default: virtual).
 
 The core is ``GatewayCore(GatewayConfig())`` (defaults: Sin-Cos + encoder on four wheels,
-all outputs at default rates); the baseline is ``naive_gateway.NaiveGateway`` under the
-same ``serve``. Each runs in a fresh process, after a warm-up of ``WARMUP`` s of traffic,
-over ``--seconds`` (default 60, ``--quick`` 10) of traffic.
+all outputs at default rates); the baseline is ``naive_gateway.NaiveGateway`` and the floor
+``naive_gateway.FloorGateway`` (counts frames, keeps the gateway's tick schedule so the shell wakes
+as often) under the same ``serve``. Each runs after a warm-up of ``WARMUP`` s of traffic, over
+``--seconds`` (default 60, ``--quick`` 10) of traffic.
 
 What is counted
 ---------------
 cpu_fraction        CPU seconds per second of traffic of the daemon's own threads: the
-                    asyncio loop thread (decode, pipeline, outputs, send) plus python-can's
-                    Notifier receive thread (``recv`` from the bus, hand-off to the loop),
-                    from per-thread CPU clocks (``pthread_getcpuclockid``). Not counted: the
-                    bridge thread (test harness standing in for the kernel), the ECU process.
-cpu_fraction_core   only the time inside ``core.on_message`` / ``core.on_time``
-                    (``time.thread_time`` around each call; its own cost, ~1 us per call, is in
-                    cpu_fraction).
+                    asyncio loop thread (receive, decode, pipeline, outputs, send) plus any
+                    python-can Notifier thread (none since the batched receive), from per-thread
+                    CPU clocks (``pthread_getcpuclockid``). Not counted: the bridge thread (test
+                    harness standing in for the kernel, virtual bus only), the ECU process.
+cpu_fraction_core   only the time inside ``core.on_frames`` / ``core.on_time``
+                    (``time.thread_time`` around each call).
+engine_us_per_frame median over the drains of (CPU time of ``core.on_frames`` / frames in the
+                    batch): what the engine costs per input frame, its outputs included
+                    (``engine_us_per_frame_mean``: total over frames; ``batches_per_s``,
+                    ``frames_per_batch_median``: how the daemon batched).
 cpu_fraction_process  getrusage of the whole daemon process (incl. the bridge thread).
 latency_*_ms        per output frame, in ``on_outputs`` (called right after the batch was sent):
-                    ``time.time() - msg.timestamp``; msg.timestamp is the arrival time of the
-                    input frame that produced the output (set by the bus when the bridge put it
-                    on), so this is arrival -> Notifier thread -> loop -> core -> sent.
-processing_latency_*_ms  from entering ``core.on_message`` to ``on_outputs`` (the gateway's
+                    ``time.time() - msg.timestamp``; msg.timestamp is the arrival time (the
+                    kernel's receive stamp; on the virtual bus python-can's) of the input frame
+                    that decided the output, or tick + GRACE for the quiet-bus timer's, so this is
+                    deciding frame -> socket queue -> drain -> core -> handed to the bus.
+processing_latency_*_ms  from entering ``core.on_frames`` to ``on_outputs`` (the gateway's
                     processing and sending alone, without the hand-off between threads), wall clock:
                     on a loaded machine it includes the time the thread was preempted.
-processing_cpu_*_ms  CPU time (``time.thread_time``) of the core call that produced the output:
+processing_cpu_*_ms  CPU time (``time.thread_time``) of the core call (batch) that produced the output:
                     the processing cost itself, immune to preemption by other processes.
 frames_lost         sent by the ECU process - received by the daemon's core (``stats.received``).
 rss_mb              the daemon process's resident set at the end (rss_peak_mb: VmHWM).

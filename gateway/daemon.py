@@ -8,8 +8,14 @@ at or after it, it waits for the socket to become readable (that frame decides
 the tick) and drains again. On SocketCAN the drain reads the kernel socket
 itself (``gateway.socketcan.FrameReader``: ``recvmsg`` until empty, the
 kernel's SO_TIMESTAMPNS stamps, one ``FrameTable`` per drain); on any other
-python-can interface it calls ``recv(timeout=0)`` until empty. Without a
-pending tick the loop sleeps at most ``DRAIN_PERIOD``.
+python-can interface it calls ``recv(timeout=0)`` until empty. The loop never
+sleeps longer than ``DRAIN_PERIOD`` (10 ms), whatever the output rates.
+
+What it costs: a frame waits in the socket until the next drain. A periodic
+output goes out on the frame that decides it, as before (plus the wake-up);
+an event decided by a frame between ticks - a WHEEL_LOCK change - goes out at
+the next drain: at most ``DRAIN_PERIOD`` after that frame's arrival, plus
+the batch's processing (its stamp is still the deciding frame's arrival).
 
 Decisions are functions of frame time stamps only: ``on_frames`` applies the
 timer rule before each frame exactly as a replay does, and the quiet-bus timer
@@ -125,13 +131,14 @@ class Receiver:
         self.path = "kernel socket, batched recvmsg" if self.reader is not None else "python-can recv(timeout=0)"
 
     def drain(self):
-        """(FrameTable or None, messages, emptied, error): error is the exception that ended the drain early."""
+        """(FrameTable or None, messages or None, emptied, error): from the kernel socket a FrameTable (messages
+        None: built only if needed), else messages; error is the exception that ended the drain early."""
         if self.reader is not None:
             try:
                 table, empty = self.reader.drain(self.limit)
-                return table, table.to_messages(), empty, None
+                return table, None, empty, None
             except ReceiveError as exc:
-                return exc.table, exc.table.to_messages(), True, exc.error
+                return exc.table, None, True, exc.error
         msgs: list[can.Message] = []
         recv = self.bus.recv
         try:
@@ -223,7 +230,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             elif due is None:
                 timeout = DRAIN_PERIOD
             elif now < due:
-                timeout = due - now
+                timeout = min(due - now, DRAIN_PERIOD)   # slow output rates still drain at the cadence (locks)
             else:
                 # the tick waits for its first frame; without one the quiet-bus timer speaks at due + GRACE
                 quiet_at = due + GRACE - now
@@ -240,8 +247,11 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             # ---- drain, record, process the batch, send
             table, msgs, empty, error = rx.drain()
             backlog = not empty
-            if msgs:
+            n = len(table) if table is not None else len(msgs)
+            if n:
                 try:
+                    if msgs is None and (recorder is not None or on_table is None):
+                        msgs = table.to_messages()
                     if recorder is not None:
                         for m in msgs:
                             recorder(m)
@@ -251,15 +261,16 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 except Exception:  # a bug must not stop the other wheels: count it, log it, go on
                     internal_errors += 1
                     if internal_errors <= 10 or internal_errors % 1000 == 0:
-                        log.exception("internal error handling a batch of %d frames from t=%.6f (%d so far)",
-                                      len(msgs), msgs[0].timestamp, internal_errors)
+                        log.exception("internal error handling a batch of %d frames (%d so far)", n, internal_errors)
                 last_handled = time.monotonic()
-                if core.stats.accepted:
+                # READY and the watchdog: once an input was accepted, any frame is a sign of life (as before)
+                if ready:
                     last_input = last_handled
-                    if not ready:
-                        ready = True
-                        sd.ready("inputs flowing")
-                        log.info("inputs flowing; ready")
+                elif core.stats.accepted:
+                    last_input = last_handled
+                    ready = True
+                    sd.ready("inputs flowing")
+                    log.info("inputs flowing; ready")
             if error is not None:
                 if is_link_down(error):
                     link_down_errors += 1
@@ -271,7 +282,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                     log.error("CAN bus failure: %s; exiting so the service manager can restart", error)
                     code = EXIT_BUS_FAILURE
                     break
-            elif msgs:
+            elif n:
                 link_errors_streak = 0
             # ---- the quiet-bus timer: only once the queue is empty and no frame came for GRACE, so that a
             # daemon working off a backlog lets the frames emit their ticks with their own time stamps

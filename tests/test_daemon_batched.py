@@ -51,6 +51,10 @@ class Counting:
         self.batches.append(len(msgs))
         return self._core.on_frames(msgs)
 
+    def on_table(self, table):        # the daemon hands a socket drain over as arrays when the core takes them
+        self.batches.append(len(table))
+        return self._core.on_table(table)
+
     def __getattr__(self, name):
         return getattr(self._core, name)
 
@@ -123,7 +127,12 @@ async def live_run(tmp_path, kind, frames, config, *, paced=True, burst_after=No
         ecu_peer = PairECU(peer)
         send = lambda fr: ecu_peer.send(fr, paced)   # noqa: E731
     stop = asyncio.Event()
-    task = asyncio.create_task(serve(core, bus, stop, recorder=rec))
+    core.handed = []     # (instant handed to the bus, frame) of every output
+
+    def on_outputs(msgs):
+        now = time.time()
+        core.handed += [(now, m) for m in msgs]
+    task = asyncio.create_task(serve(core, bus, stop, recorder=rec, on_outputs=on_outputs))
     await asyncio.sleep(0.15)
     sender = threading.Thread(target=send, args=(frames,), daemon=True)
     sender.start()
@@ -185,9 +194,16 @@ async def test_live_batched_run_equals_the_replay_of_its_record(tmp_path, kind):
     assert max(core.batches) > 1, "the daemon handled the frames one by one"
     assert len(core.batches) < len(frames) / 2
     assert_replay_of_record_gives_the_live_outputs(core, record, cfg)
-    # the lock of FL went out, and its frame is stamped with the input that decided it
-    fl = decode_outputs([m for m in record if not m.is_rx], DB)["FL"]
-    assert (fl["locked"] == 1).any()
+    # the lock of FL went out as an event (stamped with the input that decided it, off the 100 ms grid of the
+    # periodic repeats), at the next drain: within DRAIN_PERIOD + the batch's processing on an idle machine
+    lock_id = DB.get_message_by_name("WHEEL_LOCK_FL").frame_id
+    events = [(t, m) for t, m in core.handed if m.arbitration_id == lock_id
+              and abs(m.timestamp * 10 - round(m.timestamp * 10)) > 1e-3
+              and DB.decode_message(lock_id, m.data, decode_choices=False)["Locked"] == 1]
+    assert events, "no WHEEL_LOCK event frame for the locked wheel"
+    delay = events[0][0] - events[0][1].timestamp
+    print(f"\n{kind}: lock event handed to the bus {1e3 * delay:.2f} ms after its deciding frame arrived")
+    assert delay < 0.5
     if ecu is not None:   # the stand-in delivered every output to the other node
         sent = [m for m in record if not m.is_rx]
         assert [(m.arbitration_id, bytes(m.data)) for m in ecu.received] == \

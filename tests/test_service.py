@@ -32,12 +32,16 @@ def start(tmp_path, *extra, scenario="lock", notify=True):
     return proc, sock
 
 
-def collect(sock, seconds):
+def collect(sock, seconds, until=None):
+    """Notifications for ``seconds`` - or, with ``until`` (a text), until one containing it came (at most
+    ``seconds``): the start-up of the engine takes seconds on a loaded machine."""
     got, end = [], time.time() + seconds
     while time.time() < end:
         try:
             data = sock.recv(4096).decode()
             got.append((time.time(), data))
+            if until is not None and until in data:
+                break
         except socket.timeout:
             pass
     return got
@@ -55,7 +59,8 @@ def recorded(tmp_path):
 def test_sd_notify_ready_watchdog_stopping_and_record_after_sigterm(tmp_path):
     proc, sock = start(tmp_path)
     try:
-        msgs = collect(sock, 6.0)       # the scenario lasts 2.5 s: inputs stop after it
+        msgs = collect(sock, 120.0, until="READY=1")
+        msgs += collect(sock, 5.0)      # the scenario lasts 2.5 s from start-up: inputs stop after it
         proc.send_signal(signal.SIGTERM)
         msgs += collect(sock, 1.5)
         out, err = proc.communicate(timeout=10)
