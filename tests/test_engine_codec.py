@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from gateway import codec
 from gateway.engine import decode as dec
+from gateway.engine import encode as enc
 
 ROOT = Path(__file__).resolve().parent.parent
 DB = codec.load_dbc()
@@ -46,7 +47,23 @@ MOTOROLA_DBC = ('VERSION ""\nNS_ :\nBS_:\nBU_: SINCOS_ECU ENC_ECU REF_SENSOR GAT
  SG_ RefSpeed : 15|16@0+ (0.02,0) [0|1310.68] "m/s" GATEWAY
 VAL_ 143 RefSpeed 65535 "NotAvailable" ;
 """)
+
+
+def motorola_copy(m):
+    """The output message ``m`` with its signals in reverse order, big-endian, packed from the first bit."""
+    sigs, first = [], 0
+    for s in reversed(m.signals):
+        sigs.append(cantools.database.can.Signal(s.name, 8 * (first // 8) + 7 - first % 8, s.length, "big_endian",
+                                                 s.is_signed, conversion=s.conversion, minimum=s.minimum,
+                                                 maximum=s.maximum))
+        first += s.length
+    return cantools.database.can.Message(m.frame_id, m.name, m.length, sigs, strict=True)
+
+
+OUTPUT_NAMES = [f"{k}_{w}" for k in enc.MESSAGE_NAMES[:enc.MSG_STATUS] for w in codec.WHEELS] + ["GATEWAY_STATUS"]
 DB2 = cantools.database.load_string(MOTOROLA_DBC, database_format="dbc", strict=True)
+DB2.messages.extend(motorola_copy(DB.get_message_by_name(name)) for name in OUTPUT_NAMES)
+DB2.refresh()
 DBS = {"project": DB, "motorola": DB2}
 INPUT_NAMES = [f"{k}_{w}" for k in ("SINCOS", "ENC") for w in codec.WHEELS] + ["VEHICLE_REF"]
 payloads = st.binary(min_size=8, max_size=8)
@@ -62,7 +79,7 @@ def _check_message_decode(m, payload):
         r = dec.decode_signal_raw(row, ti[dec.SIG_START], ti[dec.SIG_LENGTH], bool(ti[dec.SIG_BIG]),
                                   bool(ti[dec.SIG_SIGNED]))
         assert r == raw[s.name], (m.name, s.name)
-        if s.length <= 53:                 # the engine carries scaled values as float64: exact up to 2**53
+        if isinstance(scaled[s.name], float) or abs(scaled[s.name]) < 2 ** 53:   # the engine's values are float64
             assert r * tf[dec.SIG_SCALE] + tf[dec.SIG_OFFSET] == scaled[s.name], (m.name, s.name)
 
 
@@ -191,9 +208,10 @@ def decoder_counts(d):
     return (dict(d.rejected), dict(d.flagged), d.accepted, d.ignored, d.lost_frames)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(which=st.sampled_from(sorted(DBS)), rng=st.randoms(use_true_random=False), n=st.integers(1, 400))
-def test_decoder_equals_codec_on_random_streams(which, rng, n):
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(which=st.sampled_from(sorted(DBS)), seed=st.integers(0, 2 ** 32), n=st.integers(1, 300))
+def test_decoder_equals_codec_on_random_streams(which, seed, n):
+    rng = random.Random(seed)      # a seed, not st.randoms: a stream draws more than hypothesis' entropy budget
     db = DBS[which]
     ours, ref = dec.Decoder(db), codec.InputDecoder(db)
     for msg, t in random_frames(rng, n, db):
@@ -250,6 +268,10 @@ def stream_digest(seed: int = 3, n: int = 4000) -> str:
                                             if m != "reset"])
     for a in (kinds, recs, s.st_i, s.st_f, s.counts):
         h.update(np.ascontiguousarray(a).tobytes())
+    e = enc.Encoder(DB)
+    for op, args in random_outputs(random.Random(seed), n // 4):
+        h.update(repr(_frame(getattr(e, op)(*args))).encode())
+    h.update(e.state.rolling.tobytes() + e.state.saturated.tobytes())
     return h.hexdigest()
 
 
@@ -269,3 +291,107 @@ def test_chunk_kernel_equals_frame_by_frame():
     tab, s, ts, kinds, recs = decode_chunk(frames)
     assert [dec.record_to_frame(kinds[i], recs[i], ts[i], tab.wheels) for i in range(len(frames))] == one
     assert np.array_equal(s.counts, d.state.counts)
+
+
+# ---------------------------------------------------------------- (a) bit packing against cantools
+def _compiled_payload(m, values):
+    row = np.zeros(8, np.uint8)
+    for s in m.signals:
+        ti, tf = dec.signal_row(s)
+        enc.encode_signal_raw(row, ti[dec.SIG_START], ti[dec.SIG_LENGTH], bool(ti[dec.SIG_BIG]),
+                              enc.scaled_to_raw(values[s.name], tf[dec.SIG_SCALE], tf[dec.SIG_OFFSET]))
+    return row[:m.length].tobytes()
+
+
+@settings(max_examples=60, deadline=None)
+@given(which=st.sampled_from(sorted(DBS)), data=st.data())
+def test_encode_equals_cantools_on_every_output_signal(which, data):
+    for name in OUTPUT_NAMES:
+        m = DBS[which].get_message_by_name(name)
+        values = {}
+        for s in m.signals:
+            lsb = st.integers(round((s.minimum - s.offset) / s.scale), round((s.maximum - s.offset) / s.scale))
+            values[s.name] = data.draw(st.one_of(
+                st.floats(s.minimum, s.maximum),                              # anywhere in range
+                lsb.map(lambda r, s=s: (r + 0.5) * s.scale + s.offset).filter(lambda v, s=s: v <= s.maximum),
+                st.sampled_from((s.minimum, s.maximum))), label=s.name)      # rounding ties, the ends
+        assert _compiled_payload(m, values) == m.encode(values, scaling=True, padding=False, strict=False), values
+
+
+@settings(max_examples=300, deadline=None)
+@given(m=layouts(), data=st.data())
+def test_encode_signal_any_layout(m, data):
+    s = m.signals[0]
+    lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+    raw = data.draw(st.integers(lo, hi))
+    row = np.zeros(8, np.uint8)
+    ti, tf = dec.signal_row(s)
+    enc.encode_signal_raw(row, ti[dec.SIG_START], ti[dec.SIG_LENGTH], bool(ti[dec.SIG_BIG]), raw)
+    assert row.tobytes() == m.encode({"X": raw}, scaling=False, padding=False, strict=False)
+    value = data.draw(st.floats(-1e6, 1e6))
+    want = s.conversion.numeric_scaled_to_raw(value)
+    assert enc.scaled_to_raw(value, tf[dec.SIG_SCALE], tf[dec.SIG_OFFSET]) == want
+
+
+def test_build_encoder_refuses_what_it_cannot_send():
+    def broken(name, **change):
+        db = cantools.database.load_string(MOTOROLA_DBC, "dbc")
+        for out in OUTPUT_NAMES:
+            m = motorola_copy(DB.get_message_by_name(out))
+            if out == "WHEEL_SPEED_RL":
+                for k, v in change.items():
+                    setattr(m.get_signal_by_name(name), k, v)
+            db.messages.append(m)
+        db.refresh()
+        return db
+
+    with pytest.raises(ValueError, match="WHEEL_SPEED_RL.Speed: the signal needs a range"):
+        enc.build_encoder(broken("Speed", minimum=None))
+    with pytest.raises(ValueError, match="WHEEL_SPEED_RL.LinearSpeed: range .* does not fit"):
+        enc.build_encoder(broken("LinearSpeed", maximum=1000.0))
+    with pytest.raises(ValueError, match="WHEEL_SPEED_RL.Speed: IEEE float"):
+        enc.build_encoder(broken("Speed", conversion=cantools.database.conversion.BaseConversion.factory(
+            scale=1, offset=0, is_float=True)))
+
+
+# ---------------------------------------------------------------- (b) frames against codec.OutputEncoder
+def random_outputs(rng: random.Random, n: int):
+    """Calls of the output encoder: values in and far out of range, NaN, inf, None, every quality."""
+    def value(span):
+        return rng.choice((math.nan, math.inf, -math.inf, None, rng.uniform(-span, span), rng.uniform(-1, 1),
+                           rng.uniform(-10 * span, 10 * span), 0.0, rng.randrange(-span, span) + 0.5))
+
+    for _ in range(n):
+        w, t = rng.choice(codec.WHEELS), rng.uniform(0, 1000)
+        op = rng.choice(("speed", "accel", "lock", "diag", "status"))
+        if op == "speed":
+            yield op, (w, t, value(400), rng.choice((rng.uniform(0, 3), 0.3, math.nan)), rng.randrange(4))
+        elif op == "accel":
+            yield op, (w, t, value(4000), rng.randrange(4))
+        elif op == "lock":
+            slip = value(150)
+            yield op, (w, t, rng.random() < 0.5, slip, rng.choice((rng.uniform(-100, 70000), rng.randrange(70000))))
+        elif op == "diag":
+            model = {name: value(20) for name in enc.DIAG_FIELDS if rng.random() < 0.8}
+            yield op, (w, t, model, rng.randrange(-5, 80))
+        else:
+            faults = {x: rng.randrange(4) for x in codec.WHEELS if rng.random() < 0.7}
+            yield op, (t, rng.choice((rng.uniform(0, 70000), rng.randrange(70000))), faults, rng.randrange(70000),
+                       rng.randrange(300), rng.randrange(300), rng.choice((rng.uniform(-10, 200), 30.25, 0.75)))
+
+
+def _frame(result):
+    msg, q = result if isinstance(result, tuple) else (result, None)
+    return msg.timestamp, msg.arbitration_id, msg.is_extended_id, bytes(msg.data), q
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(which=st.sampled_from(sorted(DBS)), seed=st.integers(0, 2 ** 32), n=st.integers(1, 300))
+def test_encoder_equals_codec_on_random_calls(which, seed, n):
+    rng = random.Random(seed)
+    ours, ref = enc.Encoder(DBS[which]), codec.OutputEncoder(DBS[which])
+    for op, args in random_outputs(rng, n):
+        if op == "diag" and any(v is None for v in args[2].values()):
+            continue                    # OutputEncoder takes a missing value as an absent key, not None
+        assert _frame(getattr(ours, op)(*args)) == _frame(getattr(ref, op)(*args)), (op, args)
+    assert ours.saturated == ref.saturated

@@ -183,6 +183,32 @@ def decode_frame(ids, sig_i, sig_f, st_i, st_f, counts, t, arb_id, flags, dlc, d
     return _reject(counts, rec, R_UNKNOWN_INPUT_ID, -1)
 
 
+# outcomes of unwrapping an ECU counter against the last accepted frame
+U_FIRST, U_AHEAD, U_RESYNC, U_DUPLICATE, U_REORDERED = range(5)
+
+
+@njit
+def _unwrap(st_i, st_f, counts, w, valid_col, value_col, back_col, t_col, raw, modulus, rate, t):
+    """(unwrapped value, outcome) of a counter ``raw`` (mod ``modulus``, advancing ``rate`` per second).
+
+    Beyond SILENCE_RESYNC of quiet the raw value starts a new epoch; a value not ahead of the last is a
+    duplicate / reordered frame, unless RESYNC_AFTER of them in a row say the ECU restarted (a new epoch too)."""
+    if st_i[w, valid_col] == 0:
+        return raw, U_FIRST
+    if t - st_f[w, t_col] > SILENCE_RESYNC:
+        return raw, U_RESYNC
+    last = st_i[w, value_col]
+    value = nearest_congruent(raw, modulus, last + max(0.0, t - st_f[w, t_col]) * rate)
+    if value > last:
+        return value, U_AHEAD
+    st_i[w, back_col] += 1
+    if st_i[w, back_col] < RESYNC_AFTER:
+        return value, U_DUPLICATE if value == last else U_REORDERED
+    counts[R_REORDERED] += 1          # counted, but the frame opens the ECU's new epoch
+    counts[C_FLAG_ECU_RESTART] += 1
+    return raw, U_RESYNC
+
+
 @njit
 def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     le, be = payload_words(data_row)
@@ -191,26 +217,11 @@ def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     if raw & 1:
         return _reject(counts, rec, R_ODD_COUNTER, w)
     modulus = np.int64(1) << sig_i[base + SC_COUNTER, SIG_LENGTH]
-    resync = False
-    gap = 0
-    if st_i[w, ST_SC_VALID] == 0:
-        index = raw
-    elif t - st_f[w, ST_SC_T] > SILENCE_RESYNC:
-        index = raw
-        resync = True
-    else:
-        last = st_i[w, ST_SC_INDEX]
-        index = nearest_congruent(raw, modulus, last + max(0.0, t - st_f[w, ST_SC_T]) * SINCOS_RATE)
-        if index <= last:
-            st_i[w, ST_SC_BACK] += 1
-            if st_i[w, ST_SC_BACK] < RESYNC_AFTER:
-                return _reject(counts, rec, R_DUPLICATE if index == last else R_REORDERED, w)
-            counts[R_REORDERED] += 1          # counted, but the frame opens the ECU's new epoch
-            counts[C_FLAG_ECU_RESTART] += 1
-            index = raw
-            resync = True
-        else:
-            gap = index - last - SINCOS_STEP
+    index, how = _unwrap(st_i, st_f, counts, w, ST_SC_VALID, ST_SC_INDEX, ST_SC_BACK, ST_SC_T, raw, modulus,
+                         SINCOS_RATE, t)
+    if how == U_DUPLICATE or how == U_REORDERED:
+        return _reject(counts, rec, R_DUPLICATE if how == U_DUPLICATE else R_REORDERED, w)
+    gap = index - st_i[w, ST_SC_INDEX] - SINCOS_STEP if how == U_AHEAD else 0
     st_i[w, ST_SC_VALID] = 1
     st_i[w, ST_SC_INDEX] = index
     st_i[w, ST_SC_BACK] = 0
@@ -230,7 +241,7 @@ def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     rec[REC_COS1] = _raw(sig_i, base + SC_COS1, le, be) * k
     rec[REC_STATUS] = status
     rec[REC_GAP] = gap
-    rec[REC_RESYNC] = 1.0 if resync else 0.0
+    rec[REC_RESYNC] = 1.0 if how == U_RESYNC else 0.0
     return SINCOS
 
 
@@ -243,31 +254,15 @@ def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     count_raw = _raw(sig_i, base + ENC_EDGE_COUNT, le, be)
     time_modulus = np.int64(1) << sig_i[base + ENC_FRAME_TIME, SIG_LENGTH]
     count_modulus = np.int64(1) << sig_i[base + ENC_EDGE_COUNT, SIG_LENGTH]
-    resync = False
+    frame_us, how = _unwrap(st_i, st_f, counts, w, ST_ENC_VALID, ST_ENC_FRAME_US, ST_ENC_BACK, ST_ENC_T, frame_raw,
+                            time_modulus, ENC_CLOCK_HZ, t)
+    if how == U_DUPLICATE or how == U_REORDERED:
+        return _reject(counts, rec, R_DUPLICATE if how == U_DUPLICATE else R_REORDERED, w)
+    count = count_raw
     gap = 0
-    if st_i[w, ST_ENC_VALID] == 0:
-        frame_us = frame_raw
-        count = count_raw
-    elif t - st_f[w, ST_ENC_T] > SILENCE_RESYNC:
-        frame_us = frame_raw
-        count = count_raw
-        resync = True
-    else:
-        last_frame = st_i[w, ST_ENC_FRAME_US]
-        frame_us = nearest_congruent(frame_raw, time_modulus,
-                                     last_frame + max(0.0, t - st_f[w, ST_ENC_T]) * ENC_CLOCK_HZ)
-        if frame_us <= last_frame:
-            st_i[w, ST_ENC_BACK] += 1
-            if st_i[w, ST_ENC_BACK] < RESYNC_AFTER:
-                return _reject(counts, rec, R_DUPLICATE if frame_us == last_frame else R_REORDERED, w)
-            counts[R_REORDERED] += 1          # counted, but the frame opens the ECU's new epoch
-            counts[C_FLAG_ECU_RESTART] += 1
-            frame_us = frame_raw
-            count = count_raw
-            resync = True
-        else:
-            count = st_i[w, ST_ENC_COUNT] + (count_raw - st_i[w, ST_ENC_COUNT]) % count_modulus  # edges never go back
-            gap = max(0, np.int64(np.rint((frame_us - last_frame) / ENC_PERIOD_US)) - 1)
+    if how == U_AHEAD:
+        count = st_i[w, ST_ENC_COUNT] + (count_raw - st_i[w, ST_ENC_COUNT]) % count_modulus   # edges never go back
+        gap = max(0, np.int64(np.rint((frame_us - st_i[w, ST_ENC_FRAME_US]) / ENC_PERIOD_US)) - 1)
     last_us = frame_us - (frame_raw - last_raw) % time_modulus
     st_i[w, ST_ENC_VALID] = 1
     st_i[w, ST_ENC_FRAME_US] = frame_us
@@ -282,7 +277,7 @@ def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     rec[REC_LAST_EDGE_TIME] = last_us * ENC_TICK_S
     rec[REC_FRAME_TIME] = frame_us * ENC_TICK_S
     rec[REC_ENC_GAP] = gap
-    rec[REC_ENC_RESYNC] = 1.0 if resync else 0.0
+    rec[REC_ENC_RESYNC] = 1.0 if how == U_RESYNC else 0.0
     return ENC
 
 
