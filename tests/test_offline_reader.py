@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from gateway.offline.candump import format_candump, read_candump
-from gateway.offline.frames import FrameTable, message_key
+from gateway.offline.frames import FrameTable, LogFormatError, message_key, read_messages
 
 
 def python_can(path):
@@ -75,17 +75,53 @@ def test_crlf_tabs_spaces_and_odd_lines(tmp_path):
 
 
 def test_malformed_lines_raise_like_python_can(tmp_path):
+    """Where python-can's reader raises, the fast reader raises too, as LogFormatError naming the file, the line
+    number and the expected form; where python-can reads the line, it reads the same."""
     for i, bad in enumerate(["(0.1) can0 123#11 R extra\n", "(0.1) can0\n", "(x) can0 123#11\n",
-                             "(0.1) can0 123#GG R\n", "(0.1) can0 123#R5x\n"]):
+                             "(0.1) can0 123#GG R\n", "(0.1) can0 123#R5x\n", "hello world\n"]):
         p = tmp_path / f"bad{i}.log"
-        p.write_text("(0.0) can0 100#00 R\n" * 100 + bad)
+        p.write_text("(0.0) can0 100#00 R\n" * 100 + bad + "(0.2) can0 100#00 R\n")
         try:
             ref = python_can(p)
-        except Exception as exc:          # python-can raises: so must the fast reader, with the same type
-            with pytest.raises(type(exc)):
+        except Exception:
+            with pytest.raises(LogFormatError) as exc:
                 read_candump(p)
+            msg = str(exc.value)
+            assert msg.startswith(f"{p}:101: ") and "expected a candump -L line" in msg, msg
+            assert repr(bad.strip()) in msg, msg
         else:
             assert fast(p) == ref
+    with pytest.raises(LogFormatError, match=r"bin\.log:3: unreadable line \(not utf-8 text\)"):
+        (tmp_path / "bin.log").write_bytes(b"(0.0) can0 100#00 R\n" * 2 + bytes(range(128, 256)) + b"\n")
+        read_candump(tmp_path / "bin.log", encoding="utf-8")
+
+
+@pytest.mark.parametrize("name,text,where", [
+    ("g.csv", "timestamp,arbitration_id,extended,remote,error,dlc,data\n1.0,0x80,0,0,0,8,AAAAAAAAAAA=\nx,y\n",
+     "g.csv:3:"),
+    ("g.trc", ";$FILEVERSION=1.1\n;$STARTTIME=45000.0\n;\n      1)         0.1  Rx         0080  8  00 00 00 00 00 00 00 00\n"
+              "nonsense line\n", "g.trc:5:"),
+    ("g.blf", "not a blf file at all", "g.blf: not readable as a Vector BLF log"),
+    ("g.xyz", "(0.0) can0 100#00\n", "g.xyz: unknown log format '.xyz'"),
+])
+def test_read_messages_names_file_and_line(tmp_path, name, text, where):
+    p = tmp_path / name
+    p.write_text(text)
+    with pytest.raises(LogFormatError) as exc:
+        list(read_messages(p))
+    assert str(exc.value).startswith(f"{tmp_path}/{where}"), str(exc.value)
+
+
+def test_read_messages_gives_python_cans_messages(tmp_path):
+    """Where nothing is wrong, read_messages is exactly can.LogReader, in every text and binary format."""
+    msgs = [can.Message(timestamp=1.0 + i / 1000, arbitration_id=0x80 + i % 9, data=bytes([i % 256] * 8),
+                        channel="can0") for i in range(50)]
+    for suffix in (".log", ".asc", ".blf", ".csv", ".trc", ".mf4", ".log.gz"):
+        p = tmp_path / f"m{suffix}"
+        with can.Logger(str(p)) as w:
+            for m in msgs:
+                w.on_message_received(m)
+        assert [message_key(m) for m in read_messages(p)] == python_can(p), suffix
 
 
 def test_simulated_log(tmp_path):

@@ -11,8 +11,8 @@ How: the file is read at once; lines of the regular form
 are grouped by their column layout (line length, positions of ``)``, the spaces,
 ``.`` and ``#``), and each group is parsed column-wise. Any other line (tabs,
 CAN FD ``##``, odd hex lengths, non-ASCII, anything unusual) is handed, line by
-line, to python-can's own reader, so its result - or its error - is exactly
-python-can's.
+line, to python-can's own reader, so its result is exactly python-can's; a line it
+cannot parse raises ``LogFormatError`` naming the file and the line.
 
 Timestamps: ``float("S.F")`` is the double nearest to the decimal; with
 N = S*10^d + F < 2^53 that is the correctly rounded quotient N / 10^d, which is
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .frames import FrameTable
+from .frames import EXPECTED, FrameTable, line_error
 
 CAN_ERR_FLAG = 0x20000000
 CAN_ERR_BUSERROR = 0x00000080
@@ -153,12 +153,18 @@ class _Group:
                     dlen=dlen, is_remote=is_remote, is_rx=is_rx)
 
 
-def _python_lines(texts: list[str]) -> list:
-    """python-can's own parsing of individual lines (its result, or its exception, is the reference)."""
+def _python_lines(path, raw: bytes, starts, ends, line_idx, enc: str) -> list:
+    """python-can's own parsing of individual lines (its result is the reference); a line it cannot parse is a
+    ``LogFormatError`` naming the file, the line number and python-can's reason."""
     from can.io.canutils import CanutilsLogReader
     out = []
-    for text in texts:
-        msgs = list(CanutilsLogReader(io.StringIO(text)))
+    for i in line_idx:
+        b = raw[starts[i]:ends[i]]
+        try:
+            text = b.decode(enc)
+            msgs = list(CanutilsLogReader(io.StringIO(text)))
+        except Exception as exc:     # python-can raises ValueError, IndexError ... for a malformed line
+            raise line_error(path, i + 1, exc, EXPECTED[".log"], b.decode(enc, "replace")) from None
         out.append(msgs[0] if msgs else None)
     return out
 
@@ -254,8 +260,7 @@ def read_candump(path, encoding: str | None = None) -> FrameTable:
     # python-can for the rest
     slow_idx = np.flatnonzero(slow)
     if len(slow_idx):
-        texts = [raw[starts[i]:ends[i]].decode(enc) for i in slow_idx]
-        msgs = _python_lines(texts)
+        msgs = _python_lines(path, raw, starts, ends, slow_idx, enc)
         got = [i for i, m in zip(slow_idx, msgs) if m is not None]
         if got:
             parts.append(FrameTable.from_messages([m for m in msgs if m is not None]))

@@ -137,3 +137,168 @@ class FrameTable:
                        cat("brs"), cat("esi"), cat("is_rx"), cat("dlc"), cat("dlen"), np.concatenate(datas),
                        np.concatenate(chans).astype(np.int32), channels)
         return t if order is None else t.take(order)
+
+
+# ---------------------------------------------------------------- reading any log, errors that name the line
+class LogFormatError(ValueError):
+    """A log cannot be read: the message names the file, the line (text formats) and what was expected."""
+
+
+#: what each format's reader expects, for the error messages (by suffix, as python-can chooses the reader)
+EXPECTED = {
+    ".log": "a candump -L line '(SECONDS.FRACTION) CHANNEL ID#HEXDATA'",
+    ".asc": "a Vector ASC log (frame lines like '0.001000 1 80 Rx d 8 00 11 22 33 44 55 66 77')",
+    ".csv": "python-can's CSV 'timestamp,arbitration_id,extended,remote,error,dlc,data'",
+    ".trc": "a PEAK TRC log (message lines after its ';' header)",
+    ".blf": "a Vector BLF log",
+    ".mf4": "an ASAM MDF4 bus-logging file",
+    ".db": "python-can's SQLite log",
+}
+
+
+def _suffix(p) -> tuple[str, bool]:
+    """The format suffix (lower case) and whether the file is gzip-compressed (``x.log.gz``)."""
+    sfx = [s.lower() for s in p.suffixes]
+    if sfx and sfx[-1] == ".gz":
+        return (sfx[-2] if len(sfx) >= 2 else ""), True
+    return (sfx[-1] if sfx else ""), False
+
+
+def expected_format(path) -> str:
+    from pathlib import Path
+    return EXPECTED.get(_suffix(Path(path))[0], "a log python-can reads")
+
+
+class _NumberedLines:
+    """A text file that counts the lines python-can's reader has taken from it (for error messages)."""
+
+    def __init__(self, fh):
+        self.fh, self.lineno, self.line = fh, 0, ""
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        line = self.readline()
+        if not line:
+            raise StopIteration
+        return line
+
+    def readline(self, *args):
+        try:
+            line = self.fh.readline(*args)
+        except UnicodeDecodeError:
+            self.lineno, self.line = self.lineno + 1, ""
+            raise
+        if line:
+            self.lineno += 1
+            self.line = line
+        return line
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+
+class _SkippedLines:
+    """python-can's TRC reader logs a line it cannot parse and goes on: here that line is an error, located."""
+
+    LOGGER = "can.io.trc"
+
+    def __init__(self, where):
+        self.where, self.first = where, None
+
+    def filter(self, record) -> bool:
+        if "Failed to parse message" not in record.msg:
+            return True
+        if self.first is None:
+            self.first = self.where()
+        return False
+
+    def __enter__(self):
+        import logging
+        logging.getLogger(self.LOGGER).addFilter(self)
+        return self
+
+    def __exit__(self, *exc):
+        import logging
+        logging.getLogger(self.LOGGER).removeFilter(self)
+
+
+def read_messages(path):
+    """Every message of a log of any format python-can reads (by suffix), as its own reader gives them.
+
+    Unlike ``can.LogReader`` an unreadable file raises ``LogFormatError`` naming the file, the line number (text
+    formats) and what was expected; a missing file raises ``FileNotFoundError``. Returns an iterator: the file
+    is read as it is consumed and closed when it is exhausted."""
+    import gzip
+    from pathlib import Path
+
+    from can.io.generic import TextIOMessageReader
+    from can.io.player import MESSAGE_READERS
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"log {p} does not exist")
+    suffix, gz = _suffix(p)
+    cls = MESSAGE_READERS.get(suffix)
+    if cls is None:
+        raise LogFormatError(f"{p}: unknown log format {suffix or '(no suffix)'!r}; expected one of "
+                             f"{', '.join(sorted(MESSAGE_READERS))} (optionally .gz)")
+    expected = EXPECTED.get(suffix, f"a {suffix} log")
+    lines = None
+    try:
+        if issubclass(cls, TextIOMessageReader):
+            lines = _NumberedLines(gzip.open(p, "rt") if gz else p.open("r"))
+            reader = cls(lines)
+        else:
+            reader = cls(gzip.open(p, "rb") if gz else str(p))
+    except Exception as exc:   # each reader raises its own kinds (BLFParseError, MdfException, ...) on a bad header
+        if lines is not None:
+            lines.close()
+        raise LogFormatError(f"{p}: not readable as {expected} ({reader_reason(exc)})") from None
+    return _messages(p, reader, lines, expected)
+
+
+def _messages(p, reader, lines, expected: str):
+    skipped = _SkippedLines(lambda: (lines.lineno, lines.line) if lines is not None else (0, ""))
+    try:
+        with skipped:
+            it = iter(reader)
+            while True:
+                try:
+                    msg = next(it)
+                except StopIteration:
+                    break
+                except Exception as exc:    # python-can's parse error: the line that caused it is named
+                    raise _located(p, lines, expected, exc) from None
+                if skipped.first is not None:
+                    break
+                yield msg
+        if skipped.first is not None:
+            lines.lineno, lines.line = skipped.first
+            raise _located(p, lines, expected, LogFormatError("python-can skips it"))
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop:
+            stop()
+
+
+def reader_reason(exc: Exception) -> str:
+    """python-can's own words for what went wrong (first line), or the exception's kind when it has none."""
+    if isinstance(exc, UnicodeDecodeError):
+        return f"not {exc.encoding} text"
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def line_error(path, lineno: int, exc: Exception, expected: str, line: str = "") -> LogFormatError:
+    """``FILE:LINE: reason; expected ..., got '...'`` (the line shortened to 60 characters)."""
+    got = line.strip()
+    got = got if len(got) <= 60 else got[:57] + "..."
+    return LogFormatError(f"{path}:{lineno}: unreadable line ({reader_reason(exc)}); expected {expected}"
+                          + (f", got {got!r}" if got else ""))
+
+
+def _located(p, lines, expected: str, exc: Exception) -> LogFormatError:
+    if lines is None:
+        return LogFormatError(f"{p}: not readable as {expected} ({reader_reason(exc)})")
+    return line_error(p, lines.lineno, exc, expected, lines.line)
