@@ -2,8 +2,10 @@
 
 `systemd-analyze verify` and `systemd-analyze security --offline=yes` work on
 unit files without a running service manager (they do not need systemd as
-PID 1; in the development container PID 1 is not systemd at all).  Only the
-absence of systemd-analyze itself skips these tests.
+PID 1; in the development container PID 1 is not systemd at all).  The unit
+verification is the check that matters, so a missing systemd-analyze (or a
+missing program a unit runs) fails these tests, it never skips them:
+scripts/test installs the Debian packages in scripts/host-packages.txt first.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ GATEWAY_UNIT = UNITS / "can-gateway@.service"
 VCAN_UNIT = UNITS / "vcan@.service"
 EXAMPLE_TOML = UNITS / "can-gateway.example.toml"
 INSTALLED_BINARY = "/usr/local/bin/can-gateway"
+#: program -> Debian package, for every program the host tests run (scripts/host-packages installs them)
+HOST_PACKAGES = REPO / "scripts" / "host-packages.txt"
 
 #: Exposure score `systemd-analyze security` must stay at or below (0..10;
 #: systemd calls < 2 "SAFE"/"OK").  The unit scores 0.9 on systemd 252.
@@ -51,15 +55,29 @@ ACCEPTED_EXPOSURES = {
 #: unparsable values) that only show up on stderr.
 VERIFY_STDERR_IGNORE: list[re.Pattern[str]] = []
 
-SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
-needs_analyze = pytest.mark.skipif(SYSTEMD_ANALYZE is None, reason="systemd-analyze not installed (package systemd)")
+def host_packages() -> dict[str, str]:
+    """scripts/host-packages.txt as {program path: Debian package}."""
+    table = {}
+    for line in HOST_PACKAGES.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            path, package = line.split()[:2]
+            table[path] = package
+    return table
 
 
-def analyze(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+@pytest.fixture(scope="session")
+def systemd_analyze() -> str:
+    """The path of systemd-analyze; the test fails (not skips) without it."""
+    found = shutil.which("systemd-analyze")
+    if found is None:
+        pytest.fail("systemd-analyze is not installed (Debian package systemd; as root scripts/test installs it"
+                    " with scripts/host-packages)", pytrace=False)
+    return found
+
+
+def analyze(tool: str, *args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, SYSTEMD_PAGER="cat", SYSTEMD_COLORS="0", LC_ALL="C.UTF-8")
-    return subprocess.run(
-        [SYSTEMD_ANALYZE, "--no-pager", *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=120
-    )
+    return subprocess.run([tool, "--no-pager", *args], capture_output=True, text=True, env=env, cwd=cwd, timeout=120)
 
 
 def real_console_script() -> str:
@@ -121,24 +139,22 @@ def verify_problems(result: subprocess.CompletedProcess[str]) -> list[str]:
 # -- systemd-analyze verify -------------------------------------------------------
 
 
-@needs_analyze
 @pytest.mark.parametrize("instance", ["can-gateway@can0.service", "can-gateway@vcan0.service", "vcan@vcan0.service"])
-def test_verify_clean(unit_dir: Path, instance: str):
+def test_verify_clean(systemd_analyze: str, unit_dir: Path, instance: str):
     # A path to "<template>@<instance>.service" makes verify instantiate the
     # template found in the same directory.
-    result = analyze("verify", *man_check_args(), str(unit_dir / instance))
+    result = analyze(systemd_analyze, "verify", *man_check_args(), str(unit_dir / instance))
     print(result.stdout, result.stderr, sep="\n")
     assert result.returncode == 0, result.stderr
     assert verify_problems(result) == []
 
 
-@needs_analyze
-def test_verify_catches_what_exit_status_does_not(tmp_path: Path):
+def test_verify_catches_what_exit_status_does_not(systemd_analyze: str, tmp_path: Path):
     """Control: a typo'd key still exits 0, so stderr is what the test must read."""
     text = GATEWAY_UNIT.read_text().replace("WatchdogSec=5s", "WatchdogSecs=5s")
     text = text.replace(f"ExecStart={INSTALLED_BINARY} ", "ExecStart=/bin/true ")
     (tmp_path / GATEWAY_UNIT.name).write_text(text)
-    result = analyze("verify", "--man=no", str(tmp_path / "can-gateway@can0.service"))
+    result = analyze(systemd_analyze, "verify", "--man=no", str(tmp_path / "can-gateway@can0.service"))
     assert result.returncode == 0
     assert any("WatchdogSecs" in line for line in verify_problems(result))
 
@@ -146,10 +162,9 @@ def test_verify_catches_what_exit_status_does_not(tmp_path: Path):
 # -- systemd-analyze security -----------------------------------------------------
 
 
-@needs_analyze
-def test_security_exposure():
+def test_security_exposure(systemd_analyze: str):
     unit = str(UNITS / "can-gateway@vcan0.service")  # instantiated from the template
-    result = analyze("security", "--offline=yes", unit)
+    result = analyze(systemd_analyze, "security", "--offline=yes", unit)
     print(result.stdout)
     assert result.returncode == 0, result.stderr
     m = re.search(r"Overall exposure level for \S+: (\d+(?:\.\d+)?) (\w+)", result.stdout)
@@ -158,7 +173,7 @@ def test_security_exposure():
     print(f"systemd-analyze security exposure: {score} {m.group(2)} (threshold {SECURITY_THRESHOLD})")
     assert score <= SECURITY_THRESHOLD
 
-    items = json.loads(analyze("security", "--offline=yes", "--json=short", unit).stdout)
+    items = json.loads(analyze(systemd_analyze, "security", "--offline=yes", "--json=short", unit).stdout)
     exposed = {i["json_field"]: i["description"] for i in items if not i["set"] and float(i["exposure"] or 0) > 0}
     unexpected = {k: v for k, v in exposed.items() if k not in ACCEPTED_EXPOSURES}
     assert unexpected == {}
@@ -223,7 +238,39 @@ def test_vcan_unit_contract():
         assert binary in ("/usr/sbin/ip", "/usr/sbin/modprobe", "/bin/sh"), line
     for binary in ("/usr/sbin/ip", "/usr/sbin/modprobe", "/bin/sh"):
         if Path("/etc/debian_version").exists():
-            assert os.access(binary, os.X_OK), binary
+            assert os.access(binary, os.X_OK), f"{binary} is not installed (scripts/host-packages installs it)"
+
+
+def unit_programs() -> set[str]:
+    """Every program a unit in systemd/ runs, except the gateway itself."""
+    programs = set()
+    for unit in (GATEWAY_UNIT, VCAN_UNIT):
+        service = parse_unit(unit)["Service"]
+        for key in ("ExecStartPre", "ExecStart", "ExecStartPost", "ExecReload", "ExecStop", "ExecStopPost"):
+            for line in service.get(key, []):
+                programs.add(shlex.split(line.lstrip("-@:+!"))[0])
+    return programs - {INSTALLED_BINARY}
+
+
+def test_host_packages_cover_every_program_the_units_run():
+    """What verify needs executable, scripts/host-packages installs; a unit that runs a new program
+    fails here until the program's package is in the table (as kmod was missing on a fresh machine)."""
+    table = host_packages()
+    assert unit_programs() <= set(table), unit_programs() - set(table)
+    assert "/usr/bin/systemd-analyze" in table
+
+
+def test_host_packages_are_installed_and_ship_the_programs():
+    """Each program in the table is there, and (where dpkg is) comes from the package named for it."""
+    dpkg_query = shutil.which("dpkg-query")
+    for path, package in host_packages().items():
+        assert os.access(path, os.X_OK), f"{path} is not installed (Debian package {package}: scripts/host-packages)"
+        if dpkg_query is None:
+            continue
+        # merged /usr: dpkg records /sbin/ip, the units name /usr/sbin/ip
+        owners = [subprocess.run([dpkg_query, "-S", p], capture_output=True, text=True).stdout
+                  for p in (path, path.removeprefix("/usr"))]
+        assert any(re.search(rf"^{re.escape(package)}(:\S+)?: ", out, re.M) for out in owners), (path, package, owners)
 
 
 @pytest.mark.parametrize("exists", [False, True], ids=["missing", "exists"])
@@ -366,10 +413,8 @@ def test_example_toml_documents_every_key():
 
 def test_example_toml_accepted_by_gateway_config():
     """The example must also pass the daemon's own validation (gateway.config)."""
-    config = pytest.importorskip("gateway.config")
-    load = getattr(config, "load_config_file", None)
-    if load is None:
-        pytest.skip("gateway.config has no load_config_file()")
-    cfg = load(EXAMPLE_TOML)
+    from gateway.config import load_config_file
+
+    cfg = load_config_file(EXAMPLE_TOML)
     assert set(cfg.wheels) == {"FL", "FR", "RL", "RR"}
     assert cfg.bus.interface == "socketcan"
