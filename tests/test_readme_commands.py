@@ -1,7 +1,9 @@
-"""Files that the README's commands write are in .gitignore, so following the README leaves a clean tree.
+"""The README's commands as a newcomer types them.
 
-Read without git (a fresh machine may not have it): the README's `--out/--stats/--json/--report/--record
-PATH` arguments, against the root-anchored names and directories that .gitignore lists.
+They work in a root shell (Debian's root has no sudo) as well as for a user, and the files they write
+are in .gitignore, so following the README leaves a clean tree. Read without git (a fresh machine may
+not have it): the README's `--out/--stats/--json/--report/--record PATH` arguments, against the
+root-anchored names and directories that .gitignore lists.
 """
 
 import re
@@ -58,3 +60,18 @@ def test_ignored_reads_gitignore_as_git_does():
     assert ignored("demo.log", patterns) and not ignored("tests/demo.log", patterns)
     assert not ignored("out", patterns)  # a file named out is not the directory out/
     assert not ignored("abs.log", patterns)
+
+
+def readme_command_lines() -> list[str]:
+    blocks = re.findall(r"^```(?:sh|bash|console)?\n(.*?)^```", (ROOT / "README.md").read_text(), re.M | re.S)
+    return [line.strip() for block in blocks for line in block.splitlines() if line.strip()]
+
+
+def test_readme_commands_work_as_root_and_as_user():
+    """No literal sudo (a root shell on Debian has none): root commands use $SUDO, defined before its first use."""
+    lines = readme_command_lines()
+    assert [ln for ln in lines if re.search(r"(^|[;&|]\s*)sudo\s", ln)] == []
+    uses = [i for i, ln in enumerate(lines) if "$SUDO" in ln]
+    definition = [i for i, ln in enumerate(lines) if ln.startswith("SUDO=")]
+    assert uses and definition and definition[0] < uses[0]
+    assert any("modprobe vcan" in lines[i] for i in uses) and any("systemctl enable" in lines[i] for i in uses)
