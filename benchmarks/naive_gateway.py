@@ -248,5 +248,18 @@ class FloorGateway(NaiveGateway):
             self.on_message(m)
         return []
 
+    def on_table(self, table) -> list[can.Message]:
+        """A socket drain as arrays, as the gateway's engine takes it (no can.Message is built)."""
+        n = len(table)
+        if n:
+            t = float(table.ts[-1])
+            if self.start is None:
+                self._begin(float(table.ts[0]))
+            self._last = t
+            self.stats.received += n
+            self.stats.accepted += n
+            self._pass(t)
+        return []
+
     def next_due(self):
         return None if self.start is None else self._due_at

@@ -23,6 +23,8 @@ import time
 import can
 import numpy as np
 
+from .offline.frames import FrameTable
+
 log = logging.getLogger("gateway.socketcan")
 
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
@@ -166,43 +168,51 @@ def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_fla
     """The received structs as a FrameTable, attribute for attribute what python-can's ``capture_message``
     makes of each (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept for
     classic frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp)."""
-    from .offline.frames import FrameTable
     n = len(frames)
     if n == 0:
         return FrameTable.empty()
+    no = np.zeros(n, bool)
     if all(len(f) == CAN_MTU for f in frames):
         a = np.frombuffer(b"".join(frames), _CAN_FRAME)
-        width, is_fd = 8, np.zeros(n, bool)
-        can_id, ln, len8 = a["can_id"].astype(np.int64), a["len"].astype(np.int64), a["len8_dlc"].astype(np.int64)
+        is_fd = brs = esi = no
+        can_id, ln = a["can_id"].astype(np.int64), a["len"].astype(np.int64)
         data = a["data"].copy()
-        fl = np.zeros(n, np.int64)
+        if ln.max() > 8 or a["len8_dlc"].any():      # odd lengths: the general rule below
+            ln = _FD_LENGTHS[np.minimum(ln, 64)]
+            len8 = a["len8_dlc"].astype(np.int64)
+            dlc = np.where((ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
+            dlen = np.minimum(ln, 8)
+        else:                                        # the usual case: DLC 0-8, the data as it is
+            dlc = dlen = ln
+        if dlen.min() < 8:
+            data[np.arange(8)[None, :] >= dlen[:, None]] = 0   # zero padded beyond the payload, as FrameTable
     else:     # CAN FD frames among them (a bus opened with fd=True): per frame, rarely on this gateway's inputs
-        width = 64
         is_fd = np.array([len(f) == CANFD_MTU for f in frames])
         hdr = [struct.unpack_from("=IBB1xB", f) for f in frames]
         can_id, ln, fl, len8 = (np.array(col, np.int64) for col in zip(*hdr))
-        data = np.zeros((n, width), np.uint8)
+        data = np.zeros((n, 64), np.uint8)
         for i, f in enumerate(frames):
             body = f[8:]
             data[i, :len(body)] = np.frombuffer(body, np.uint8)
-    ln = _FD_LENGTHS[np.minimum(ln, 64)] if (ln > 8).any() else ln
-    dlc = np.where(~is_fd & (ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
-    dlen = np.minimum(ln, np.where(is_fd, 64, 8))            # the bytes the struct really holds
-    data[np.arange(width)[None, :] >= dlen[:, None]] = 0      # zero padded beyond the payload, as FrameTable is
-    fl = np.where(is_fd, fl, 0)
-    ext = (can_id & CAN_EFF_FLAG) != 0
-    if all(s is not None and len(s) >= _TIMESPEC.size for s in stamps):
-        tsp = np.frombuffer(b"".join(s[:_TIMESPEC.size] for s in stamps), _TIMESPEC_DTYPE)
+        ln = _FD_LENGTHS[np.minimum(ln, 64)]
+        dlc = np.where(~is_fd & (ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
+        dlen = np.minimum(ln, np.where(is_fd, 64, 8))            # the bytes the struct really holds
+        data[np.arange(64)[None, :] >= dlen[:, None]] = 0
+        fl = np.where(is_fd, fl, 0)
+        brs, esi = (fl & CANFD_BRS) != 0, (fl & CANFD_ESI) != 0
+    if None not in stamps:
+        tsp = np.frombuffer(b"".join(stamps), _TIMESPEC_DTYPE)
         ts = tsp["sec"].astype(np.float64) + tsp["nsec"].astype(np.float64) * 1e-9   # python-can's own sum
     else:     # no kernel stamp (SO_TIMESTAMPNS off): the read instant, as a last resort
         now = time.time()
-        ts = np.array([now if s is None or len(s) < _TIMESPEC.size else
-                       (lambda v: v[0] + v[1] * 1e-9)(_TIMESPEC.unpack_from(s)) for s in stamps], np.float64)
+        ts = np.array([now if st is None else (lambda v: v[0] + v[1] * 1e-9)(_TIMESPEC.unpack_from(st))
+                       for st in stamps], np.float64)
+    ext = (can_id & CAN_EFF_FLAG) != 0
+    is_rx = (np.array(msg_flags, np.int64) & socket.MSG_DONTROUTE) == 0 if any(msg_flags) else ~no
     return FrameTable(ts=ts, arb_id=np.where(ext, can_id & 0x1FFFFFFF, can_id & 0x7FF), is_ext=ext,
                       is_remote=(can_id & CAN_RTR_FLAG) != 0, is_error=(can_id & CAN_ERR_FLAG) != 0, is_fd=is_fd,
-                      brs=(fl & CANFD_BRS) != 0, esi=(fl & CANFD_ESI) != 0,
-                      is_rx=(np.asarray(msg_flags, np.int64) & socket.MSG_DONTROUTE) == 0,
-                      dlc=dlc, dlen=dlen, data=data, chan=np.zeros(n, np.int32), channels=[channel])
+                      brs=brs, esi=esi, is_rx=is_rx, dlc=dlc, dlen=dlen, data=data,
+                      chan=np.zeros(n, np.int32), channels=[channel])
 
 
 class FrameReader:
@@ -233,7 +243,7 @@ class FrameReader:
                 if not cf:          # the stand-in's peer closed: as an interface gone, nothing more will come
                     raise OSError(errno.ENODEV, "the peer of the frame socket closed")
                 frames.append(cf)
-                stamps.append(anc[0][2] if anc else None)
+                stamps.append(anc[0][2][:_TIMESPEC.size] if anc else None)
                 flags.append(fl)
         except BlockingIOError:
             empty = True

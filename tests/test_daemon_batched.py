@@ -245,8 +245,14 @@ frame_fields = st.tuples(st.integers(0, 0xFFFFFFFF), st.integers(0, 64), st.inte
                          st.binary(min_size=8, max_size=8), st.booleans(), st.binary(min_size=64, max_size=64))
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.lists(frame_fields, min_size=1, max_size=40))
+#: the frames a gateway really gets: classic, DLC 0-8, standard ids (or flagged: error, remote, extended)
+ordinary_fields = st.tuples(st.one_of(st.integers(0, 0x7FF), st.integers(0, 0xFFFFFFFF)), st.integers(0, 8),
+                            st.just(0), st.just(0), st.binary(min_size=8, max_size=8), st.just(False),
+                            st.just(bytes(64)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.one_of(st.lists(frame_fields, min_size=1, max_size=40), st.lists(ordinary_fields, min_size=1, max_size=40)))
 def test_raw_reader_gives_what_capture_message_gives(fields):
     """Any struct the socket may carry (classic and FD, flags, odd lengths, len8_dlc) gives the very message
     python-can's SocketcanBus.recv would give: same time stamp (SO_TIMESTAMPNS), id, flags, DLC, data."""
@@ -270,6 +276,7 @@ def test_raw_reader_gives_what_capture_message_gives(fields):
         table, empty = FrameReader(raw_bus.socket, "can0").drain()
         got = table.to_messages()
         assert empty and len(got) == len(want)
+        assert all(not row[n:].any() for row, n in zip(table.data, table.dlen))   # FrameTable: zero padded
         for g, w in zip(got, want):
             assert message_key(g)[1:] == message_key(w)[1:]
             assert abs(g.timestamp - w.timestamp) < 0.05        # two sends, two stamps: close, not equal
