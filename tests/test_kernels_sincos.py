@@ -16,13 +16,20 @@ from gateway.estimators import ESTIMATORS
 from gateway.estimators.dispatch_sincos import (sincos_estimate, sincos_kernel_state, sincos_push,
                                                 sincos_reset)
 from gateway.estimators.kinds import EST_SIZE
+from gateway.estimators.kalman import build_phase_kf
 from gateway.estimators.phase import build_phase_fit, remainder_2pi
+from gateway.estimators.pll import build_pll
+from gateway.estimators.savgol import build_sg
 
 FS = 1000.0
 ROOT = Path(__file__).resolve().parents[1]
 # (registry name, parameters): every Sin-Cos kernel, and a non-default configuration of each
 KERNELS = [("phase-fit", {}), ("phase-fit", {"delay": 0.0032, "periods": 3, "speed_order": 1}),
-           ("phase-fit", {"delay": 0.0, "accel_window": 0.02, "min_radius": 0.5})]
+           ("phase-fit", {"delay": 0.0, "accel_window": 0.02, "min_radius": 0.5}),
+           ("sg", {}), ("sg", {"side_points": 7, "order": 4, "periods": 2}), ("sg-offline", {}),
+           ("pll", {}), ("pll", {"kp1": 100.0, "normalize": True, "periods": 2}),
+           ("phase-kf", {}), ("phase-kf", {"delay": 0.0075, "q": 1e9, "periods": 2}),
+           ("phase-kf", {"delay": 0.0, "init_samples": 5, "min_radius": 0.5})]
 SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -81,7 +88,8 @@ def test_streaming_equals_batch_with_resets_and_dropouts(name, params, data):
     for a, b in zip([0, *resets], [*resets, n]):
         want[a:b] = rows_of(cls.batch(t[a:b], s[a:b], c[a:b], **params))
     np.testing.assert_array_equal(got, want)
-    assert np.isfinite(want[~np.isnan(want[:, 0])]).all() or name != "phase-fit"
+    if name.startswith("phase"):      # the phase methods coast through dropouts: never NaN once warm
+        assert np.isfinite(want[~np.isnan(want[:, 0])]).all()
 
 
 @pytest.mark.parametrize("name,params", KERNELS)
@@ -151,9 +159,29 @@ def test_remainder_2pi_is_ieee_remainder(x):
     assert remainder_2pi(x) == math.remainder(x, 2 * math.pi)
 
 
-def test_build_validates_parameters_by_name():
-    for kw, word in (({"delay": -1e-3}, "delay"), ({"periods": 0}, "periods"), ({"unwrap_gain": 0.0}, "unwrap_gain"),
-                     ({"min_radius": -1.0}, "min_radius"), ({"sample_rate": 0.0}, "sample_rate"),
-                     ({"accel_order": 1}, "accel_order")):
-        with pytest.raises(ValueError, match=word):
-            build_phase_fit(**kw)
+@pytest.mark.parametrize("build,kw,word", [
+    (build_phase_fit, {"delay": -1e-3}, "delay"), (build_phase_fit, {"periods": 0}, "periods"),
+    (build_phase_fit, {"unwrap_gain": 0.0}, "unwrap_gain"), (build_phase_fit, {"min_radius": -1.0}, "min_radius"),
+    (build_phase_fit, {"sample_rate": 0.0}, "sample_rate"), (build_phase_fit, {"accel_order": 1}, "accel_order"),
+    (build_sg, {"order": 11}, "order"), (build_sg, {"side_points": 0}, "side_points"),
+    (build_sg, {"periods": 1.5}, "periods"), (build_pll, {"kp1": 600.0}, "unstable"), (build_pll, {"tau": 0.0}, "tau"),
+    (build_phase_kf, {"delay": -1.0}, "delay"), (build_phase_kf, {"init_samples": 2}, "init_samples"),
+    (build_phase_kf, {"q": 0.0}, "q"), (build_phase_kf, {"min_radius": -0.1}, "min_radius")])
+def test_build_validates_parameters_by_name(build, kw, word):
+    with pytest.raises(ValueError, match=word):
+        build(**kw)
+
+
+@pytest.mark.parametrize("name,params", KERNELS)
+def test_build_gives_the_state_after_reset(name, params):
+    """build_<kind> returns the arrays as after reset: a used and reset estimator has the same state."""
+    est = ESTIMATORS[name](**params)
+    kind, f0, i0 = sincos_kernel_state(est)
+    f0, i0 = f0.copy(), i0.copy()
+    for k in range(80):
+        est.update(k / FS, 4.5 * math.sin(0.3 * k), 4.5 * math.cos(0.3 * k))
+    assert not (np.array_equal(est._f, f0) and np.array_equal(est._i, i0))
+    est.reset()
+    np.testing.assert_array_equal(est._f, f0)
+    np.testing.assert_array_equal(est._i, i0)
+    assert kind == type(est).kind and est.estimate() is None

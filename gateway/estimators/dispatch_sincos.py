@@ -7,8 +7,11 @@ import math
 
 import numpy as np
 
-from .kinds import EST_SIZE, K_PHASE_FIT
+from .kalman import estimate_phase_kf, push_phase_kf, reset_phase_kf
+from .kinds import EST_SIZE, K_PHASE_FIT, K_PHASE_KF, K_PLL, K_SG, K_SG_OFFLINE
 from .phase import estimate_phase_fit, push_phase_fit, reset_phase_fit
+from .pll import estimate_pll, push_pll, reset_pll
+from .savgol import estimate_sg, push_sg, reset_sg
 from .sincos_wrapper import njit
 
 
@@ -17,6 +20,12 @@ def sincos_push(kind, f, i, t, s, c):
     """Take one sample (sensor time ``t`` s, sine, cosine V) into the estimator of kind ``kind``."""
     if kind == K_PHASE_FIT:
         push_phase_fit(f, i, t, s, c)
+    elif kind == K_PHASE_KF:
+        push_phase_kf(f, i, t, s, c)
+    elif kind == K_SG or kind == K_SG_OFFLINE:     # one kernel, two default configurations
+        push_sg(f, i, t, s, c)
+    elif kind == K_PLL:
+        push_pll(f, i, t, s, c)
     else:
         raise ValueError("sincos_push: unknown Sin-Cos kernel kind")
 
@@ -26,6 +35,12 @@ def sincos_estimate(kind, f, i, out):
     """Write the estimate for the newest pushed sample into ``out`` (EST_* slots); False while warming up."""
     if kind == K_PHASE_FIT:
         return estimate_phase_fit(f, i, out)
+    if kind == K_PHASE_KF:
+        return estimate_phase_kf(f, i, out)
+    if kind == K_SG or kind == K_SG_OFFLINE:
+        return estimate_sg(f, i, out)
+    if kind == K_PLL:
+        return estimate_pll(f, i, out)
     raise ValueError("sincos_estimate: unknown Sin-Cos kernel kind")
 
 
@@ -34,6 +49,12 @@ def sincos_reset(kind, f, i):
     """Forget all history."""
     if kind == K_PHASE_FIT:
         reset_phase_fit(f, i)
+    elif kind == K_PHASE_KF:
+        reset_phase_kf(f, i)
+    elif kind == K_SG or kind == K_SG_OFFLINE:
+        reset_sg(f, i)
+    elif kind == K_PLL:
+        reset_pll(f, i)
     else:
         raise ValueError("sincos_reset: unknown Sin-Cos kernel kind")
 

@@ -44,11 +44,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import Estimate, SinCosEstimator
 from .bounds import phase_noise_sigma, polyfit_kernel
-from .phase import PhaseTracker
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_KF
+from .phase import TR_F, TR_GAIN, TR_I, TR_MIN_RADIUS, remainder_2pi, tracker_push, tracker_reset
+from .sincos_wrapper import KernelSinCos, njit
 
-TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -92,165 +92,229 @@ def fixed_lag_gains(q: float, sigma_phi: float, dt: float, lag: int) -> LagGains
     return LagGains(k, g, p_lag, p_filt)
 
 
-class FixedLagKalman(SinCosEstimator):
-    """Fixed-lag Kalman smoother of the unwrapped phase, white-jerk model (``phase-kf``)."""
+# f: the start-up tracker (phase.tracker_*), these slots, then the buffers located by the offsets in i
+KF_DT = TR_F + 0
+KF_K0, KF_K1, KF_K2 = TR_F + 1, TR_F + 2, TR_F + 3      # steady-state filter gain
+KF_FRAC = TR_F + 4       # s, propagation from the whole lag to the declared delay
+KF_DELAY_S = TR_F + 5    # s, Estimate.t = t - delay_s
+KF_PERIODS = TR_F + 6
+KF_T = TR_F + 7          # s, time of the newest sample
+KF_PHI, KF_W, KF_A = TR_F + 8, TR_F + 9, TR_F + 10     # filtered state [phi, w, a], electrical
+KF_F = TR_F + 11
+# i: the tracker, then
+KF_N = TR_I + 0          # samples filtered since the start (the start sample counts)
+KF_NINIT = TR_I + 1      # start-up phases collected
+KF_LAG = TR_I + 2        # whole lag L (samples)
+KF_N0 = TR_I + 3         # init_samples
+KF_IK = TR_I + 4         # offset of the 3 x n0 start-up kernels (value, 1st, 2nd derivative)
+KF_IB = TR_I + 5         # offset of the n0 start-up phases
+KF_GW = TR_I + 6         # offset of the L speed gains of G_1..G_L
+KF_GA = TR_I + 7         # offset of the L acceleration gains
+KF_FW = TR_I + 8         # offsets of the doubled rings (2 (L + 1)) of filtered w, a and radius ...
+KF_FA = TR_I + 9
+KF_FR = TR_I + 10
+KF_NU = TR_I + 11        # ... and of the doubled innovation ring (2 max(L, 1)), the last buffer
+KF_I = TR_I + 12
+
+
+def _design(sample_rate, periods, delay, q, phase_noise, min_radius, init_samples):
+    """(f, i, LagGains, sigma_phi): the state arrays and what they were computed from."""
+    if not sample_rate > 0:
+        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    if not delay >= 0:
+        raise ValueError(f"delay must be >= 0 s, got {delay!r}")
+    if int(init_samples) < 3:
+        raise ValueError(f"init_samples must be >= 3, got {init_samples!r}")
+    if not min_radius >= 0.0:
+        raise ValueError(f"min_radius must be >= 0 V, got {min_radius!r}")
+    dt = 1.0 / float(sample_rate)
+    lag = float(delay) * float(sample_rate)
+    L = int(math.ceil(lag - 1e-9))
+    sigma_phi = phase_noise_sigma() if phase_noise is None else float(phase_noise)
+    # q is the wheel's (mechanical) jerk PSD; the filter runs on the electrical angle.
+    g = fixed_lag_gains(float(q) * int(periods) ** 2, sigma_phi, dt, L)
+    n0 = int(init_samples)
+    m = L + 1
+    ik = KF_F
+    ib = ik + 3 * n0
+    gw = ib + n0
+    ga = gw + L
+    fw = ga + L
+    fa = fw + 2 * m
+    fr = fa + 2 * m
+    nu = fr + 2 * m
+    f = np.zeros(nu + 2 * max(L, 1))
+    i = np.zeros(KF_I, dtype=np.int64)
+    f[TR_MIN_RADIUS], f[TR_GAIN] = float(min_radius), 0.25     # the start-up tracker's default gain
+    f[KF_DT] = dt
+    f[KF_K0], f[KF_K1], f[KF_K2] = g.k
+    f[KF_FRAC] = (L - lag) * dt
+    f[KF_DELAY_S] = lag * dt
+    f[KF_PERIODS] = int(periods)
+    f[ik:ib] = np.vstack([polyfit_kernel(n0, 2, 0, d, dt) for d in (0, 1, 2)]).ravel()
+    # FIR over the innovations after the lagged state, oldest first: nu_(k-d+j) gets G_j.
+    f[gw:ga] = g.g[1:, 1]
+    f[ga:fw] = g.g[1:, 2]
+    i[KF_LAG], i[KF_N0] = L, n0
+    i[KF_IK], i[KF_IB], i[KF_GW], i[KF_GA] = ik, ib, gw, ga
+    i[KF_FW], i[KF_FA], i[KF_FR], i[KF_NU] = fw, fa, fr, nu
+    reset_phase_kf(f, i)
+    return f, i, g, sigma_phi
+
+
+def build_phase_kf(sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005, q: float = 1e7,
+                   phase_noise: float | None = None, min_radius: float = 0.2,
+                   init_samples: int = 11) -> tuple[np.ndarray, np.ndarray]:
+    """State arrays of ``phase-kf`` (parameters as ``FixedLagKalman``), reset. The steady-state gains
+    (discrete Riccati equation, scipy) and the start-up kernels are computed here, at build time."""
+    f, i, _, _ = _design(sample_rate, periods, delay, q, phase_noise, min_radius, init_samples)
+    return f, i
+
+
+@njit
+def reset_phase_kf(f, i):
+    tracker_reset(f, i, 0, 0)
+    i[KF_N] = 0
+    i[KF_NINIT] = 0
+    f[KF_T] = 0.0
+    f[KF_PHI] = 0.0
+    f[KF_W] = 0.0
+    f[KF_A] = 0.0
+    f[i[KF_IB]:i[KF_IB] + i[KF_N0]] = 0.0
+    f[i[KF_FW]:] = 0.0         # the rings are the last buffers
+
+
+@njit
+def _ring_push(f, i, nu, w, a, r):
+    m = i[KF_LAG] + 1
+    k = i[KF_N] % m
+    f[i[KF_FW] + k] = w
+    f[i[KF_FW] + k + m] = w
+    f[i[KF_FA] + k] = a
+    f[i[KF_FA] + k + m] = a
+    f[i[KF_FR] + k] = r
+    f[i[KF_FR] + k + m] = r
+    L = i[KF_LAG]
+    if L:
+        j = i[KF_N] % L
+        f[i[KF_NU] + j] = nu
+        f[i[KF_NU] + j + L] = nu
+    i[KF_N] += 1
+
+
+@njit
+def _start(f, i):
+    """Initial state from a quadratic fit of the unwrapped start-up phases."""
+    n0 = i[KF_N0]
+    ib = i[KF_IB]
+    last = f[ib + n0 - 1]
+    c = np.zeros(3)
+    for d in range(3):
+        kd = i[KF_IK] + d * n0
+        acc = 0.0
+        for k in range(n0):
+            acc += f[kd + k] * (f[ib + k] - last)
+        c[d] = acc
+    f[KF_PHI] = last + c[0]
+    f[KF_W] = c[1]
+    f[KF_A] = c[2]
+
+
+@njit
+def push_phase_kf(f, i, t, sin, cos):
+    """Start-up (tracker + quadratic fit), then one predict/update of the white-jerk model per sample."""
+    f[KF_T] = t
+    n0 = i[KF_N0]
+    if i[KF_NINIT] < n0:
+        ph, r = tracker_push(f, i, 0, 0, sin, cos)
+        f[i[KF_IB] + i[KF_NINIT]] = ph
+        i[KF_NINIT] += 1
+        if i[KF_NINIT] == n0:
+            _start(f, i)
+            _ring_push(f, i, 0.0, f[KF_W], f[KF_A], r)
+        return
+    dt = f[KF_DT]
+    phi = f[KF_PHI]
+    w = f[KF_W]
+    a = f[KF_A]
+    phi = phi + dt * w + 0.5 * dt * dt * a
+    w = w + dt * a
+    r = math.sqrt(cos * cos + sin * sin)
+    if r >= f[TR_MIN_RADIUS] and r > 0.0:
+        nu = remainder_2pi(math.atan2(sin, cos) - phi)    # the wrapped innovation unwraps
+        phi += f[KF_K0] * nu
+        w += f[KF_K1] * nu
+        a += f[KF_K2] * nu
+    else:
+        nu = 0.0
+        a = 0.0          # dead-reckon at constant speed while there is no phase
+    f[KF_PHI] = remainder_2pi(phi)     # only phase differences matter: keep it bounded
+    f[KF_W] = w
+    f[KF_A] = a
+    _ring_push(f, i, nu, w, a, r)
+
+
+@njit
+def estimate_phase_kf(f, i, out):
+    """x_(k-d|k) = x_(k-d|k-d) + sum_j G_j nu_(k-d+j) (module docstring), then w + a frac."""
+    L = i[KF_LAG]
+    n = i[KF_N]
+    if i[KF_NINIT] < i[KF_N0] or n <= L:
+        return False
+    m = L + 1
+    oldest = n % m            # filtered state at the lag (oldest in its ring)
+    w = f[i[KF_FW] + oldest]
+    a = f[i[KF_FA] + oldest]
+    r = f[i[KF_FR] + oldest]
+    if L:
+        s = i[KF_NU] + n % L    # the last L innovations, oldest first
+        gw = i[KF_GW]
+        ga = i[KF_GA]
+        sw = 0.0
+        sa = 0.0
+        for k in range(L):
+            sw += f[gw + k] * f[s + k]
+            sa += f[ga + k] * f[s + k]
+        w += sw
+        a += sa
+    w += a * f[KF_FRAC]
+    p = f[KF_PERIODS]
+    out[EST_T] = f[KF_T] - f[KF_DELAY_S]
+    out[EST_SPEED] = w / p
+    out[EST_ACCEL] = a / p
+    out[EST_RADIUS] = r
+    out[EST_STALE] = 0.0
+    return True
+
+
+class FixedLagKalman(KernelSinCos):
+    """Fixed-lag Kalman smoother of the unwrapped phase, white-jerk model (``phase-kf``): a wrapper of
+    the kernel ``*_phase_kf``."""
 
     name = "phase-kf"
+    kind = K_PHASE_KF
+    _push_kernel = staticmethod(push_phase_kf)
+    _estimate_kernel = staticmethod(estimate_phase_kf)
+    _reset_kernel = staticmethod(reset_phase_kf)
 
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005, q: float = 1e7,
                  phase_noise: float | None = None, min_radius: float = 0.2, init_samples: int = 11):
         super().__init__(sample_rate, periods)
-        if not delay >= 0:
-            raise ValueError(f"delay must be >= 0 s, got {delay!r}")
-        if int(init_samples) < 3:
-            raise ValueError(f"init_samples must be >= 3, got {init_samples!r}")
+        f, i, self.gains, self.sigma_phi = _design(sample_rate, periods, delay, q, phase_noise, min_radius,
+                                                   init_samples)
+        self._adopt(f, i)
         self.delay = float(delay)
-        lag = self.delay * self.sample_rate
-        self.lag_int = int(math.ceil(lag - 1e-9))
-        self.frac = (self.lag_int - lag) * self.dt        # s to propagate forward from the whole lag
-        self.delay_s = lag * self.dt
+        self.lag_int = int(i[KF_LAG])
+        self.frac = float(f[KF_FRAC])
+        self.delay_s = float(f[KF_DELAY_S])
         # the acceleration is the state at the whole lag (constant in the model over the fraction)
         self.accel_delay_s = self.lag_int * self.dt
         self.q = float(q)
-        self.sigma_phi = phase_noise_sigma() if phase_noise is None else float(phase_noise)
-        # q is the wheel's (mechanical) jerk PSD; the filter runs on the electrical angle.
-        self.gains = fixed_lag_gains(self.q * self.periods ** 2, self.sigma_phi, self.dt, self.lag_int)
         self.min_radius = float(min_radius)
         self.init_samples = int(init_samples)
-        g = self.gains
-        self._k = tuple(float(v) for v in g.k)
-        # FIR over the innovations after the lagged state, oldest first: nu_(k-d+j) gets G_j.
-        self._gw = g.g[1:, 1].copy()
-        self._ga = g.g[1:, 2].copy()
-        self._init_kernels = np.vstack([polyfit_kernel(self.init_samples, 2, 0, d, self.dt) for d in (0, 1, 2)])
-        self._tracker = PhaseTracker(self.min_radius)
-        self.reset()
 
     @property
     def warmup_samples(self) -> int:
         return self.init_samples + self.lag_int
-
-    def reset(self) -> None:
-        self._tracker.reset()
-        self._init = []
-        self._x = None                      # [phi, w, a] electrical, filtered
-        m = self.lag_int + 1
-        # doubled rings: filtered w, a and radius (lag_int + 1 deep) and innovations (lag_int deep)
-        self._fw = np.zeros(2 * m)
-        self._fa = np.zeros(2 * m)
-        self._fr = np.zeros(2 * m)
-        self._nu = np.zeros(2 * max(self.lag_int, 1))
-        self._n = 0        # samples filtered since initialisation
-
-    def _start(self) -> None:
-        ph = np.asarray(self._init)
-        c = self._init_kernels @ (ph - ph[-1])
-        self._x = [float(ph[-1] + c[0]), float(c[1]), float(c[2])]
-
-    def _filter(self, sin: float, cos: float) -> tuple[float, float, float, float]:
-        """One predict/update; returns (innovation, w, a, radius) after the update."""
-        phi, w, a = self._x
-        dt = self.dt
-        phi = phi + dt * w + 0.5 * dt * dt * a
-        w = w + dt * a
-        r = math.hypot(cos, sin)
-        if r >= self.min_radius and r > 0.0:
-            nu = math.remainder(math.atan2(sin, cos) - phi, TWO_PI)
-            k0, k1, k2 = self._k
-            phi += k0 * nu
-            w += k1 * nu
-            a += k2 * nu
-        else:
-            nu = 0.0
-            a = 0.0          # dead-reckon at constant speed while there is no phase
-        phi = math.remainder(phi, TWO_PI)   # only phase differences matter: keep it bounded
-        self._x = [phi, w, a]
-        return nu, w, a, r
-
-    def update(self, t: float, sin: float, cos: float) -> Estimate | None:
-        if self._x is None:
-            ph, _ = self._tracker.push(sin, cos)
-            self._init.append(ph)
-            if len(self._init) == self.init_samples:
-                self._start()
-                r = math.hypot(cos, sin)
-                self._push(0.0, self._x[1], self._x[2], r)
-                if self.lag_int == 0:
-                    return self._output(t)
-            return None
-        nu, w, a, r = self._filter(sin, cos)
-        self._push(nu, w, a, r)
-        if self._n <= self.lag_int:
-            return None
-        return self._output(t)
-
-    def _push(self, nu, w, a, r) -> None:
-        m = self.lag_int + 1
-        i = self._n % m
-        self._fw[i] = self._fw[i + m] = w
-        self._fa[i] = self._fa[i + m] = a
-        self._fr[i] = self._fr[i + m] = r
-        if self.lag_int:
-            L = self.lag_int
-            j = self._n % L
-            self._nu[j] = self._nu[j + L] = nu
-        self._n += 1
-
-    def _output(self, t) -> Estimate:
-        m = self.lag_int + 1
-        oldest = self._n % m            # filtered state at the lag (oldest in its ring)
-        w = float(self._fw[oldest])
-        a = float(self._fa[oldest])
-        r = float(self._fr[oldest])
-        if self.lag_int:
-            L = self.lag_int
-            s = self._n % L
-            nus = self._nu[s:s + L]       # the last L innovations, oldest first
-            w += float(np.dot(self._gw, nus))
-            a += float(np.dot(self._ga, nus))
-        w += a * self.frac
-        return Estimate(t - self.delay_s, w / self.periods, a / self.periods, r)
-
-    @classmethod
-    def batch(cls, t, sin, cos, **params) -> dict[str, np.ndarray]:
-        """Whole-record form: the filter recursion (nonlinear only through the 2 pi wrap) runs over the
-        arrays; the fixed-lag smoothing is one vectorised FIR over the innovations."""
-        est = cls(**params)
-        t = np.asarray(t, float)
-        s = np.asarray(sin, float).tolist()
-        c = np.asarray(cos, float).tolist()
-        n = len(t)
-        out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-        out["stale"] = np.zeros(n, dtype=bool)
-        n0 = est.init_samples
-        if n < n0:
-            return out
-        fw = np.empty(n - n0 + 1)
-        fa = np.empty(n - n0 + 1)
-        fr = np.empty(n - n0 + 1)
-        nu = np.zeros(n - n0 + 1)
-        for i in range(n0):
-            ph, _ = est._tracker.push(s[i], c[i])
-            est._init.append(ph)
-        est._start()
-        fw[0], fa[0], fr[0] = est._x[1], est._x[2], math.hypot(c[n0 - 1], s[n0 - 1])
-        filt = est._filter
-        for j, i in enumerate(range(n0, n), start=1):
-            nu[j], fw[j], fa[j], fr[j] = filt(s[i], c[i])
-        L = est.lag_int
-        m = len(fw) - L                 # outputs
-        if m <= 0:
-            return out
-        w = fw[:m].copy()
-        a = fa[:m].copy()
-        if L:
-            win = np.lib.stride_tricks.sliding_window_view(nu[1:], L)   # innovations after each state
-            w += win @ est._gw
-            a += win @ est._ga
-        w += a * est.frac
-        first = n0 - 1 + L
-        out["speed"][first:] = w / est.periods
-        out["accel"][first:] = a / est.periods
-        out["radius"][first:] = fr[:m]
-        out["t"][first:] = t[first:] - est.delay_s
-        return out

@@ -53,7 +53,9 @@ import math
 
 import numpy as np
 
-from .base import Estimate, SinCosEstimator
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PLL
+from .phase import remainder_2pi
+from .sincos_wrapper import KernelSinCos, njit
 
 
 def _loop_matrices(kp1, ki1, kp2, ki2, tau, dt, g):
@@ -82,82 +84,126 @@ def pll_delays(kp1, ki1, kp2, ki2, tau, dt, g, freq=2.0) -> tuple[float, float]:
     return d_speed, d_accel
 
 
-class DualPLL(SinCosEstimator):
-    """Dual PLL of the paper's Fig. 8 with its published gains (``pll``)."""
+# f: parameters, then the loop state and the newest output
+PLL_KP1, PLL_KI1, PLL_KP2, PLL_KI2 = 0, 1, 2, 3
+PLL_DT = 4
+PLL_BETA = 5           # exp(-dt / tau), the low-pass of loop 2
+PLL_NORMALIZE = 6      # 1.0: phase detector divided by the radius
+PLL_PERIODS = 7
+PLL_DELAY_S = 8        # s, declared speed delay (Estimate.t = t - delay_s)
+PLL_TH, PLL_I1, PLL_W2, PLL_A, PLL_I2 = 9, 10, 11, 12, 13     # loop state
+PLL_OUT_T, PLL_OUT_W, PLL_OUT_R = 14, 15, 16                  # newest output (t - delay, w, radius)
+PLL_F = 17
+# i:
+PLL_N = 0              # samples since reset
+PLL_WARMUP = 1         # samples before the first estimate
+PLL_I = 2
+
+
+def build_pll(sample_rate: float = 1000.0, periods: int = 1, kp1: float = 60.0, ki1: float = 0.1,
+              kp2: float = 400.0, ki2: float = 0.1, tau: float = 0.005, amplitude: float = 4.5,
+              normalize: bool = False, delay_freq: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """State arrays of ``pll`` (parameters as ``DualPLL``), reset; raises ValueError for unstable gains."""
+    if not sample_rate > 0:
+        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    if tau <= 0 or amplitude <= 0:
+        raise ValueError(f"tau and amplitude must be > 0, got tau={tau!r}, amplitude={amplitude!r}")
+    dt = 1.0 / float(sample_rate)
+    kp1, ki1, kp2, ki2, tau = map(float, (kp1, ki1, kp2, ki2, tau))
+    g = 1.0 if normalize else float(amplitude)
+    a1, a2 = _loop_matrices(kp1, ki1, kp2, ki2, tau, dt, g)
+    poles = np.concatenate([np.linalg.eigvals(a1), np.linalg.eigvals(a2)])
+    if np.max(np.abs(poles)) >= 1.0:
+        raise ValueError(f"the discretised loops are unstable with these gains at {sample_rate} Hz "
+                         f"(largest pole modulus {np.max(np.abs(poles)):.3f})")
+    # Warm-up: the fast modes down to 1 %; the integral modes (|pole| within 1e-3 of 1) carry the
+    # "almost negligible" integral terms and would take seconds.
+    fast = np.abs(poles)[np.abs(poles) < 0.999]
+    warmup = int(math.ceil(math.log(0.01) / math.log(float(fast.max())))) if len(fast) else 1
+    f = np.zeros(PLL_F)
+    i = np.zeros(PLL_I, dtype=np.int64)
+    f[PLL_KP1], f[PLL_KI1], f[PLL_KP2], f[PLL_KI2] = kp1, ki1, kp2, ki2
+    f[PLL_DT] = dt
+    f[PLL_BETA] = math.exp(-dt / tau)
+    f[PLL_NORMALIZE] = 1.0 if normalize else 0.0
+    f[PLL_PERIODS] = int(periods)
+    f[PLL_DELAY_S] = pll_delays(kp1, ki1, kp2, ki2, tau, dt, g, delay_freq)[0]
+    i[PLL_WARMUP] = warmup
+    reset_pll(f, i)
+    return f, i
+
+
+@njit
+def reset_pll(f, i):
+    f[PLL_TH:PLL_F] = 0.0
+    i[PLL_N] = 0
+
+
+@njit
+def push_pll(f, i, t, sin, cos):
+    """One step of both loops (module docstring: forward-Euler integrators, ZOH low-pass)."""
+    r = math.sqrt(cos * cos + sin * sin)
+    if i[PLL_N] == 0:
+        f[PLL_TH] = math.atan2(sin, cos) if r > 0 else 0.0
+    th = f[PLL_TH]
+    eps = sin * math.cos(th) - cos * math.sin(th)       # A sin(theta - th)
+    if f[PLL_NORMALIZE] != 0.0:
+        eps = eps / r if r > 0 else 0.0
+    dt = f[PLL_DT]
+    w = f[PLL_KP1] * eps + f[PLL_KI1] * f[PLL_I1]
+    e2 = w - f[PLL_W2]
+    u = f[PLL_KP2] * e2 + f[PLL_KI2] * f[PLL_I2]
+    f[PLL_I1] += dt * eps
+    f[PLL_TH] = remainder_2pi(th + dt * w)    # periodic state: keep it bounded
+    f[PLL_I2] += dt * e2
+    beta = f[PLL_BETA]
+    f[PLL_A] = beta * f[PLL_A] + (1.0 - beta) * u
+    f[PLL_W2] += dt * f[PLL_A]
+    i[PLL_N] += 1
+    f[PLL_OUT_T] = t - f[PLL_DELAY_S]
+    f[PLL_OUT_W] = w
+    f[PLL_OUT_R] = r
+
+
+@njit
+def estimate_pll(f, i, out):
+    """Speed w / P and acceleration a / P of the newest step; False during the warm-up."""
+    if i[PLL_N] < i[PLL_WARMUP]:
+        return False
+    p = f[PLL_PERIODS]
+    out[EST_T] = f[PLL_OUT_T]
+    out[EST_SPEED] = f[PLL_OUT_W] / p
+    out[EST_ACCEL] = f[PLL_A] / p
+    out[EST_RADIUS] = f[PLL_OUT_R]
+    out[EST_STALE] = 0.0
+    return True
+
+
+class DualPLL(KernelSinCos):
+    """Dual PLL of the paper's Fig. 8 with its published gains (``pll``): a wrapper of ``*_pll``."""
 
     name = "pll"
+    kind = K_PLL
+    _push_kernel = staticmethod(push_pll)
+    _estimate_kernel = staticmethod(estimate_pll)
+    _reset_kernel = staticmethod(reset_pll)
 
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, kp1: float = 60.0, ki1: float = 0.1,
                  kp2: float = 400.0, ki2: float = 0.1, tau: float = 0.005, amplitude: float = 4.5,
                  normalize: bool = False, delay_freq: float = 2.0):
         super().__init__(sample_rate, periods)
-        if tau <= 0 or amplitude <= 0:
-            raise ValueError(f"tau and amplitude must be > 0, got tau={tau!r}, amplitude={amplitude!r}")
+        self._adopt(*build_pll(sample_rate, periods, kp1, ki1, kp2, ki2, tau, amplitude, normalize, delay_freq))
         self.kp1, self.ki1, self.kp2, self.ki2, self.tau = map(float, (kp1, ki1, kp2, ki2, tau))
         self.amplitude = float(amplitude)
         self.normalize = bool(normalize)
-        self.beta = math.exp(-self.dt / self.tau)
+        self.beta = float(self._f[PLL_BETA])
+        self._warmup = int(self._i[PLL_WARMUP])
         g = 1.0 if self.normalize else self.amplitude
-        a1, a2 = _loop_matrices(self.kp1, self.ki1, self.kp2, self.ki2, self.tau, self.dt, g)
-        poles = np.concatenate([np.linalg.eigvals(a1), np.linalg.eigvals(a2)])
-        if np.max(np.abs(poles)) >= 1.0:
-            raise ValueError(f"the discretised loops are unstable with these gains at {sample_rate} Hz "
-                             f"(largest pole modulus {np.max(np.abs(poles)):.3f})")
-        # Warm-up: the fast modes down to 1 %; the integral modes (|pole| within 1e-3 of 1) carry the
-        # "almost negligible" integral terms and would take seconds.
-        fast = np.abs(poles)[np.abs(poles) < 0.999]
-        self._warmup = int(math.ceil(math.log(0.01) / math.log(float(fast.max())))) if len(fast) else 1
         self.delay_s, self.accel_delay_s = pll_delays(self.kp1, self.ki1, self.kp2, self.ki2, self.tau, self.dt,
                                                       g, delay_freq)
-        self.reset()
 
     @property
     def warmup_samples(self) -> int:
         return self._warmup
-
-    def reset(self) -> None:
-        self._th = 0.0
-        self._i1 = 0.0
-        self._w2 = 0.0
-        self._a = 0.0
-        self._i2 = 0.0
-        self._n = 0
-
-    def update(self, t: float, sin: float, cos: float) -> Estimate | None:
-        r = math.hypot(cos, sin)
-        if self._n == 0:
-            self._th = math.atan2(sin, cos) if r > 0 else 0.0
-        th = self._th
-        eps = sin * math.cos(th) - cos * math.sin(th)
-        if self.normalize:
-            eps = eps / r if r > 0 else 0.0
-        w = self.kp1 * eps + self.ki1 * self._i1
-        e2 = w - self._w2
-        u = self.kp2 * e2 + self.ki2 * self._i2
-        self._i1 += self.dt * eps
-        self._th = math.remainder(th + self.dt * w, 2.0 * math.pi)   # periodic state: keep it bounded
-        self._i2 += self.dt * e2
-        self._a = self.beta * self._a + (1.0 - self.beta) * u
-        self._w2 += self.dt * self._a
-        self._n += 1
-        if self._n < self._warmup:
-            return None
-        return Estimate(t - self.delay_s, w / self.periods, self._a / self.periods, r)
-
-    @classmethod
-    def batch(cls, t, sin, cos, **params) -> dict[str, np.ndarray]:
-        """The loop is recursive and nonlinear (sin/cos of its own state), so the whole-record form
-        runs the same recursion over the arrays; it exists so every method has one interface."""
-        est = cls(**params)
-        t = np.asarray(t, float)
-        s = np.asarray(sin, float).tolist()
-        c = np.asarray(cos, float).tolist()
-        n = len(t)
-        out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-        out["stale"] = np.zeros(n, dtype=bool)
-        tl = t.tolist()
-        for i in range(n):
-            e = est.update(tl[i], s[i], c[i])
-            if e is not None:
-                out["t"][i], out["speed"][i], out["accel"][i], out["radius"][i] = e.t, e.speed, e.accel, e.radius
-        return out

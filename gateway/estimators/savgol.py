@@ -16,8 +16,12 @@ electrical periods per revolution, to give the wheel's mechanical speed.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from .base import Estimate, SinCosEstimator
+
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_SG
+from .sincos_wrapper import KernelSinCos, njit
 
 
 def savgol_derivative_kernels(side_points: int, order: int, dt: float) -> np.ndarray:
@@ -30,83 +34,128 @@ def savgol_derivative_kernels(side_points: int, order: int, dt: float) -> np.nda
     return np.vstack([savgol_coeffs(window, order, deriv=d, delta=dt, use="dot") for d in (0, 1, 2)])
 
 
-class SavitzkyGolaySinCos(SinCosEstimator):
-    """Streaming form of the paper's real-time method (``sg``)."""
+# f: these slots, then the kernels (value, 1st, 2nd derivative rows of w) and the doubled rings of
+# cosine (x) and sine (y)
+SG_DELAY_S = 0    # s, Estimate.t = newest sample time - delay_s (side_points samples)
+SG_PERIODS = 1    # electrical periods per revolution
+SG_T = 2          # s, time of the newest sample
+SG_F = 3
+# i:
+SG_N = 0          # samples pushed since reset
+SG_W = 1          # window, 2 side_points + 1
+SG_K = 2          # offset of the 3 x w kernels in f
+SG_X = 3          # offset of the cosine ring (2 w) in f
+SG_Y = 4          # offset of the sine ring (2 w) in f
+SG_I = 5
+
+
+def build_sg(sample_rate: float = 1000.0, periods: int = 1, side_points: int = 5,
+             order: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """State arrays of ``sg`` / ``sg-offline`` (parameters as ``SavitzkyGolaySinCos``), reset. The
+    coefficients are scipy.signal.savgol_coeffs', computed here at build time."""
+    if not sample_rate > 0:
+        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    if int(side_points) != side_points or side_points < 1:
+        raise ValueError(f"side_points must be an integer >= 1, got {side_points!r}")
+    dt = 1.0 / float(sample_rate)
+    k = savgol_derivative_kernels(int(side_points), int(order), dt)
+    w = k.shape[1]
+    x_at = SG_F + 3 * w
+    y_at = x_at + 2 * w
+    f = np.zeros(y_at + 2 * w)
+    i = np.zeros(SG_I, dtype=np.int64)
+    f[SG_DELAY_S] = int(side_points) * dt
+    f[SG_PERIODS] = int(periods)
+    f[SG_F:x_at] = k.ravel()
+    i[SG_W], i[SG_K], i[SG_X], i[SG_Y] = w, SG_F, x_at, y_at
+    reset_sg(f, i)
+    return f, i
+
+
+@njit
+def reset_sg(f, i):
+    i[SG_N] = 0
+    f[SG_T] = 0.0
+    w = i[SG_W]
+    f[i[SG_X]:i[SG_X] + 2 * w] = 0.0
+    f[i[SG_Y]:i[SG_Y] + 2 * w] = 0.0
+
+
+@njit
+def push_sg(f, i, t, sin, cos):
+    w = i[SG_W]
+    k = i[SG_N] % w
+    # doubled rings: the newest w samples are always one contiguous slice
+    f[i[SG_X] + k] = cos
+    f[i[SG_X] + k + w] = cos
+    f[i[SG_Y] + k] = sin
+    f[i[SG_Y] + k + w] = sin
+    i[SG_N] += 1
+    f[SG_T] = t
+
+
+@njit
+def _fit(f, kern, ring, w):
+    """Dot product of one kernel row with the last w samples of a ring (oldest first)."""
+    acc = 0.0
+    for k in range(w):
+        acc += f[kern + k] * f[ring + k]
+    return acc
+
+
+@njit
+def estimate_sg(f, i, out):
+    """Eqs. 9-11 (fitted value and derivatives of x = cos, y = sin at the window centre), then eq. 7
+    omega = (x y' - x' y) / (x^2 + y^2) and eq. 8 alpha = (x y'' - x'' y) / (x^2 + y^2), per period."""
+    n = i[SG_N]
+    w = i[SG_W]
+    if n < w:
+        return False
+    start = n % w
+    kv = i[SG_K]
+    xr = i[SG_X] + start
+    yr = i[SG_Y] + start
+    x0 = _fit(f, kv, xr, w)
+    x1 = _fit(f, kv + w, xr, w)
+    x2 = _fit(f, kv + 2 * w, xr, w)
+    y0 = _fit(f, kv, yr, w)
+    y1 = _fit(f, kv + w, yr, w)
+    y2 = _fit(f, kv + 2 * w, yr, w)
+    out[EST_T] = f[SG_T] - f[SG_DELAY_S]
+    out[EST_STALE] = 0.0
+    r2 = x0 * x0 + y0 * y0
+    if r2 <= 0.0:
+        out[EST_SPEED] = math.nan
+        out[EST_ACCEL] = math.nan
+        out[EST_RADIUS] = 0.0
+        return True
+    p = f[SG_PERIODS]
+    out[EST_SPEED] = (x0 * y1 - x1 * y0) / r2 / p
+    out[EST_ACCEL] = (x0 * y2 - x2 * y0) / r2 / p
+    out[EST_RADIUS] = math.sqrt(r2)    # not r2 ** 0.5: compiled it is not pow, to the last bit
+    return True
+
+
+class SavitzkyGolaySinCos(KernelSinCos):
+    """Streaming form of the paper's real-time method (``sg``): a wrapper of the kernel ``*_sg``."""
 
     name = "sg"
+    kind = K_SG
+    _push_kernel = staticmethod(push_sg)
+    _estimate_kernel = staticmethod(estimate_sg)
+    _reset_kernel = staticmethod(reset_sg)
 
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 5, order: int = 3):
         super().__init__(sample_rate, periods)
+        self._adopt(*build_sg(sample_rate, periods, side_points, order))
         self.side_points = int(side_points)
         self.order = int(order)
-        self.kernels = savgol_derivative_kernels(self.side_points, self.order, self.dt)
-        self.window = 2 * self.side_points + 1
-        self.delay_s = self.side_points * self.dt
-        self.reset()
+        self.window = int(self._i[SG_W])
+        self.kernels = self._f[SG_F:SG_F + 3 * self.window].reshape(3, self.window)   # view of the constants
+        self.delay_s = float(self._f[SG_DELAY_S])
 
     @property
     def warmup_samples(self) -> int:
         return self.window
-
-    def reset(self) -> None:
-        # Ring buffer doubled so the last `window` samples are always one contiguous slice.
-        self._x = np.zeros(2 * self.window)
-        self._y = np.zeros(2 * self.window)
-        self._n = 0
-
-    def update(self, t: float, sin: float, cos: float) -> Estimate | None:
-        self.push(t, sin, cos)
-        return self.estimate()
-
-    def push(self, t: float, sin: float, cos: float) -> None:
-        w = self.window
-        i = self._n % w
-        self._x[i] = self._x[i + w] = cos
-        self._y[i] = self._y[i + w] = sin
-        self._n += 1
-        self._t = t
-
-    def estimate(self) -> Estimate | None:
-        w = self.window
-        if self._n < w:
-            return None
-        start = self._n % w
-        x = self.kernels @ self._x[start:start + w]
-        y = self.kernels @ self._y[start:start + w]
-        return _estimate(self._t - self.delay_s, x, y, self.periods)
-
-    @classmethod
-    def batch(cls, t, sin, cos, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 5,
-              order: int = 3) -> dict[str, np.ndarray]:
-        dt = 1.0 / sample_rate
-        k = savgol_derivative_kernels(side_points, order, dt)
-        return _batch_from_kernels(np.asarray(t, float), np.asarray(sin, float), np.asarray(cos, float), k,
-                                   side_points * dt, periods)
-
-
-def _estimate(t, x, y, periods) -> Estimate:
-    r2 = x[0] * x[0] + y[0] * y[0]
-    if r2 <= 0.0:
-        return Estimate(t, float("nan"), float("nan"), 0.0)
-    speed = (x[0] * y[1] - x[1] * y[0]) / r2 / periods
-    accel = (x[0] * y[2] - x[2] * y[0]) / r2 / periods
-    return Estimate(t, speed, accel, r2 ** 0.5)
-
-
-def _batch_from_kernels(t, sin, cos, kernels, delay, periods) -> dict[str, np.ndarray]:
-    n, w = len(t), kernels.shape[1]
-    out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-    out["stale"] = np.zeros(n, dtype=bool)
-    if n < w:
-        return out
-    xw = np.lib.stride_tricks.sliding_window_view(cos, w)  # row j = samples j .. j+w-1
-    yw = np.lib.stride_tricks.sliding_window_view(sin, w)
-    x = xw @ kernels.T  # columns: value, 1st, 2nd derivative
-    y = yw @ kernels.T
-    r2 = x[:, 0] ** 2 + y[:, 0] ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out["speed"][w - 1:] = (x[:, 0] * y[:, 1] - x[:, 1] * y[:, 0]) / r2 / periods
-        out["accel"][w - 1:] = (x[:, 0] * y[:, 2] - x[:, 2] * y[:, 0]) / r2 / periods
-    out["radius"][w - 1:] = np.sqrt(r2)
-    out["t"][w - 1:] = t[w - 1:] - delay
-    return out

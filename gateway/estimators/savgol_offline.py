@@ -11,7 +11,8 @@ Delay, stated carefully because it is the point of this method:
 
 * **offline** (``SavitzkyGolayOffline.offline``): each value is the fit centred on
   its own sample, using 15 samples after it. Zero delay: row i describes t[i];
-  the first and last 15 rows are NaN.
+  the first and last 15 rows are NaN. It is the streaming kernel's output moved back by 15 rows
+  (the same fit: one implementation, see below).
 * **streaming** (``update`` / ``batch``, the interface every estimator shares): a
   causal system cannot use samples it has not received, so the value centred on
   sample i can only be emitted when sample i + 15 arrives. It is the same number,
@@ -25,47 +26,36 @@ from __future__ import annotations
 
 import numpy as np
 
-from .savgol import SavitzkyGolaySinCos, savgol_derivative_kernels
+from .kinds import K_SG_OFFLINE
+from .savgol import SavitzkyGolaySinCos
 
 
 class SavitzkyGolayOffline(SavitzkyGolaySinCos):
-    """Zero-delay convolution form of the paper's method, 15 side points, cubic (``sg-offline``)."""
+    """Zero-delay convolution form of the paper's method, 15 side points, cubic (``sg-offline``); the
+    ``sg`` kernel with other defaults."""
 
     name = "sg-offline"
+    kind = K_SG_OFFLINE
 
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 15, order: int = 3):
         super().__init__(sample_rate, periods, side_points, order)
 
     @classmethod
-    def batch(cls, t, sin, cos, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 15,
-              order: int = 3) -> dict[str, np.ndarray]:
-        """Streaming-equivalent rows: row i is the value centred on sample i - side_points."""
-        return super().batch(t, sin, cos, sample_rate=sample_rate, periods=periods, side_points=side_points,
-                             order=order)
-
-    @classmethod
     def offline(cls, t, sin, cos, sample_rate: float = 1000.0, periods: int = 1, side_points: int = 15,
                 order: int = 3) -> dict[str, np.ndarray]:
         """The post-processing form: row i describes t[i] (zero delay), NaN within ``side_points``
-        of either end. Computed with ``np.convolve`` on the whole record, as in the paper."""
+        of either end. The paper convolves the whole record with the kernel; the streaming kernel's
+        row i + side_points is that very dot product, centred on sample i."""
         t = np.asarray(t, float)
-        x = np.asarray(cos, float)
-        y = np.asarray(sin, float)
         n = len(t)
+        rows = cls.batch(t, sin, cos, sample_rate=sample_rate, periods=periods, side_points=side_points,
+                         order=order)
+        sp = int(side_points)
         out = {k: np.full(n, np.nan) for k in ("speed", "accel", "radius")}
         out["t"] = t.copy()
         out["stale"] = np.zeros(n, dtype=bool)
-        k = savgol_derivative_kernels(side_points, order, 1.0 / sample_rate)
-        w = k.shape[1]
-        if n < w:
+        if n < 2 * sp + 1:
             return out
-        # "valid" convolution with the reversed dot-product kernel == centred dot product.
-        fx = [np.convolve(x, row[::-1], mode="valid") for row in k]
-        fy = [np.convolve(y, row[::-1], mode="valid") for row in k]
-        r2 = fx[0] ** 2 + fy[0] ** 2
-        sl = slice(side_points, n - side_points)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out["speed"][sl] = (fx[0] * fy[1] - fx[1] * fy[0]) / r2 / periods   # eq. 7
-            out["accel"][sl] = (fx[0] * fy[2] - fx[2] * fy[0]) / r2 / periods   # eq. 8
-        out["radius"][sl] = np.sqrt(r2)
+        for k in ("speed", "accel", "radius"):
+            out[k][sp:n - sp] = rows[k][2 * sp:]
         return out
