@@ -13,8 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scipy.signal import iirnotch
 
 from gateway.estimators import ESTIMATORS, make_estimator, run_streaming, sensor_of
@@ -263,7 +261,7 @@ def test_notch_design_is_iirnotch_and_delay_is_declared():
 # ----------------------------------------------------------------------------- streaming == batch
 def _same(a, b):
     for k in ("t", "speed", "accel"):
-        assert np.allclose(a[k], b[k], rtol=1e-9, atol=0.0, equal_nan=True), k
+        assert np.array_equal(a[k], b[k], equal_nan=True), k     # one kernel behind both
     assert np.array_equal(a["stale"], b["stale"])
     assert np.array_equal(np.isnan(a["speed"]), np.isnan(b["speed"]))
 
@@ -307,26 +305,6 @@ def test_batch_of_tiny_and_motionless_records(n):
     for name in METHODS:
         cls = ESTIMATORS[name]
         _same(run_streaming(cls(), count, le, ft), cls.batch(count, le, ft))
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.lists(st.integers(0, 9), min_size=3, max_size=160), st.integers(0, 2 ** 16), st.floats(0.0, 1.0))
-def test_streaming_equals_batch_random_frames(steps, count0, phase):
-    """Any monotone edge count with edge times inside their frame intervals (1 us ticks)."""
-    n = len(steps)
-    ft = np.round((3.0 + 0.005 * np.arange(n)) * 1e6) * 1e-6
-    count = count0 + np.cumsum(steps)
-    rng = np.random.default_rng(int(phase * 1e6))
-    le = np.zeros(n)
-    last = 0.0
-    for i in range(n):
-        if i > 0 and steps[i] > 0:
-            last = np.floor((ft[i] - rng.uniform(0, 0.00499)) * 1e6) * 1e-6
-        le[i] = last
-    for name in METHODS:
-        cls = ESTIMATORS[name]
-        _same(run_streaming(cls(n=5) if "tsa" in name or name == "notch" else cls(), count, le, ft),
-              cls.batch(count, le, ft, **({"n": 5} if "tsa" in name or name == "notch" else {})))
 
 
 # ----------------------------------------------------------------------------- benchmark (quick)

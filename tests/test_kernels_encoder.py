@@ -57,8 +57,8 @@ from gateway.estimators.kinds import EST_SIZE
 from gateway.sim import ToneWheel
 
 ROOT = Path(__file__).resolve().parent.parent
-KERNEL_METHODS = ("mt", "dlmt")
-CALC_METHODS = ("mt", "dlmt")           # one calculation every calc_frames frames
+KERNEL_METHODS = ("m", "t", "mt", "dlmt", "tsa", "tsa-nrls", "notch")
+CALC_METHODS = ("m", "t", "mt", "dlmt")           # one calculation every calc_frames frames
 
 
 def frames(scenario="abs", duration=3.0, ppr=48, seed=5):

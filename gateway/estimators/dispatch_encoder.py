@@ -11,8 +11,9 @@ import math
 
 import numpy as np
 
-from .kinds import EST_SIZE, K_DLMT, K_MT
-from .tonewheel import njit, reset_mt, update_mt
+from .kinds import EST_SIZE, K_DLMT, K_M, K_MT, K_NOTCH, K_T, K_TSA, K_TSA_NRLS
+from .tonewheel import njit, reset_m, reset_mt, reset_t, update_m, update_mt, update_t
+from .tsa import reset_notch, reset_tsa, reset_tsa_nrls, update_notch, update_tsa, update_tsa_nrls
 
 
 @njit
@@ -21,6 +22,16 @@ def encoder_update(kind, f, i, edge_count, last_edge_time, frame_time, out):
     estimator of kind ``kind``; True when ``out`` holds an estimate (EST_* slots)."""
     if kind == K_MT or kind == K_DLMT:
         return update_mt(f, i, edge_count, last_edge_time, frame_time, out)
+    if kind == K_M:
+        return update_m(f, i, edge_count, last_edge_time, frame_time, out)
+    if kind == K_T:
+        return update_t(f, i, edge_count, last_edge_time, frame_time, out)
+    if kind == K_TSA:
+        return update_tsa(f, i, edge_count, last_edge_time, frame_time, out)
+    if kind == K_TSA_NRLS:
+        return update_tsa_nrls(f, i, edge_count, last_edge_time, frame_time, out)
+    if kind == K_NOTCH:
+        return update_notch(f, i, edge_count, last_edge_time, frame_time, out)
     raise ValueError("encoder_update: unknown encoder kernel kind")
 
 
@@ -29,6 +40,16 @@ def encoder_reset(kind, f, i):
     """Forget all history."""
     if kind == K_MT or kind == K_DLMT:
         reset_mt(f, i)
+    elif kind == K_M:
+        reset_m(f, i)
+    elif kind == K_T:
+        reset_t(f, i)
+    elif kind == K_TSA:
+        reset_tsa(f, i)
+    elif kind == K_TSA_NRLS:
+        reset_tsa_nrls(f, i)
+    elif kind == K_NOTCH:
+        reset_notch(f, i)
     else:
         raise ValueError("encoder_reset: unknown encoder kernel kind")
 

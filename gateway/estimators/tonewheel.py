@@ -3,7 +3,13 @@
 Alcazar Vargas et al., Sensors 21 (2021) 577, section 3.1, Fig. 5 and eqs. 12-13
 (``../shared/papers/sincos-savitzky-golay-wheel-speed.md``). Every method runs at
 a calculation period T_calc of ``calc_frames`` ENC frames (default 2 = 10 ms, the
-paper's 100 Hz); between calculations the last value is held and marked stale.
+paper's 100 Hz). Between calculations there is nothing new: ``update`` returns None
+(the kernel False) and the pipeline keeps the previous estimate, which is *not* stale.
+Only a calculation that finds no new edge (mt, dlmt) holds its last value marked stale.
+
+Each method is a module-level njit kernel over two state arrays (docs/engine.md):
+``build_<kind>`` in Python, ``reset_<kind>`` and ``update_<kind>`` compiled; the classes
+only hold the arrays, and ``batch`` is the driver loop ``dispatch_encoder.encoder_batch``.
 
 What the gateway can compute from ENC frames -- and how it differs from the paper
 ----------------------------------------------------------------------------------
@@ -28,7 +34,7 @@ time (``gateway/sim/ecu.py::_encoder_frames``). So:
           (26 rad/s at 48 ppr), the paper's f_ABS >= 2 f_calc failure at frame
           granularity. ``calc_frames`` must be >= 2.
 ``mt``    Exactly the paper's MT (eq. 13): the last edge of each period is what
-          the frame reports. Holds (stale) when a period has no edge.
+          the frame reports. Holds (stale) when a calculation period has no edge.
 ``dlmt``  Divisionless MT (Hace & Curkovic 2018, ref. [16] of the paper), our
           reading: the division by T_MT is replaced by a first-order expansion
           about the nominal calculation period T_s, 1/T_MT ~ (2 - T_MT/T_s)/T_s,
@@ -52,7 +58,7 @@ import numba
 import numpy as np
 
 from .base import EncoderEstimator, Estimate
-from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T, K_DLMT, K_MT
+from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T, K_DLMT, K_M, K_MT, K_T
 
 FRAME_PERIOD = 0.005   # s, ENC frame period of the ICD
 
@@ -72,34 +78,6 @@ def _check_ppr(ppr):
     return int(ppr)
 
 
-def _hold_frames(n: int, ui: np.ndarray, t, speed, accel) -> dict[str, np.ndarray]:
-    """Per-frame outputs: fresh values at frames ``ui``, the last one held (stale) in between."""
-    out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-    out["stale"] = np.zeros(n, dtype=bool)
-    last = np.full(n, -1)
-    last[ui] = np.arange(len(ui))
-    last = np.maximum.accumulate(last)
-    have = last >= 0
-    j = last[have]
-    out["t"][have], out["speed"][have], out["accel"][have] = \
-        np.asarray(t)[j], np.asarray(speed)[j], np.asarray(accel)[j]
-    out["stale"][have] = True
-    out["stale"][ui] = False
-    return out
-
-
-class _Holding:
-    """Hold-last-value behaviour shared by the tone-wheel methods."""
-
-    _last: Estimate | None
-
-    def _hold(self) -> Estimate | None:
-        if self._last is None:
-            return None
-        e = self._last
-        return Estimate(e.t, e.speed, e.accel, source="encoder", stale=True)
-
-
 # ----------------------------------------------------------------------------- the thin Python face
 @njit
 def _emit(out, t, speed, accel, stale):
@@ -110,6 +88,23 @@ def _emit(out, t, speed, accel, stale):
     out[EST_RADIUS] = math.nan
     out[EST_STALE] = 1.0 if stale else 0.0
     return True
+
+
+@njit
+def _held(f, i, out, have, last):
+    """The last value again (f[last:last+3] = t, speed, accel, valid when i[have]), marked stale;
+    False before the first one."""
+    if not i[have]:
+        return False
+    return _emit(out, f[last], f[last + 1], f[last + 2], True)
+
+
+@njit
+def _fresh(f, i, out, have, last, t, speed, accel):
+    """A new value: kept in f[last:last+3] for later holds, and written to ``out``."""
+    i[have] = 1
+    f[last], f[last + 1], f[last + 2] = t, speed, accel
+    return _emit(out, t, speed, accel, False)
 
 
 class KernelEncoder(EncoderEstimator):
@@ -205,14 +200,6 @@ def _mt_set_ref(f, i, edge_count, last_edge_time, frame_time):
 
 
 @njit
-def _mt_hold(f, i, out):
-    """A calculation found no new edge: the last value again, marked stale (nothing before the first)."""
-    if not i[MT_HAVE_LAST]:
-        return False
-    return _emit(out, f[MT_LAST_T], f[MT_LAST_SPEED], f[MT_LAST_ACCEL], True)
-
-
-@njit
 def update_mt(f, i, edge_count, last_edge_time, frame_time, out):
     """One ENC frame into mt/dlmt; True at a calculation (every ``calc_frames`` frames) with a value."""
     i[MT_FRAMES] += 1
@@ -225,12 +212,12 @@ def update_mt(f, i, edge_count, last_edge_time, frame_time, out):
     x = edge_count - i[MT_REF_COUNT]
     t_mt = last_edge_time - f[MT_REF_TIME]
     if x <= 0 or t_mt <= 0.0:
-        return _mt_hold(f, i, out)                    # no edge in this calculation period
+        return _held(f, i, out, MT_HAVE_LAST, MT_LAST_T)   # no edge in this calculation period
     if not i[MT_REF_VALID]:
         # first period with an edge: its last edge is the first trustworthy reference
         _mt_set_ref(f, i, edge_count, last_edge_time, frame_time)
         i[MT_REF_VALID] = 1
-        return _mt_hold(f, i, out)
+        return _held(f, i, out, MT_HAVE_LAST, MT_LAST_T)
     if i[MT_DIVISIONLESS]:
         # dlmt: 1 / T_MT ~ (2 - T_MT / T_s) / T_s, first order about T_s
         k = 2.0 * math.pi * x / i[MT_PPR] * f[MT_INV_TS]
@@ -242,9 +229,7 @@ def update_mt(f, i, edge_count, last_edge_time, frame_time, out):
     dt = frame_time - f[MT_REF_FT]
     accel = (speed - f[MT_LAST_SPEED]) / dt if i[MT_HAVE_LAST] and dt > 0.0 else math.nan
     _mt_set_ref(f, i, edge_count, last_edge_time, frame_time)
-    i[MT_HAVE_LAST] = 1
-    f[MT_LAST_T], f[MT_LAST_SPEED], f[MT_LAST_ACCEL] = t, speed, accel
-    return _emit(out, t, speed, accel, False)
+    return _fresh(f, i, out, MT_HAVE_LAST, MT_LAST_T, t, speed, accel)
 
 
 class MTMethod(KernelEncoder):
@@ -301,7 +286,57 @@ class DLMTMethod(MTMethod):
         self._inv_ts = float(self._f[MT_INV_TS])
 
 
-class MMethod(_Holding, EncoderEstimator):
+# ----------------------------------------------------------------------------- m
+M_PPR, M_CALC, M_FRAMES, M_HAVE_REF, M_REF_COUNT, M_HAVE_LAST = range(6)
+M_I_SIZE = 6
+M_REF_FT, M_LAST_T, M_LAST_SPEED, M_LAST_ACCEL = range(4)
+M_F_SIZE = 4
+
+
+def build_m(ppr: int = 48, calc_frames: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``m``, as after ``reset_m``."""
+    f = np.zeros(M_F_SIZE)
+    i = np.zeros(M_I_SIZE, dtype=np.int64)
+    i[M_PPR], i[M_CALC] = _check_ppr(ppr), _check_calc_frames(calc_frames)
+    reset_m(f, i)
+    return f, i
+
+
+@njit
+def reset_m(f, i):
+    i[M_FRAMES] = 0
+    i[M_HAVE_REF] = 0       # (edge count, frame time) at the previous calculation point
+    i[M_REF_COUNT] = 0
+    i[M_HAVE_LAST] = 0
+    f[M_REF_FT] = 0.0
+    f[M_LAST_T] = math.nan
+    f[M_LAST_SPEED] = math.nan
+    f[M_LAST_ACCEL] = math.nan
+
+
+@njit
+def update_m(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into m; True at each calculation (a fresh value, 0 when no edge fell in the period)."""
+    i[M_FRAMES] += 1
+    if not i[M_HAVE_REF]:
+        i[M_HAVE_REF] = 1
+        i[M_REF_COUNT] = edge_count
+        f[M_REF_FT] = frame_time
+        return False
+    if i[M_FRAMES] % i[M_CALC]:
+        return False                                  # between calculations: nothing new
+    period = frame_time - f[M_REF_FT]
+    if not period > 0.0:
+        # frame times not increasing (corrupt input): nothing to divide, the last value held
+        return _held(f, i, out, M_HAVE_LAST, M_LAST_T)
+    speed = 2.0 * math.pi * (edge_count - i[M_REF_COUNT]) / (i[M_PPR] * period)
+    accel = (speed - f[M_LAST_SPEED]) / period if i[M_HAVE_LAST] else math.nan     # eq. 12
+    i[M_REF_COUNT] = edge_count
+    f[M_REF_FT] = frame_time
+    return _fresh(f, i, out, M_HAVE_LAST, M_LAST_T, frame_time - 0.5 * period, speed, accel)
+
+
+class MMethod(KernelEncoder):
     """M method (``m``): edges counted in the calculation period, omega = 2 pi n_M / (N T_calc).
 
     T_calc is measured from the frame times (ECU clock). The value is the mean speed
@@ -311,54 +346,94 @@ class MMethod(_Holding, EncoderEstimator):
     """
 
     name = "m"
+    kind = K_M
+    _update_kernel = staticmethod(update_m)
+    _reset_kernel = staticmethod(reset_m)
 
     def __init__(self, ppr: int = 48, calc_frames: int = 2):
         super().__init__(ppr)
         self.calc_frames = _check_calc_frames(calc_frames)
-        self.reset()
+        self._adopt(*build_m(self.ppr, self.calc_frames))
 
     @property
     def nominal_delay_s(self) -> float:
         # Middle of the period, measured from the frame time that closes it.
         return 0.5 * self.calc_frames * FRAME_PERIOD
 
-    def reset(self) -> None:
-        self._frames = 0
-        self._ref = None            # (edge count, frame time) at the previous calculation point
-        self._last: Estimate | None = None
 
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        self._frames += 1
-        if self._ref is None:
-            self._ref = (edge_count, frame_time)
-            return None
-        if self._frames % self.calc_frames:
-            return self._hold()
-        c0, f0 = self._ref
-        period = frame_time - f0
-        speed = 2.0 * math.pi * (edge_count - c0) / (self.ppr * period)
-        accel = float("nan") if self._last is None else (speed - self._last.speed) / period   # eq. 12
-        self._ref = (edge_count, frame_time)
-        self._last = Estimate(frame_time - 0.5 * period, speed, accel, source="encoder")
-        return self._last
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, calc_frames: int = 2):
-        count = np.asarray(edge_count, dtype=np.int64)
-        ft = np.asarray(frame_time, dtype=float)
-        n = len(count)
-        calc = np.arange(calc_frames - 1, n, calc_frames)
-        calc = calc[calc > 0]
-        if not len(calc):
-            return _hold_frames(n, calc, [], [], [])
-        pts = np.concatenate(([0], calc))
-        period = np.diff(ft[pts])
-        speed = 2.0 * np.pi * np.diff(count[pts]) / (ppr * period)
-        accel = np.concatenate(([np.nan], np.diff(speed) / period[1:])) if len(speed) else speed
-        return _hold_frames(n, calc, ft[calc] - 0.5 * period, speed, accel)
+# ----------------------------------------------------------------------------- t
+(T_PPR, T_CALC, T_FRAMES, T_HAVE_PREV, T_PREV_COUNT, T_HAVE_PA, T_PA_COUNT, T_HAVE_PB, T_PB_COUNT, T_WARM,
+ T_HAVE_LAST) = range(11)
+T_I_SIZE = 11
+T_PA_T, T_PB_T, T_PREV_CALC_FT, T_LAST_SPEED = range(4)
+T_F_SIZE = 4
 
 
-class TMethod(_Holding, EncoderEstimator):
+def build_t(ppr: int = 48, calc_frames: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``t``, as after ``reset_t``; one last-edge time per frame, so two known edges need
+    ``calc_frames`` >= 2."""
+    f = np.zeros(T_F_SIZE)
+    i = np.zeros(T_I_SIZE, dtype=np.int64)
+    i[T_PPR], i[T_CALC] = _check_ppr(ppr), _check_calc_frames(calc_frames, minimum=2)
+    reset_t(f, i)
+    return f, i
+
+
+@njit
+def reset_t(f, i):
+    i[T_FRAMES] = 0
+    i[T_HAVE_PREV] = 0      # edge count of the previous frame
+    i[T_PREV_COUNT] = 0
+    i[T_HAVE_PA] = 0        # second-to-last known edge of the period (count, time)
+    i[T_PA_COUNT] = 0
+    i[T_HAVE_PB] = 0        # last known edge of the period
+    i[T_PB_COUNT] = 0
+    i[T_WARM] = 0           # 1 once a complete period has started
+    i[T_HAVE_LAST] = 0
+    f[T_PA_T] = 0.0
+    f[T_PB_T] = 0.0
+    f[T_PREV_CALC_FT] = 0.0
+    f[T_LAST_SPEED] = math.nan
+
+
+@njit
+def update_t(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into t; True at each calculation after the first complete period."""
+    i[T_FRAMES] += 1
+    if not i[T_HAVE_PREV]:
+        i[T_HAVE_PREV] = 1
+        i[T_PREV_COUNT] = edge_count
+        return False
+    if edge_count > i[T_PREV_COUNT]:
+        i[T_HAVE_PA], i[T_PA_COUNT], f[T_PA_T] = i[T_HAVE_PB], i[T_PB_COUNT], f[T_PB_T]
+        i[T_HAVE_PB], i[T_PB_COUNT], f[T_PB_T] = 1, edge_count, last_edge_time
+    i[T_PREV_COUNT] = edge_count
+    if i[T_FRAMES] % i[T_CALC]:
+        return False                                  # between calculations: nothing new
+    pair = i[T_HAVE_PA] == 1
+    i[T_HAVE_PA] = 0                                  # the next period starts empty
+    i[T_HAVE_PB] = 0
+    prev_ft = f[T_PREV_CALC_FT]
+    f[T_PREV_CALC_FT] = frame_time
+    if not i[T_WARM]:
+        i[T_WARM] = 1
+        return False
+    period = frame_time - prev_ft
+    span = f[T_PB_T] - f[T_PA_T]
+    if pair and span > 0.0:
+        speed = 2.0 * math.pi * (i[T_PB_COUNT] - i[T_PA_COUNT]) / (i[T_PPR] * span)
+        t = f[T_PB_T] - 0.5 * span
+    else:
+        # fewer than two known edges in the period (or two at one instant: corrupt input)
+        speed = 0.0
+        t = frame_time - 0.5 * period
+    accel = (speed - f[T_LAST_SPEED]) / period if i[T_HAVE_LAST] and period > 0.0 else math.nan   # eq. 12
+    i[T_HAVE_LAST] = 1
+    f[T_LAST_SPEED] = speed
+    return _emit(out, t, speed, accel, False)
+
+
+class TMethod(KernelEncoder):
     """T method (``t``) at frame granularity: omega = 2 pi x / (N T_T).
 
     T_T is the time between the last two edges of the current calculation period
@@ -372,81 +447,17 @@ class TMethod(_Holding, EncoderEstimator):
     """
 
     name = "t"
+    kind = K_T
+    _update_kernel = staticmethod(update_t)
+    _reset_kernel = staticmethod(reset_t)
 
     def __init__(self, ppr: int = 48, calc_frames: int = 2):
         super().__init__(ppr)
-        # One frame per period reports one edge time: two known edges need >= 2 frames.
         self.calc_frames = _check_calc_frames(calc_frames, minimum=2)
-        self.reset()
+        self._adopt(*build_t(self.ppr, self.calc_frames))
 
     @property
     def nominal_delay_s(self) -> float:
         # Middle of T_T, which at speed spans the last frame of the period (half a frame
         # before its last edge); at low speed it spans up to the whole period.
         return 0.5 * FRAME_PERIOD
-
-    def reset(self) -> None:
-        self._frames = 0
-        self._prev_count = None
-        self._pa = None             # second-to-last known edge of the period (count, time)
-        self._pb = None             # last known edge of the period
-        self._prev_calc_ft = None
-        self._warm = False          # True once a complete period has started
-        self._last: Estimate | None = None
-
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        self._frames += 1
-        if self._prev_count is None:
-            self._prev_count = edge_count
-            return None
-        if edge_count > self._prev_count:
-            self._pa, self._pb = self._pb, (edge_count, last_edge_time)
-        self._prev_count = edge_count
-        if self._frames % self.calc_frames:
-            return self._hold()
-        pa, pb = self._pa, self._pb
-        self._pa = self._pb = None            # the next period starts empty
-        prev_ft, self._prev_calc_ft = self._prev_calc_ft, frame_time
-        if not self._warm:
-            self._warm = True
-            return None
-        period = frame_time - prev_ft
-        if pa is not None:
-            span = pb[1] - pa[1]
-            speed = 2.0 * math.pi * (pb[0] - pa[0]) / (self.ppr * span)
-            t = pb[1] - 0.5 * span
-        else:
-            speed, t = 0.0, frame_time - 0.5 * period
-        accel = float("nan") if self._last is None else (speed - self._last.speed) / period   # eq. 12
-        self._last = Estimate(t, speed, accel, source="encoder")
-        return self._last
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, calc_frames: int = 2):
-        calc_frames = _check_calc_frames(calc_frames, minimum=2)
-        count = np.asarray(edge_count, dtype=np.int64)
-        le = np.asarray(last_edge_time, dtype=float)
-        ft = np.asarray(frame_time, dtype=float)
-        n = len(count)
-        calc = np.arange(calc_frames - 1, n, calc_frames)
-        calc = calc[calc > 0]
-        if len(calc) < 2:
-            return _hold_frames(n, np.zeros(0, int), [], [], [])
-        idx = np.arange(n)
-        pulse = np.zeros(n, dtype=bool)
-        pulse[1:] = np.diff(count) > 0
-        last_pulse = np.maximum.accumulate(np.where(pulse, idx, -1))   # newest frame with edges, <= i
-        before = np.concatenate(([-1], last_pulse[:-1]))               # ... strictly before i
-        start = calc[:-1]                   # the period (start, end] of each output
-        end = calc[1:]
-        b = last_pulse[end]
-        a = np.where(b >= 0, before[np.maximum(b, 0)], -1)
-        ok = (a > start) & (b > start)
-        a_, b_ = np.maximum(a, 0), np.maximum(b, 0)
-        span = le[b_] - le[a_]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            speed = np.where(ok, 2.0 * np.pi * (count[b_] - count[a_]) / (ppr * np.where(ok, span, 1.0)), 0.0)
-        period = ft[end] - ft[start]
-        t = np.where(ok, le[b_] - 0.5 * span, ft[end] - 0.5 * period)
-        accel = np.concatenate(([np.nan], np.diff(speed) / period[1:]))
-        return _hold_frames(n, end, t, speed, accel)

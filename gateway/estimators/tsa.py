@@ -27,8 +27,9 @@ direction, so after a reversal the index walks the teeth backwards: the learned
 correction is then misplaced until relearned (its size scales with speed, so it
 is small near the reversal).
 
-Estimators (all streaming, with an equivalent ``batch``)
---------------------------------------------------------
+Estimators (njit kernels over two state arrays, docs/engine.md; ``batch`` is the
+driver loop ``dispatch_encoder.encoder_batch`` over the same kernels)
+--------------------------------------------------------------------------------
 ``tsa``       eqs. 1-4: least-squares polynomial of order m (default 2) through
               the last n events (default 15, the paper's Fig. 6), differentiated
               analytically and evaluated at the newest event: ``Estimate.t = t_k``,
@@ -51,7 +52,8 @@ import math
 
 import numpy as np
 
-from .base import EncoderEstimator, Estimate
+from .kinds import K_NOTCH, K_TSA, K_TSA_NRLS
+from .tonewheel import KernelEncoder, _check_ppr, _fresh, _held, njit
 
 TWO_PI = 2.0 * math.pi
 #: tsa-nrls's default TSA window, in revolutions (see ``TSANRLS``)
@@ -62,66 +64,14 @@ def _resolve_span(span_edges, ppr):
     return max(1, round(NRLS_SPAN_REVS * ppr)) if span_edges == "auto" else span_edges
 
 
-# ----------------------------------------------------------------------------- events and TSA
-def frame_events(edge_count, last_edge_time) -> np.ndarray:
-    """Indices of the frames that are encoder events (count increased since the previous frame)."""
-    count = np.asarray(edge_count, dtype=np.int64)
-    ev = np.zeros(len(count), dtype=bool)
-    ev[1:] = np.diff(count) > 0
-    return np.nonzero(ev)[0]
-
-
-def tsa_fit(tw: np.ndarray, cw: np.ndarray, mask: np.ndarray, ppr: int, order: int
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Eqs. 1-4 for a stack of windows: ``tw`` (J, L) event times, ``cw`` (J, L) edge counts,
-    oldest first, ``mask`` (J, L) True for the events of each window (a suffix of the row).
-
-    Returns omega and alpha (J,) of the least-squares polynomial at the newest event.
-    Times are taken relative to the newest event and scaled by the window span
-    (u in [-1, 0]) and angles relative to the newest event, so that the normal
-    equations A^T A x = A^T b stay well conditioned whatever the clock value; the
-    derivatives (3)-(4) at u = 0 are then p_1 / s and 2 p_2 / s^2.
-    """
-    J, L = tw.shape
-    first = L - np.count_nonzero(mask, axis=1)
-    tk = tw[:, -1:]
-    s = tk[:, 0] - tw[np.arange(J), first]
-    u = np.where(mask, (tw - tk) / s[:, None], 0.0)
-    y = np.where(mask, (cw - cw[:, -1:]).astype(float) * (TWO_PI / ppr), 0.0)
-    V = u[..., None] ** np.arange(order + 1) * mask[..., None]     # rows of A (ascending powers)
-    ata = np.einsum("jni,jnk->jik", V, V)
-    aty = np.einsum("jni,jn->ji", V, y)
-    p = np.linalg.solve(ata, aty[..., None])[..., 0]
-    omega = p[:, 1] / s
-    alpha = 2.0 * p[:, 2] / (s * s) if order >= 2 else np.full(J, np.nan)
-    return omega, alpha
-
-
-def _frames_output(n: int, idx: np.ndarray, t, speed, accel) -> dict[str, np.ndarray]:
-    """Per-frame arrays: fresh values at frames ``idx``, held (stale) until the next one."""
-    out = {k: np.full(n, np.nan) for k in ("t", "speed", "accel", "radius")}
-    out["stale"] = np.zeros(n, dtype=bool)
-    last = np.full(n, -1)
-    last[idx] = np.arange(len(idx))
-    last = np.maximum.accumulate(last)
-    have = last >= 0
-    j = last[have]
-    out["t"][have] = np.asarray(t, float)[j]
-    out["speed"][have] = np.asarray(speed, float)[j]
-    out["accel"][have] = np.asarray(accel, float)[j]
-    out["stale"][have] = True
-    out["stale"][idx] = False
-    return out
-
-
 def _window_params(n, order, span_edges, max_events):
-    if int(order) != order or order < 1:
+    if isinstance(order, bool) or int(order) != order or order < 1:
         raise ValueError(f"order must be an integer >= 1, got {order!r}")
-    if int(n) != n or n <= order:
+    if isinstance(n, bool) or int(n) != n or n <= order:
         raise ValueError(f"n must be an integer > order ({order}), got {n!r}")
     if span_edges is None:
         return int(n), int(order), None, int(n)
-    if int(span_edges) != span_edges or span_edges < 1:
+    if isinstance(span_edges, bool) or int(span_edges) != span_edges or span_edges < 1:
         raise ValueError(f"span_edges must be an integer >= 1, got {span_edges!r}")
     cap = 2 * int(n) if max_events is None else int(max_events)
     if cap < order + 2:
@@ -129,7 +79,203 @@ def _window_params(n, order, span_edges, max_events):
     return int(n), int(order), int(span_edges), cap
 
 
-class TSA(EncoderEstimator):
+# ----------------------------------------------------------------------------- state layout
+# One layout for tsa, tsa-nrls and notch: fixed i and f slots, then buffers located by offsets in i.
+(I_PPR, I_ORDER, I_SPAN, I_CAP, I_HAVE_PREV, I_PREV_COUNT, I_EVENTS, I_HAVE_LAST, I_HARM,
+ I_NR_STARTED, I_HPW_ON, I_HPA_ON, I_NO_HAVE_TPREV, I_NO_HAVE_DT, I_NW_ON, I_NA_ON,
+ I_TBUF, I_SCRATCH, I_THW, I_GAW, I_THA, I_GAA, I_G0W, I_G0A, I_REG) = range(25)
+I_HEADER = 25           # i[I_HEADER : I_HEADER + cap]: edge counts of the buffered events, oldest first
+(F_LAST_T, F_LAST_SPEED, F_LAST_ACCEL, F_WC, F_KAPPA, F_BETA, F_BOUND_W, F_BOUND_A,
+ F_HPW_X, F_HPW_Y, F_HPA_X, F_HPA_Y, F_NR_TPREV,
+ F_DAMPING, F_NO_TPREV, F_NO_DT, F_DELAY,
+ F_NW_X1, F_NW_X2, F_NW_D1, F_NW_D2, F_NA_X1, F_NA_X2, F_NA_D1, F_NA_D2) = range(25)
+F_HEADER = 25
+# regressor scratch of tsa-nrls (each 2M long, from i[I_REG]): phi, psi, D, Phi_w, Phi_a, Gamma Phi
+R_PHI, R_PSI, R_D, R_REGW, R_REGA, R_GPHI = range(6)
+
+
+def _layout(ppr, order, span, cap, harmonics=0):
+    """Allocate f and i for a window of ``cap`` events (and 2 ``harmonics`` NRLS parameters per model)."""
+    q = 2 * harmonics
+    m1 = order + 1
+    sizes = [(I_TBUF, cap), (I_SCRATCH, m1 * m1 + 2 * m1), (I_THW, q), (I_GAW, q * q), (I_THA, q),
+             (I_GAA, q * q), (I_G0W, q), (I_G0A, q), (I_REG, 6 * q)]
+    i = np.zeros(I_HEADER + cap, dtype=np.int64)
+    n_f = F_HEADER
+    for slot, size in sizes:
+        i[slot] = n_f
+        n_f += size
+    f = np.zeros(n_f)
+    i[I_PPR], i[I_ORDER], i[I_SPAN], i[I_CAP], i[I_HARM] = ppr, order, -1 if span is None else span, cap, harmonics
+    return f, i
+
+
+# ----------------------------------------------------------------------------- events and TSA (eqs. 1-4)
+@njit
+def _reset_window(f, i):
+    i[I_HAVE_PREV] = 0
+    i[I_PREV_COUNT] = 0
+    i[I_EVENTS] = 0
+    i[I_HAVE_LAST] = 0
+    cap = i[I_CAP]
+    for j in range(cap):
+        f[i[I_TBUF] + j] = 0.0
+        i[I_HEADER + j] = 0
+    f[F_LAST_T] = math.nan
+    f[F_LAST_SPEED] = math.nan
+    f[F_LAST_ACCEL] = math.nan
+
+
+@njit
+def _push(f, i, edge_count, last_edge_time):
+    """Record the frame; True when it is a new event (its count increased; the first frame after a reset
+    only gives the reference count)."""
+    if not i[I_HAVE_PREV]:
+        i[I_HAVE_PREV] = 1
+        i[I_PREV_COUNT] = edge_count
+        return False
+    prev = i[I_PREV_COUNT]
+    i[I_PREV_COUNT] = edge_count
+    if edge_count <= prev:
+        return False
+    cap, tb = i[I_CAP], i[I_TBUF]
+    for j in range(cap - 1):
+        f[tb + j] = f[tb + j + 1]
+        i[I_HEADER + j] = i[I_HEADER + j + 1]
+    f[tb + cap - 1] = last_edge_time
+    i[I_HEADER + cap - 1] = edge_count
+    i[I_EVENTS] += 1
+    return True
+
+
+@njit
+def _window_start(i):
+    """Buffer index of the oldest event in the current window, -1 while it is not yet full."""
+    cap, k = i[I_CAP], i[I_EVENTS]
+    if i[I_SPAN] < 0:
+        return 0 if k >= cap else -1
+    have = min(k, cap)
+    base = cap - have
+    target = i[I_HEADER + cap - 1] - i[I_SPAN]
+    lo, hi = 0, have                           # first event inside the span: searchsorted(..., "left")
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if i[I_HEADER + base + mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    start = lo
+    if start == 0 and k < cap:
+        return -1                              # the span reaches back before the first event
+    start = min(start, have - i[I_ORDER] - 2)
+    if start < 0:
+        return -1
+    return base + start
+
+
+@njit
+def _solve(f, a0, b0, m):
+    """Solve A x = b in place (A row-major at f[a0:], b at f[b0:], x overwrites b) by Gaussian elimination
+    with partial pivoting: m <= 5 here, no allocation per frame (np.linalg.solve copies and calls LAPACK,
+    6x slower at 3x3). False when A is singular (fewer distinct event times than coefficients)."""
+    for col in range(m):
+        piv = col
+        big = abs(f[a0 + col * m + col])
+        for r in range(col + 1, m):
+            v = abs(f[a0 + r * m + col])
+            if v > big:
+                big, piv = v, r
+        if not big > 0.0:
+            return False
+        if piv != col:
+            for c in range(m):
+                f[a0 + col * m + c], f[a0 + piv * m + c] = f[a0 + piv * m + c], f[a0 + col * m + c]
+            f[b0 + col], f[b0 + piv] = f[b0 + piv], f[b0 + col]
+        for r in range(col + 1, m):
+            fac = f[a0 + r * m + col] / f[a0 + col * m + col]
+            for c in range(col, m):
+                f[a0 + r * m + c] -= fac * f[a0 + col * m + c]
+            f[b0 + r] -= fac * f[b0 + col]
+    for r in range(m - 1, -1, -1):
+        acc = f[b0 + r]
+        for c in range(r + 1, m):
+            acc -= f[a0 + r * m + c] * f[b0 + c]
+        f[b0 + r] = acc / f[a0 + r * m + r]
+    return True
+
+
+@njit
+def _tsa_fit(f, i, start):
+    """Eqs. 1-4 over the buffered events start..cap-1: (ok, omega, alpha) of the least-squares polynomial
+    at the newest event. Times relative to the newest event and scaled by the window span (u in [-1, 0]),
+    angles relative to the newest event, so that the normal equations A^T A p = A^T y stay well
+    conditioned whatever the clock value; the derivatives (3)-(4) at u = 0 are p_1 / s and 2 p_2 / s^2."""
+    cap, tb, order = i[I_CAP], i[I_TBUF], i[I_ORDER]
+    m = order + 1
+    a0 = i[I_SCRATCH]
+    b0 = a0 + m * m
+    pw = b0 + m                                # powers of u of one event
+    tk = f[tb + cap - 1]
+    ck = i[I_HEADER + cap - 1]
+    s = tk - f[tb + start]
+    if not s > 0.0:
+        return False, math.nan, math.nan
+    for k in range(m * m + m):
+        f[a0 + k] = 0.0
+    rad_per_edge = TWO_PI / i[I_PPR]
+    for j in range(start, cap):
+        u = (f[tb + j] - tk) / s
+        y = float(i[I_HEADER + j] - ck) * rad_per_edge
+        v = 1.0
+        for p in range(m):
+            f[pw + p] = v
+            v *= u
+        for r in range(m):
+            for c in range(m):
+                f[a0 + r * m + c] += f[pw + r] * f[pw + c]
+            f[b0 + r] += f[pw + r] * y
+    if not _solve(f, a0, b0, m):
+        return False, math.nan, math.nan
+    omega = f[b0 + 1] / s
+    alpha = 2.0 * f[b0 + 2] / (s * s) if order >= 2 else math.nan
+    return True, omega, alpha
+
+
+@njit
+def _measure(f, i, edge_count, last_edge_time):
+    """(ok, omega, alpha): the TSA at a new event with a full window; not ok when there is none."""
+    if not _push(f, i, edge_count, last_edge_time):
+        return False, math.nan, math.nan
+    start = _window_start(i)
+    if start < 0:
+        return False, math.nan, math.nan
+    return _tsa_fit(f, i, start)
+
+
+def build_tsa(ppr: int = 48, n: int = 15, order: int = 2, span_edges: int | None = None,
+              max_events: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``tsa``, as after ``reset_tsa``."""
+    _, order, span, cap = _window_params(n, order, span_edges, max_events)
+    f, i = _layout(_check_ppr(ppr), order, span, cap)
+    reset_tsa(f, i)
+    return f, i
+
+
+@njit
+def reset_tsa(f, i):
+    _reset_window(f, i)
+
+
+@njit
+def update_tsa(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into tsa; a fresh value at each new event, the last one held (stale) otherwise."""
+    ok, omega, alpha = _measure(f, i, edge_count, last_edge_time)
+    if not ok:
+        return _held(f, i, out, I_HAVE_LAST, F_LAST_T)   # no new event: stale
+    return _fresh(f, i, out, I_HAVE_LAST, F_LAST_T, f[i[I_TBUF] + i[I_CAP] - 1], omega, alpha)
+
+
+class TSA(KernelEncoder):
     """Time-stamping algorithm (``tsa``), Aguado-Rojas et al. 2020 sec. II, eqs. 1-4.
 
     Polynomial of order ``order`` (m, default 2) fitted by least squares to the last
@@ -148,13 +294,19 @@ class TSA(EncoderEstimator):
     """
 
     name = "tsa"
+    kind = K_TSA
+    _update_kernel = staticmethod(update_tsa)
+    _reset_kernel = staticmethod(reset_tsa)
 
     def __init__(self, ppr: int = 48, n: int = 15, order: int = 2, span_edges: int | None = None,
                  max_events: int | None = None):
         super().__init__(ppr)
         self.n, self.order, self.span_edges, self._cap = _window_params(n, order, span_edges, max_events)
         self.max_events = self._cap if span_edges is not None else None
-        self.reset()
+        self._adopt(*self._build())
+
+    def _build(self):
+        return build_tsa(self.ppr, self.n, self.order, self.span_edges, self.max_events)
 
     @property
     def nominal_delay_s(self) -> float:
@@ -162,106 +314,12 @@ class TSA(EncoderEstimator):
         # the frame is the time since the newest edge, speed-dependent.
         return 0.0
 
-    def reset(self) -> None:
-        self._prev_count = None
-        self._t = np.zeros(self._cap)
-        self._c = np.zeros(self._cap, dtype=np.int64)
-        self._events = 0
-        self._last: Estimate | None = None
 
-    def _push(self, edge_count: int, last_edge_time: float) -> bool:
-        """Record the frame; True when it is a new event."""
-        prev, self._prev_count = self._prev_count, edge_count
-        if prev is None or edge_count <= prev:
-            return False
-        self._t[:-1] = self._t[1:]
-        self._c[:-1] = self._c[1:]
-        self._t[-1], self._c[-1] = last_edge_time, edge_count
-        self._events += 1
-        return True
-
-    def _window(self) -> np.ndarray | None:
-        """Mask of the buffered events in the current window, None while it is not yet full."""
-        cap, k = self._cap, self._events
-        if self.span_edges is None:
-            return np.ones(cap, dtype=bool) if k >= cap else None
-        have = min(k, cap)
-        c = self._c[cap - have:]
-        start = int(np.searchsorted(c, c[-1] - self.span_edges, side="left"))   # first event inside the span
-        if start == 0 and k < cap:
-            return None                          # the span reaches back before the first event
-        start = min(start, have - self.order - 2)
-        if start < 0:
-            return None
-        mask = np.zeros(cap, dtype=bool)
-        mask[cap - have + start:] = True
-        return mask
-
-    def _fit(self, mask) -> tuple[float, float]:
-        w, a = tsa_fit(self._t[None, :], self._c[None, :], mask[None, :], self.ppr, self.order)
-        return float(w[0]), float(a[0])
-
-    def _hold(self) -> Estimate | None:
-        e = self._last
-        return None if e is None else Estimate(e.t, e.speed, e.accel, source="encoder", stale=True)
-
-    def _measure(self, edge_count: int, last_edge_time: float) -> tuple[float, float] | None:
-        """TSA speed and acceleration at a new event, None when there is none (or no full window)."""
-        if not self._push(edge_count, last_edge_time):
-            return None
-        mask = self._window()
-        return None if mask is None else self._fit(mask)
-
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        m = self._measure(edge_count, last_edge_time)
-        if m is None:
-            return self._hold()
-        self._last = Estimate(float(self._t[-1]), m[0], m[1], source="encoder")
-        return self._last
-
-    @classmethod
-    def _batch_tsa(cls, edge_count, last_edge_time, ppr, n, order, span_edges=None, max_events=None):
-        """The TSA at every event with a full window, vectorised.
-
-        Returns frame indices, times and counts of those events and omega, alpha there.
-        """
-        n, order, span, cap = _window_params(n, order, span_edges, max_events)
-        idx = frame_events(edge_count, last_edge_time)
-        te = np.asarray(last_edge_time, dtype=float)[idx]
-        ce = np.asarray(edge_count, dtype=np.int64)[idx]
-        J = len(idx)
-        j = np.arange(J)
-        if span is None:
-            start = j - n + 1
-            valid = start >= 0
-        else:
-            s_span = np.searchsorted(ce, ce - span, side="left")
-            valid = (s_span >= 1) | (j + 1 >= cap)
-            start = np.minimum(np.maximum(s_span, j - cap + 1), j - order - 1)
-            valid &= start >= 0
-        if not valid.any():
-            return idx[:0], te[:0], ce[:0], np.zeros(0), np.zeros(0)
-        pad = cap - 1                                     # left padding so every row has cap entries
-        tp = np.concatenate((np.full(pad, te[0] if J else 0.0), te))
-        cp = np.concatenate((np.full(pad, ce[0] if J else 0), ce))
-        tw = np.lib.stride_tricks.sliding_window_view(tp, cap)[valid]
-        cw = np.lib.stride_tricks.sliding_window_view(cp, cap)[valid]
-        pos = (j[valid] - cap + 1)[:, None] + np.arange(cap)          # event index of each column
-        mask = pos >= start[valid][:, None]
-        omega, alpha = tsa_fit(tw, cw, mask, ppr, order)
-        return idx[valid], te[valid], ce[valid], omega, alpha
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, n: int = 15, order: int = 2,
-              span_edges: int | None = None, max_events: int | None = None):
-        idx, te, _, omega, alpha = cls._batch_tsa(edge_count, last_edge_time, ppr, n, order, span_edges,
-                                                  max_events)
-        return _frames_output(len(edge_count), idx, te, omega, alpha)
-
-
-# ----------------------------------------------------------------------------- stage 1: high-pass
-class _HighPass:
-    """First-order high-pass s / (s + w_c), Fig. 4 stage 1, discretised per event.
+# ----------------------------------------------------------------------------- tsa-nrls, Fig. 4
+@njit
+def _high_pass(f, i, on, x_slot, y_slot, x, dt):
+    """First-order high-pass s / (s + w_c), Fig. 4 stage 1, discretised per event (state: flag ``on``,
+    f[x_slot], f[y_slot]).
 
     Events are not equally spaced (edge times jitter within the frame, frames without
     edges drop out), so each step uses its own dt in the Tustin (bilinear) form
@@ -270,38 +328,30 @@ class _HighPass:
     17 Hz for 1 Hz) at the revolution frequency. The state starts at the first input
     (output 0), so the DC level of the speed does not enter the identifier as a step.
     """
-
-    __slots__ = ("wc", "x", "y")
-
-    def __init__(self, cutoff_hz: float):
-        self.wc = TWO_PI * cutoff_hz
-        self.x = None
-        self.y = 0.0
-
-    def step(self, x: float, dt: float) -> float:
-        if self.x is None:
-            self.x, self.y = x, 0.0
-            return 0.0
-        d = 2.0 + self.wc * dt
-        self.y = (2.0 - self.wc * dt) / d * self.y + 2.0 / d * (x - self.x)
-        self.x = x
-        return self.y
+    if not i[on]:
+        i[on] = 1
+        f[x_slot], f[y_slot] = x, 0.0
+        return 0.0
+    d = 2.0 + f[F_WC] * dt
+    f[y_slot] = (2.0 - f[F_WC] * dt) / d * f[y_slot] + 2.0 / d * (x - f[x_slot])
+    f[x_slot] = x
+    return f[y_slot]
 
 
-# ----------------------------------------------------------------------------- stage 2: NRLS
-def fourier_regressors(theta: float, harmonics: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """phi(theta), psi(theta) and the diagonal of D of eqs. 9-10 (length 2M)."""
-    k = np.arange(1, harmonics + 1)
-    c, s = np.cos(k * theta), np.sin(k * theta)
-    phi = np.empty(2 * harmonics)
-    psi = np.empty(2 * harmonics)
-    phi[0::2], phi[1::2] = c, -s
-    psi[0::2], psi[1::2] = s, c
-    return phi, psi, np.repeat(k, 2).astype(float)
+@njit
+def _trace(f, ga, q):
+    """trace of the q x q matrix at f[ga:]; the bound is summed by this same function, so that
+    trace(Gamma_0) == bound exactly and the first step forgets as intended."""
+    acc = 0.0
+    for a in range(q):
+        acc += f[ga + a * q + a]
+    return acc
 
 
-class _NRLS:
-    """Normalised least squares with forgetting factor, eqs. 12-14 ([24] Ioannou & Sun, ch. 4).
+@njit
+def _nrls(f, i, th, ga, bound, reg, zeta, dt):
+    """Normalised least squares with forgetting factor, eqs. 12-14 ([24] Ioannou & Sun, ch. 4), one event
+    (theta at f[th:], Gamma at f[ga:], regressor Phi at f[reg:]); returns the a-priori prediction Phi^T theta.
 
     Continuous-time law:  d theta/dt = -Gamma Phi eps,
     d Gamma/dt = beta Gamma - Gamma Phi Phi^T Gamma / (1 + kappa Phi^T Phi),
@@ -324,26 +374,131 @@ class _NRLS:
     directions the regressor does not excite (e.g. a speed at which events hit only
     a few teeth).
     """
+    q = 2 * i[I_HARM]
+    gphi = i[I_REG] + R_GPHI * q
+    pred = 0.0
+    pp = 0.0
+    for a in range(q):
+        pred += f[reg + a] * f[th + a]
+        pp += f[reg + a] * f[reg + a]
+    c = dt / (1.0 + f[F_KAPPA] * pp)
+    if not _trace(f, ga, q) > bound:
+        # forgetting only while trace(Gamma) is within its initial value (bounded gain)
+        scale = math.exp(f[F_BETA] * dt)
+        for a in range(q * q):
+            f[ga + a] *= scale
+    phig = 0.0
+    for a in range(q):
+        acc = 0.0
+        for b in range(q):
+            acc += f[ga + a * q + b] * f[reg + b]
+        f[gphi + a] = acc
+        phig += f[reg + a] * acc
+    den = 1.0 + c * phig
+    step = c * (pred - zeta) / den
+    gain = c / den
+    for a in range(q):
+        f[th + a] -= step * f[gphi + a]
+        for b in range(q):
+            f[ga + a * q + b] -= gain * (f[gphi + a] * f[gphi + b])
+    return pred
 
-    __slots__ = ("kappa", "beta", "gamma", "theta", "bound")
 
-    def __init__(self, gamma0_diag: np.ndarray, kappa: float, beta: float):
-        self.kappa, self.beta = kappa, beta
-        self.gamma = np.diag(gamma0_diag).astype(float)
-        self.theta = np.zeros(len(gamma0_diag))           # theta_0 = 0 (paper sec. VI)
-        self.bound = float(np.sum(gamma0_diag))
+@njit
+def _nrls_step(f, i, count, t, omega_m, alpha_m):
+    """Stages 1-3 of Fig. 4 for both signals at one event: (omega_r, alpha_r), eqs. 15-16."""
+    harm = i[I_HARM]
+    q = 2 * harm
+    r0 = i[I_REG]
+    phi, psi, d, regw, rega = r0 + R_PHI * q, r0 + R_PSI * q, r0 + R_D * q, r0 + R_REGW * q, r0 + R_REGA * q
+    ppr = i[I_PPR]
+    theta_m = TWO_PI * (count % ppr) / ppr                   # tooth angle, exact from the count
+    for j in range(harm):                                    # phi, psi and D of eqs. 9-10
+        k = j + 1
+        ck, sk = math.cos(k * theta_m), math.sin(k * theta_m)
+        f[phi + 2 * j], f[phi + 2 * j + 1] = ck, -sk
+        f[psi + 2 * j], f[psi + 2 * j + 1] = sk, ck
+        f[d + 2 * j] = f[d + 2 * j + 1] = float(k)
+    w2 = omega_m * omega_m
+    for a in range(q):
+        f[regw + a] = f[d + a] * f[phi + a] * omega_m                             # Phi for model (9)
+        f[rega + a] = f[d + a] * f[phi + a] * alpha_m - f[d + a] * f[d + a] * f[psi + a] * w2   # model (10)
+    finite_alpha = math.isfinite(alpha_m)
+    if not i[I_NR_STARTED]:
+        i[I_NR_STARTED] = 1
+        f[F_NR_TPREV] = t
+        _high_pass(f, i, I_HPW_ON, F_HPW_X, F_HPW_Y, omega_m, 0.0)
+        if finite_alpha:
+            _high_pass(f, i, I_HPA_ON, F_HPA_X, F_HPA_Y, alpha_m, 0.0)
+        return omega_m, alpha_m                              # theta_0 = 0: no correction yet
+    dt = t - f[F_NR_TPREV]
+    f[F_NR_TPREV] = t
+    zw = _high_pass(f, i, I_HPW_ON, F_HPW_X, F_HPW_Y, omega_m, dt)
+    w = omega_m - _nrls(f, i, i[I_THW], i[I_GAW], f[F_BOUND_W], regw, zw, dt)        # eq. 15
+    a = alpha_m
+    if finite_alpha:
+        za = _high_pass(f, i, I_HPA_ON, F_HPA_X, F_HPA_Y, alpha_m, dt)
+        a = alpha_m - _nrls(f, i, i[I_THA], i[I_GAA], f[F_BOUND_A], rega, za, dt)     # eq. 16
+    return w, a
 
-    def step(self, phi: np.ndarray, zeta: float, dt: float) -> float:
-        """Update with one sample; returns the a-priori prediction Phi^T theta (before the update)."""
-        pred = float(phi @ self.theta)
-        m2 = 1.0 + self.kappa * float(phi @ phi)
-        c = dt / m2
-        g = self.gamma if np.trace(self.gamma) > self.bound else self.gamma * math.exp(self.beta * dt)
-        gphi = g @ phi
-        den = 1.0 + c * float(phi @ gphi)
-        self.theta = self.theta - (c * (pred - zeta) / den) * gphi
-        self.gamma = g - (c / den) * np.outer(gphi, gphi)
-        return pred
+
+def build_tsa_nrls(ppr: int = 48, n: int = 15, order: int = 2, harmonics: int | None = None,
+                   hp_cutoff_hz: float = 1.0, kappa: float = 1.0, beta: float = 0.1, gamma_rate: float = 5.0,
+                   gamma0=None, span_edges: int | str | None = "auto",
+                   max_events: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``tsa-nrls``, as after ``reset_tsa_nrls`` (parameters: ``TSANRLS``)."""
+    ppr = _check_ppr(ppr)
+    harmonics = int(harmonics) if harmonics is not None else math.ceil(ppr / n) + 1
+    if harmonics < 1:
+        raise ValueError(f"harmonics must be >= 1, got {harmonics!r}")
+    if not (hp_cutoff_hz > 0 and kappa > 0 and beta >= 0 and gamma_rate > 0):
+        raise ValueError("need hp_cutoff_hz > 0, kappa > 0, beta >= 0, gamma_rate > 0")
+    k = np.arange(1, harmonics + 1, dtype=float)
+    if gamma0 is not None:
+        g = np.asarray([float(x) for x in gamma0])
+        if len(g) != harmonics or not np.all(g > 0):
+            raise ValueError(f"gamma0 must be {harmonics} positive values, got {tuple(gamma0)!r}")
+        gw = ga = np.repeat(g, 2)
+    else:
+        # every harmonic the same initial convergence rate in both models (see TSANRLS)
+        gw = np.repeat(2.0 * np.sum(k ** 2) * gamma_rate / k ** 2, 2)
+        ga = np.repeat(2.0 * np.sum(k ** 4) * gamma_rate / k ** 4, 2)
+    _, order, span, cap = _window_params(n, order, _resolve_span(span_edges, ppr), max_events)
+    f, i = _layout(ppr, order, span, cap, harmonics)
+    q = 2 * harmonics
+    f[i[I_G0W]:i[I_G0W] + q], f[i[I_G0A]:i[I_G0A] + q] = gw, ga
+    f[F_WC], f[F_KAPPA], f[F_BETA] = TWO_PI * float(hp_cutoff_hz), float(kappa), float(beta)
+    reset_tsa_nrls(f, i)
+    # bounded gain: forgetting only while trace(Gamma) <= trace(Gamma_0)
+    f[F_BOUND_W], f[F_BOUND_A] = _trace(f, i[I_GAW], q), _trace(f, i[I_GAA], q)
+    return f, i
+
+
+@njit
+def reset_tsa_nrls(f, i):
+    _reset_window(f, i)
+    q = 2 * i[I_HARM]
+    for th, ga, g0 in ((i[I_THW], i[I_GAW], i[I_G0W]), (i[I_THA], i[I_GAA], i[I_G0A])):
+        for a in range(q):
+            f[th + a] = 0.0                                  # theta_0 = 0 (paper sec. VI)
+            for b in range(q):
+                f[ga + a * q + b] = f[g0 + a] if a == b else 0.0
+    i[I_NR_STARTED] = 0
+    i[I_HPW_ON] = 0
+    i[I_HPA_ON] = 0
+    f[F_HPW_X] = f[F_HPW_Y] = f[F_HPA_X] = f[F_HPA_Y] = f[F_NR_TPREV] = 0.0
+
+
+@njit
+def update_tsa_nrls(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into tsa-nrls: the TSA, then the identified disturbance removed (eqs. 15-16)."""
+    ok, omega_m, alpha_m = _measure(f, i, edge_count, last_edge_time)
+    if not ok:
+        return _held(f, i, out, I_HAVE_LAST, F_LAST_T)   # no new event: stale
+    newest = i[I_CAP] - 1
+    t = f[i[I_TBUF] + newest]
+    w, a = _nrls_step(f, i, i[I_HEADER + newest], t, omega_m, alpha_m)
+    return _fresh(f, i, out, I_HAVE_LAST, F_LAST_T, t, w, a)
 
 
 class TSANRLS(TSA):
@@ -354,7 +509,7 @@ class TSANRLS(TSA):
     1. zeta_w = HP(omega_m), zeta_a = HP(alpha_m): first-order high-pass, ``hp_cutoff_hz``
        (1 Hz, far below the revolution frequency: 17 Hz at 1020 rpm), which leaves the
        disturbance term of models (9)-(10) and removes the true speed / acceleration.
-    2. NRLS (eqs. 12-14, discretisation in ``_NRLS``) on zeta = Phi^T theta (eq. 11) with
+    2. NRLS (eqs. 12-14, discretisation in ``_nrls``) on zeta = Phi^T theta (eq. 11) with
        Phi_w = D phi(theta_m) omega_m                              (model 9)
        Phi_a = D phi(theta_m) alpha_m - D^2 psi(theta_m) omega_m^2  (model 10)
        kappa = 1, beta = 0.1, theta_0 = 0, Gamma_0 = diag[g1, g1, g2, g2, ...] decreasing
@@ -401,108 +556,41 @@ class TSANRLS(TSA):
     """
 
     name = "tsa-nrls"
+    kind = K_TSA_NRLS
+    _update_kernel = staticmethod(update_tsa_nrls)
+    _reset_kernel = staticmethod(reset_tsa_nrls)
 
     def __init__(self, ppr: int = 48, n: int = 15, order: int = 2, harmonics: int | None = None,
                  hp_cutoff_hz: float = 1.0, kappa: float = 1.0, beta: float = 0.1, gamma_rate: float = 5.0,
                  gamma0=None, span_edges: int | str | None = "auto", max_events: int | None = None):
         self.harmonics = int(harmonics) if harmonics is not None else math.ceil(ppr / n) + 1
-        if self.harmonics < 1:
-            raise ValueError(f"harmonics must be >= 1, got {harmonics!r}")
-        if not (hp_cutoff_hz > 0 and kappa > 0 and beta >= 0 and gamma_rate > 0):
-            raise ValueError("need hp_cutoff_hz > 0, kappa > 0, beta >= 0, gamma_rate > 0")
-        if gamma0 is not None:
-            gamma0 = tuple(float(g) for g in gamma0)
-            if len(gamma0) != self.harmonics or min(gamma0) <= 0:
-                raise ValueError(f"gamma0 must be {self.harmonics} positive values, got {gamma0!r}")
         self.hp_cutoff_hz, self.kappa, self.beta = float(hp_cutoff_hz), float(kappa), float(beta)
-        self.gamma_rate, self.gamma0 = float(gamma_rate), gamma0
+        self.gamma_rate = float(gamma_rate)
+        self.gamma0 = tuple(float(g) for g in gamma0) if gamma0 is not None else None
+        self._nrls_params = dict(harmonics=harmonics, hp_cutoff_hz=hp_cutoff_hz, kappa=kappa, beta=beta,
+                                 gamma_rate=gamma_rate, gamma0=gamma0, span_edges=span_edges)
         super().__init__(ppr, n, order, _resolve_span(span_edges, ppr), max_events)
 
-    def reset(self) -> None:
-        super().reset()
-        self._core = _NRLSCore(self.ppr, self.harmonics, self.hp_cutoff_hz, self.kappa, self.beta,
-                               self.gamma_rate, self.gamma0)
+    def _build(self):
+        return build_tsa_nrls(self.ppr, self.n, self.order, max_events=self.max_events, **self._nrls_params)
 
     @property
     def parameters(self) -> tuple[np.ndarray, np.ndarray]:
         """Current estimates of theta' (speed model 9) and theta'' (acceleration model 10)."""
-        return self._core.rls_w.theta.copy(), self._core.rls_a.theta.copy()
-
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        m = self._measure(edge_count, last_edge_time)
-        if m is None:
-            return self._hold()
-        t = float(self._t[-1])
-        w, a = self._core.step(int(self._c[-1]), t, m[0], m[1])
-        self._last = Estimate(t, w, a, source="encoder")
-        return self._last
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, n: int = 15, order: int = 2,
-              harmonics: int | None = None, hp_cutoff_hz: float = 1.0, kappa: float = 1.0, beta: float = 0.1,
-              gamma_rate: float = 5.0, gamma0=None, span_edges: int | str | None = "auto",
-              max_events: int | None = None):
-        # TSA vectorised; the RLS is recursive by nature, so stages 1-3 run as a loop
-        # over events (the same code as the streaming path).
-        est = cls(ppr, n, order, harmonics, hp_cutoff_hz, kappa, beta, gamma_rate, gamma0, span_edges, max_events)
-        idx, te, ce, omega, alpha = cls._batch_tsa(edge_count, last_edge_time, ppr, n, order,
-                                                   _resolve_span(span_edges, ppr), max_events)
-        core = est._core
-        w = np.empty(len(omega))
-        a = np.empty(len(omega))
-        for j, (c, t, wm, am) in enumerate(zip(ce.tolist(), te.tolist(), omega.tolist(), alpha.tolist())):
-            w[j], a[j] = core.step(c, t, wm, am)
-        return _frames_output(len(edge_count), idx, te, w, a)
-
-
-class _NRLSCore:
-    """Stages 1-3 of Fig. 4 for both signals, one call per event."""
-
-    def __init__(self, ppr, harmonics, hp_cutoff_hz, kappa, beta, gamma_rate, gamma0=None):
-        self.ppr, self.harmonics = ppr, harmonics
-        k = np.arange(1, harmonics + 1, dtype=float)
-        if gamma0 is not None:
-            gw = ga = np.repeat(np.asarray(gamma0, float), 2)
-        else:
-            gw = np.repeat(2.0 * np.sum(k ** 2) * gamma_rate / k ** 2, 2)
-            ga = np.repeat(2.0 * np.sum(k ** 4) * gamma_rate / k ** 4, 2)
-        self.rls_w = _NRLS(gw, kappa, beta)
-        self.rls_a = _NRLS(ga.copy(), kappa, beta)
-        self.hp_w, self.hp_a = _HighPass(hp_cutoff_hz), _HighPass(hp_cutoff_hz)
-        self.t_prev = None
-
-    def step(self, count: int, t: float, omega_m: float, alpha_m: float) -> tuple[float, float]:
-        theta_m = TWO_PI * (count % self.ppr) / self.ppr          # tooth angle, exact from the count
-        phi, psi, d = fourier_regressors(theta_m, self.harmonics)
-        reg_w = d * phi * omega_m                                 # Phi for model (9)
-        reg_a = d * phi * alpha_m - d * d * psi * (omega_m * omega_m)   # Phi for model (10)
-        if self.t_prev is None:
-            self.t_prev = t
-            self.hp_w.step(omega_m, 0.0)
-            if math.isfinite(alpha_m):
-                self.hp_a.step(alpha_m, 0.0)
-            return omega_m, alpha_m                              # theta_0 = 0: no correction yet
-        dt = t - self.t_prev
-        self.t_prev = t
-        zw = self.hp_w.step(omega_m, dt)
-        w = omega_m - self.rls_w.step(reg_w, zw, dt)              # eq. 15
-        if math.isfinite(alpha_m):
-            za = self.hp_a.step(alpha_m, dt)
-            a = alpha_m - self.rls_a.step(reg_a, za, dt)          # eq. 16
-        else:
-            a = alpha_m
-        return w, a
+        q = 2 * self.harmonics
+        f, i = self._f, self._i
+        return f[i[I_THW]:i[I_THW] + q].copy(), f[i[I_THA]:i[I_THA] + q].copy()
 
 
 # ----------------------------------------------------------------------------- notch baseline
-def notch_coefficients(w0: float, damping: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+@njit
+def notch_coefficients(w0, damping):
     """Second-order digital notch at ``w0`` rad/sample, the design of ``scipy.signal.iirnotch``.
 
     Analogue prototype (s^2 + W0^2) / (s^2 + 2 xi W0 s + W0^2), i.e. Q = 1 / (2 xi), mapped
     by the bilinear transform with the notch frequency and -3 dB bandwidth prewarped
     (iirnotch's formula: beta = tan(bw / 2), bw = w0 / Q). Written out so that it can be
-    re-designed at every event without scipy's per-call overhead; equal to
-    ``iirnotch(w0 / pi, Q)`` (tested).
+    re-designed at every event inside the kernel; equal to ``iirnotch(w0 / pi, Q)`` (tested).
     """
     bw = w0 * 2.0 * damping
     g = 1.0 / (1.0 + math.tan(0.5 * bw))
@@ -510,34 +598,87 @@ def notch_coefficients(w0: float, damping: float) -> tuple[tuple[float, float, f
     return (g, -2.0 * g * c, g), (1.0, -2.0 * g * c, 2.0 * g - 1.0)
 
 
-def notch_dc_delay(b, a) -> float:
+@njit
+def notch_dc_delay(b, a):
     """Group delay at DC of b(z)/a(z), in samples: sum k b_k / sum b_k - sum k a_k / sum a_k."""
     return (b[1] + 2 * b[2]) / (b[0] + b[1] + b[2]) - (a[1] + 2 * a[2]) / (a[0] + a[1] + a[2])
 
 
-class _TrackingNotch:
+@njit
+def _tracking_notch(f, i, on, s0, x, g, c):
     """The notch as y = x - d, d = BP(x) = (1 - g)(1 - z^-2) / (1 - 2 g c z^-1 + (2 g - 1) z^-2) x.
 
     Algebraically the same transfer function as ``notch_coefficients`` (b(z) / a(z) = 1 - BP),
-    but the state is the removed band-pass component d and input differences, neither of
-    which contains the DC level of the signal. In a direct form the state is ~ the DC level
-    (107 rad/s), and re-designing the coefficients at every event then injects
-    (coefficient change) x (DC level) into the output; here it only scales the ripple.
-    """
+    but the state (f[s0:s0+4] = x1, x2, d1, d2) is the removed band-pass component d and input
+    differences, neither of which contains the DC level of the signal. In a direct form the state is
+    ~ the DC level (107 rad/s), and re-designing the coefficients at every event then injects
+    (coefficient change) x (DC level) into the output; here it only scales the ripple."""
+    if not i[on]:
+        i[on] = 1
+        f[s0], f[s0 + 1] = x, x              # as if constant so far: nothing to remove
+        f[s0 + 2], f[s0 + 3] = 0.0, 0.0
+    d = (1.0 - g) * (x - f[s0 + 1]) + 2.0 * g * c * f[s0 + 2] - (2.0 * g - 1.0) * f[s0 + 3]
+    f[s0 + 1], f[s0] = f[s0], x
+    f[s0 + 3], f[s0 + 2] = f[s0 + 2], d
+    return x - d
 
-    __slots__ = ("x1", "x2", "d1", "d2")
 
-    def __init__(self):
-        self.x1 = None
+@njit
+def _notch_step(f, i, t, omega_m, alpha_m):
+    """The notch at W0 = omega_m on both signals at one event: (omega, alpha, declared delay s)."""
+    if i[I_NO_HAVE_TPREV]:
+        f[F_NO_DT] = t - f[F_NO_TPREV]
+        i[I_NO_HAVE_DT] = 1
+    f[F_NO_TPREV] = t
+    i[I_NO_HAVE_TPREV] = 1
+    if not i[I_NO_HAVE_DT]:
+        return omega_m, alpha_m, 0.0                     # no step yet: nothing to design with
+    dt = f[F_NO_DT]
+    w0 = abs(omega_m) * dt
+    if not 0.0 < w0 < 0.9 * math.pi:
+        i[I_NW_ON] = 0                                   # bypass; restart without transient later
+        i[I_NA_ON] = 0
+        f[F_DELAY] = 0.0
+        return omega_m, alpha_m, 0.0
+    b, a = notch_coefficients(w0, f[F_DAMPING])
+    f[F_DELAY] = notch_dc_delay(b, a) * dt
+    g, c = b[0], math.cos(w0)
+    w = _tracking_notch(f, i, I_NW_ON, F_NW_X1, omega_m, g, c)
+    acc = _tracking_notch(f, i, I_NA_ON, F_NA_X1, alpha_m, g, c) if math.isfinite(alpha_m) else alpha_m
+    return w, acc, f[F_DELAY]
 
-    def step(self, x: float, g: float, c: float) -> float:
-        if self.x1 is None:
-            self.x1 = self.x2 = x            # as if constant so far: nothing to remove
-            self.d1 = self.d2 = 0.0
-        d = (1.0 - g) * (x - self.x2) + 2.0 * g * c * self.d1 - (2.0 * g - 1.0) * self.d2
-        self.x2, self.x1 = self.x1, x
-        self.d2, self.d1 = self.d1, d
-        return x - d
+
+def build_notch(ppr: int = 48, n: int = 15, order: int = 2, damping: float = 0.5, span_edges: int | None = None,
+                max_events: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """State of ``notch``, as after ``reset_notch``."""
+    if not 0 < damping < 1:
+        raise ValueError(f"damping must be in (0, 1), got {damping!r}")
+    _, order, span, cap = _window_params(n, order, span_edges, max_events)
+    f, i = _layout(_check_ppr(ppr), order, span, cap)
+    f[F_DAMPING] = float(damping)
+    reset_notch(f, i)
+    return f, i
+
+
+@njit
+def reset_notch(f, i):
+    _reset_window(f, i)
+    i[I_NO_HAVE_TPREV] = 0
+    i[I_NO_HAVE_DT] = 0
+    i[I_NW_ON] = 0
+    i[I_NA_ON] = 0
+    f[F_NO_TPREV] = f[F_NO_DT] = f[F_DELAY] = 0.0
+
+
+@njit
+def update_notch(f, i, edge_count, last_edge_time, frame_time, out):
+    """One ENC frame into notch: the TSA through the tracking notch; ``t`` is the event minus the delay."""
+    ok, omega_m, alpha_m = _measure(f, i, edge_count, last_edge_time)
+    if not ok:
+        return _held(f, i, out, I_HAVE_LAST, F_LAST_T)   # no new event: stale
+    t = f[i[I_TBUF] + i[I_CAP] - 1]
+    w, a, delay = _notch_step(f, i, t, omega_m, alpha_m)
+    return _fresh(f, i, out, I_HAVE_LAST, F_LAST_T, t - delay, w, a)
 
 
 class TSANotch(TSA):
@@ -561,6 +702,9 @@ class TSANotch(TSA):
     """
 
     name = "notch"
+    kind = K_NOTCH
+    _update_kernel = staticmethod(update_notch)
+    _reset_kernel = staticmethod(reset_notch)
 
     def __init__(self, ppr: int = 48, n: int = 15, order: int = 2, damping: float = 0.5,
                  span_edges: int | None = None, max_events: int | None = None):
@@ -569,61 +713,9 @@ class TSANotch(TSA):
         self.damping = float(damping)
         super().__init__(ppr, n, order, span_edges, max_events)
 
+    def _build(self):
+        return build_notch(self.ppr, self.n, self.order, self.damping, self.span_edges, self.max_events)
+
     @property
     def nominal_delay_s(self) -> float:
-        return self._core.delay
-
-    def reset(self) -> None:
-        super().reset()
-        self._core = _NotchCore(self.damping)
-
-    def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
-        m = self._measure(edge_count, last_edge_time)
-        if m is None:
-            return self._hold()
-        t = float(self._t[-1])
-        w, a, delay = self._core.step(t, m[0], m[1])
-        self._last = Estimate(t - delay, w, a, source="encoder")
-        return self._last
-
-    @classmethod
-    def batch(cls, edge_count, last_edge_time, frame_time, ppr: int = 48, n: int = 15, order: int = 2,
-              damping: float = 0.5, span_edges: int | None = None, max_events: int | None = None):
-        # TSA vectorised; the time-varying IIR is a loop over events (the streaming code).
-        core = cls(ppr, n, order, damping, span_edges, max_events)._core
-        idx, te, _, omega, alpha = cls._batch_tsa(edge_count, last_edge_time, ppr, n, order, span_edges,
-                                                  max_events)
-        w = np.empty(len(omega))
-        a = np.empty(len(omega))
-        t = np.empty(len(omega))
-        for j, (tk, wm, am) in enumerate(zip(te.tolist(), omega.tolist(), alpha.tolist())):
-            w[j], a[j], d = core.step(tk, wm, am)
-            t[j] = tk - d
-        return _frames_output(len(edge_count), idx, t, w, a)
-
-
-class _NotchCore:
-    def __init__(self, damping):
-        self.damping = damping
-        self.nw, self.na = _TrackingNotch(), _TrackingNotch()
-        self.t_prev = None
-        self.dt = None
-        self.delay = 0.0
-
-    def step(self, t: float, omega_m: float, alpha_m: float) -> tuple[float, float, float]:
-        if self.t_prev is not None:
-            self.dt = t - self.t_prev
-        self.t_prev = t
-        if self.dt is None:
-            return omega_m, alpha_m, 0.0            # no step yet: nothing to design with
-        w0 = abs(omega_m) * self.dt
-        if not 0.0 < w0 < 0.9 * math.pi:
-            self.nw.x1 = self.na.x1 = None          # bypass; restart without transient later
-            self.delay = 0.0
-            return omega_m, alpha_m, 0.0
-        b, a = notch_coefficients(w0, self.damping)
-        self.delay = notch_dc_delay(b, a) * self.dt
-        g, c = b[0], math.cos(w0)
-        w = self.nw.step(omega_m, g, c)
-        acc = self.na.step(alpha_m, g, c) if math.isfinite(alpha_m) else alpha_m
-        return w, acc, self.delay
+        return float(self._f[F_DELAY])
