@@ -6,76 +6,170 @@ Fitted as a general conic ``a x^2 + b xy + c y^2 + d x + e y = 1`` by linear
 least squares (x = Cos, y = Sin), then converted to the physical parameters.
 Needs the samples to cover enough of the circle; otherwise only the mean
 radius is reported.
+
+One implementation: the njit kernel ``ellipse_fit_ring`` (over the engine's ring buffer of the last
+samples, or ``ellipse_fit_kernel`` over plain arrays) writes the seven WHEEL_DIAG values into a float64[7]
+in ``MODEL_FIELDS`` order; ``fit_sincos_ellipse`` is its dict-returning wrapper.
 """
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 MIN_COVERAGE = math.pi  # rad of electrical angle the window must sweep for the full fit
+MIN_SAMPLES = 8
+MIN_MEAN_RADIUS = 0.1   # V
+#: slots of the model array, the WHEEL_DIAG signal names (V, V, V, %, %, deg, mV)
+MODEL_FIELDS = ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms")
+M_AMPLITUDE, M_OFFSET_SIN, M_OFFSET_COS, M_GAIN_SIN, M_GAIN_COS, M_QUADRATURE, M_RESIDUAL = range(7)
+MODEL_SIZE = 7
+
+# the engine's decorator (gateway/engine/_jit.py); not imported from there, gateway.engine imports this
+njit = numba.njit(cache=True, nogil=True)
 
 
-def _phase_range(angle: np.ndarray) -> float:
-    """``np.ptp(np.unwrap(angle))``, the same operations without np.unwrap's generality (3x cheaper on
-    the 100 samples of a WHEEL_DIAG window, which the daemon fits on its real-time path)."""
-    dd = np.diff(angle)
-    ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
-    ddmod[(ddmod == -math.pi) & (dd > 0)] = math.pi
-    correct = ddmod - dd
-    correct[np.abs(dd) < math.pi] = 0.0
-    up = angle[1:] + np.cumsum(correct)
-    a0 = float(angle[0])
-    return max(a0, float(up.max())) - min(a0, float(up.min()))
+@njit
+def _solve5(a, b):
+    """Solve a x = b in place (x in b) by Gaussian elimination with partial pivoting, LAPACK gesv's
+    method; False when a pivot is exactly zero (np.linalg.solve's LinAlgError). Not np.linalg.solve:
+    compiled, it loads scipy's LAPACK at every start (0.9 s measured here, of a 2 s start budget)."""
+    n = 5
+    for col in range(n):
+        piv = col
+        for r in range(col + 1, n):
+            if abs(a[r, col]) > abs(a[piv, col]):
+                piv = r
+        if a[piv, col] == 0.0:
+            return False
+        if piv != col:
+            for q in range(n):
+                a[col, q], a[piv, q] = a[piv, q], a[col, q]
+            b[col], b[piv] = b[piv], b[col]
+        for r in range(col + 1, n):
+            m = a[r, col] / a[col, col]
+            for q in range(col, n):
+                a[r, q] -= m * a[col, q]
+            b[r] -= m * b[col]
+    for r in range(n - 1, -1, -1):
+        acc = b[r]
+        for q in range(r + 1, n):
+            acc -= a[r, q] * b[q]
+        b[r] = acc / a[r, r]
+    return True
+
+
+@njit
+def ellipse_fit_ring(sin, cos, start, n, model):
+    """Fit the ``n`` samples sin[(start + k) % len], cos[...] (k = 0 .. n-1, oldest first: the coverage test
+    unwraps the angle in time order) and write MODEL_FIELDS into ``model`` (NaN where undetermined)."""
+    model[:] = math.nan
+    if n < MIN_SAMPLES:
+        return
+    cap = len(sin)
+    acc = 0.0
+    for k in range(n):
+        j = (start + k) % cap
+        acc += np.hypot(cos[j], sin[j])
+    mean = acc / n
+    acc = 0.0
+    for k in range(n):
+        j = (start + k) % cap
+        dev = np.hypot(cos[j], sin[j]) - mean
+        acc += dev * dev
+    model[M_AMPLITUDE] = mean
+    model[M_RESIDUAL] = 1000.0 * math.sqrt(acc / n)   # mV, the radius' std; replaced by the ellipse residual
+    # coverage: range of the unwrapped angle (np.unwrap's rule, then its peak-to-peak)
+    prev = math.atan2(sin[start % cap], cos[start % cap])
+    hi = prev
+    lo = prev
+    corr = 0.0
+    for k in range(1, n):
+        j = (start + k) % cap
+        a = math.atan2(sin[j], cos[j])
+        dd = a - prev
+        ddmod = np.mod(dd + math.pi, 2.0 * math.pi) - math.pi
+        if ddmod == -math.pi and dd > 0:
+            ddmod = math.pi
+        if abs(dd) >= math.pi:
+            corr += ddmod - dd
+        up = a + corr
+        hi = max(hi, up)
+        lo = min(lo, up)
+        prev = a
+    if hi - lo < MIN_COVERAGE or mean < MIN_MEAN_RADIUS:
+        return
+    # conic a x^2 + b xy + c y^2 + d x + e y = 1 by least squares (normal equations), data scaled to O(1)
+    s = mean
+    ata = np.zeros((5, 5))
+    coef = np.zeros(5)
+    row = np.empty(5)
+    for k in range(n):
+        j = (start + k) % cap
+        xs = cos[j] / s
+        ys = sin[j] / s
+        row[0] = xs * xs
+        row[1] = xs * ys
+        row[2] = ys * ys
+        row[3] = xs
+        row[4] = ys
+        for p in range(5):
+            coef[p] += row[p]
+            for q in range(5):
+                ata[p, q] += row[p] * row[q]
+    if not _solve5(ata, coef):
+        return
+    for p in range(5):
+        if not math.isfinite(coef[p]):
+            return
+    a, b, c, d, e = coef[0], coef[1], coef[2], coef[3], coef[4]
+    det = 4 * a * c - b * b
+    if det <= 0 or a <= 0 or c <= 0:
+        return
+    xc = (b * e - 2 * c * d) / det
+    yc = (b * d - 2 * a * e) / det
+    f = 1 + a * xc * xc + b * xc * yc + c * yc * yc  # right-hand side after centring
+    if f <= 0:
+        return
+    sin_q = b / (2 * math.sqrt(a * c))
+    if abs(sin_q) >= 1:
+        return
+    cos2 = 1 - sin_q * sin_q
+    ac = math.sqrt(f / (a * cos2)) * s
+    as_ = math.sqrt(f / (c * cos2)) * s
+    amp = 0.5 * (ac + as_)
+    model[M_AMPLITUDE] = amp
+    model[M_OFFSET_SIN] = yc * s
+    model[M_OFFSET_COS] = xc * s
+    model[M_GAIN_SIN] = 100 * (as_ / amp - 1)
+    model[M_GAIN_COS] = 100 * (ac / amp - 1)
+    model[M_QUADRATURE] = math.degrees(math.asin(sin_q))
+    # residual: distance of samples from the fitted ellipse, approximated through the conic value
+    acc = 0.0
+    for k in range(n):
+        j = (start + k) % cap
+        u = (cos[j] - xc * s) / ac
+        v = (sin[j] - yc * s) / as_
+        res = (math.sqrt(u * u + 2 * sin_q * u * v + v * v) / math.sqrt(cos2) - 1) * amp
+        acc += res * res
+    model[M_RESIDUAL] = 1000.0 * math.sqrt(acc / n)
+
+
+@njit
+def ellipse_fit_kernel(sin, cos, model):
+    """``ellipse_fit_ring`` over whole arrays (oldest first)."""
+    ellipse_fit_ring(sin, cos, 0, len(sin), model)
 
 
 def fit_sincos_ellipse(sin: np.ndarray, cos: np.ndarray) -> dict[str, float]:
     """Physical parameters of the Sin-Cos ellipse (V, relative gains in %, quadrature in deg).
 
-    Keys are the WHEEL_DIAG signal names; missing or NaN where they cannot be determined."""
-    y, x = np.asarray(sin, float), np.asarray(cos, float)
-    out = {k: float("nan") for k in ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos",
-                                     "QuadratureError", "ResidualRms")}
-    if len(x) < 8:
-        return out
-    r = np.hypot(x, y)
-    mean = float(r.mean())
-    dev = r - mean
-    out["Amplitude"] = mean
-    out["ResidualRms"] = 1000.0 * math.sqrt(float(np.dot(dev, dev)) / len(r))  # mV, r.std(); replaced by
-    if _phase_range(np.arctan2(y, x)) < MIN_COVERAGE or mean < 0.1:          # the ellipse residual if it fits
-        return out
-    s = out["Amplitude"]  # scale to O(1) for conditioning
-    xs, ys = x / s, y / s
-    m = np.column_stack([xs * xs, xs * ys, ys * ys, xs, ys])
-    # normal equations of m coef = 1: half the cost of lstsq's SVD, and O(1) data keeps them well
-    # conditioned; the offline path solves the very same 5x5 systems in one batch (offline/diag.py)
-    try:
-        coef = np.linalg.solve(m.T @ m, m.sum(axis=0))
-    except np.linalg.LinAlgError:
-        return out
-    if not np.isfinite(coef).all():
-        return out
-    a, b, c, d, e = coef
-    det = 4 * a * c - b * b
-    if det <= 0 or a <= 0 or c <= 0:
-        return out
-    xc = (b * e - 2 * c * d) / det
-    yc = (b * d - 2 * a * e) / det
-    f = 1 + a * xc * xc + b * xc * yc + c * yc * yc  # right-hand side after centring
-    if f <= 0:
-        return out
-    sin_q = b / (2 * math.sqrt(a * c))
-    if abs(sin_q) >= 1:
-        return out
-    cos2 = 1 - sin_q * sin_q
-    ac = math.sqrt(f / (a * cos2)) * s
-    as_ = math.sqrt(f / (c * cos2)) * s
-    amp = 0.5 * (ac + as_)
-    out.update(Amplitude=amp, OffsetSin=float(yc * s), OffsetCos=float(xc * s), GainSin=100 * (as_ / amp - 1),
-               GainCos=100 * (ac / amp - 1), QuadratureError=math.degrees(math.asin(sin_q)))
-    # residual: distance of samples from the fitted ellipse, approximated through the conic value
-    u, v = (x - xc * s) / ac, (y - yc * s) / as_
-    resid = (np.sqrt(u * u + 2 * sin_q * u * v + v * v) / math.sqrt(cos2) - 1) * amp
-    out["ResidualRms"] = float(1000.0 * np.sqrt(np.mean(resid * resid)))
-    return out
+    Keys are the WHEEL_DIAG signal names; NaN where they cannot be determined."""
+    s = np.ascontiguousarray(sin, dtype=float)
+    c = np.ascontiguousarray(cos, dtype=float)
+    if len(s) != len(c):
+        raise ValueError(f"sin and cos must have the same length, got {len(s)} and {len(c)}")
+    model = np.empty(MODEL_SIZE)
+    ellipse_fit_kernel(s, c, model)
+    return dict(zip(MODEL_FIELDS, model.tolist()))

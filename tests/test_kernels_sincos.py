@@ -20,6 +20,8 @@ from gateway.estimators.kalman import build_phase_kf
 from gateway.estimators.phase import build_phase_fit, remainder_2pi
 from gateway.estimators.pll import build_pll
 from gateway.estimators.savgol import build_sg
+from gateway.sim import SinCosSensor, make_scenario
+from gateway.sincos_model import MODEL_FIELDS, MODEL_SIZE, ellipse_fit_kernel, ellipse_fit_ring, fit_sincos_ellipse
 
 FS = 1000.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,6 +130,9 @@ spec = eval(sys.argv[1]); d = np.load(sys.argv[2])
 res = {f"{k}": np.column_stack([ESTIMATORS[n].batch(d["t"], d["s"], d["c"], **p)[x]
                                 for x in ("t", "speed", "accel", "radius")]) for k, (n, p) in enumerate(spec)}
 res["rem"] = np.array([remainder_2pi(x) for x in d["x"]])
+from gateway.sincos_model import fit_sincos_ellipse
+res["ellipse"] = np.array([list(fit_sincos_ellipse(d["s"][k:k + 100], d["c"][k:k + 100]).values())
+                           for k in range(0, len(d["s"]) - 100, 50)])
 np.savez(sys.argv[3], **res)
 """
 
@@ -150,6 +155,9 @@ def test_compiled_equals_interpreted(tmp_path):
         jit = rows_of(ESTIMATORS[name].batch(np.arange(n) / FS, s, c, **params))
         np.testing.assert_array_equal(got[str(k)], jit, err_msg=name)
     np.testing.assert_array_equal(got["rem"], [remainder_2pi(v) for v in x])
+    ell = [list(fit_sincos_ellipse(s[k:k + 100], c[k:k + 100]).values()) for k in range(0, n - 100, 50)]
+    np.testing.assert_array_equal(got["ellipse"], ell)
+    assert np.isfinite(got["ellipse"]).all(axis=1).sum() > 10     # the full fit was exercised
 
 
 @given(st.floats(-1e12, 1e12) | st.integers(-10 ** 6, 10 ** 6).map(lambda k: k * math.pi))
@@ -185,3 +193,64 @@ def test_build_gives_the_state_after_reset(name, params):
     np.testing.assert_array_equal(est._f, f0)
     np.testing.assert_array_equal(est._i, i0)
     assert kind == type(est).kind and est.estimate() is None
+
+
+# ----------------------------------------------------------------------------- the online ellipse fit
+def imperfect(q=0.02, speed=100.0, n=1000, seed=1, **kw):
+    m = make_scenario("constant", n / FS, speed=speed).wheels["FL"]
+    sensor = dict(offset_sin=0.05, offset_cos=-0.03, gain_sin=1.02, gain_cos=0.99, quadrature=q)
+    rs, rc, _ = SinCosSensor(**dict(sensor, **kw)).sample(m, np.arange(n) / FS, np.random.default_rng(seed))
+    return rs * 0.0025, rc * 0.0025
+
+
+@pytest.mark.parametrize("q", [0.02, -0.02, 0.0])
+def test_ellipse_fit_recovers_the_sensor_imperfections(q):
+    """Offsets, the gain imbalance and the quadrature error of a simulated sensor, from 100 samples
+    (6 mV noise): GainSin - GainCos = 100 (1.02 - 0.99) / 1.005 %, quadrature = q."""
+    s, c = imperfect(q)
+    d = fit_sincos_ellipse(s[300:400], c[300:400])
+    assert d["OffsetSin"] == pytest.approx(0.05, abs=2e-3) and d["OffsetCos"] == pytest.approx(-0.03, abs=2e-3)
+    assert d["GainSin"] - d["GainCos"] == pytest.approx(100 * 0.03 / 1.005, abs=0.05)
+    assert d["Amplitude"] == pytest.approx(4.5 * 1.005, rel=2e-3)
+    assert d["QuadratureError"] == pytest.approx(math.degrees(q), abs=0.06)
+    assert 4.0 < d["ResidualRms"] < 8.0           # mV: the 6 mV noise (and the 2.5 mV ADC step), not the ellipse
+
+
+def test_ellipse_fit_equals_a_least_squares_conic():
+    """The kernel's normal equations and elimination give numpy's least-squares conic: its centre."""
+    s, c = imperfect(0.03, noise=0.02)
+    x, y = c[100:200], s[100:200]
+    sc = np.hypot(x, y).mean()
+    m = np.column_stack([(x / sc) ** 2, x * y / sc ** 2, (y / sc) ** 2, x / sc, y / sc])
+    a, b, cc, d, e = np.linalg.lstsq(m, np.ones(len(x)), rcond=None)[0]
+    det = 4 * a * cc - b * b
+    got = fit_sincos_ellipse(y, x)
+    assert got["OffsetCos"] == pytest.approx((b * e - 2 * cc * d) / det * sc, abs=1e-10)
+    assert got["OffsetSin"] == pytest.approx((b * d - 2 * a * e) / det * sc, abs=1e-10)
+    assert got["QuadratureError"] == pytest.approx(math.degrees(math.asin(b / (2 * math.sqrt(a * cc)))), abs=1e-9)
+
+
+def test_ellipse_fit_over_a_ring_is_the_fit_in_time_order():
+    s, c = imperfect()
+    ring_s, ring_c = np.roll(s[:100], 37), np.roll(c[:100], 37)   # oldest sample at index 37
+    a, b = np.empty(MODEL_SIZE), np.empty(MODEL_SIZE)
+    ellipse_fit_ring(ring_s, ring_c, 37, 100, a)
+    ellipse_fit_kernel(s[:100], c[:100], b)
+    np.testing.assert_array_equal(a, b)
+    ellipse_fit_ring(ring_s, ring_c, 37 + 95, 5, a)               # a partly filled ring: too few samples
+    assert np.isnan(a).all()
+
+
+def test_ellipse_fit_reports_only_the_radius_when_it_cannot_fit():
+    s, c = imperfect(speed=5.0)                   # 100 samples sweep 0.5 rad: no ellipse
+    d = fit_sincos_ellipse(s[:100], c[:100])
+    assert d["Amplitude"] == pytest.approx(np.hypot(s[:100], c[:100]).mean())
+    assert math.isfinite(d["ResidualRms"])
+    assert all(math.isnan(d[k]) for k in MODEL_FIELDS[1:6])
+    z = fit_sincos_ellipse(np.zeros(100), np.zeros(100))          # a lost signal: radius 0, nothing raised
+    assert z["Amplitude"] == 0.0 and math.isnan(z["OffsetSin"])
+    assert all(math.isnan(v) for v in fit_sincos_ellipse(s[:7], c[:7]).values())
+    rng = np.random.default_rng(0)                # noise only: covers the circle, mean radius < 0.1 V
+    assert math.isnan(fit_sincos_ellipse(rng.normal(0, 0.01, 100), rng.normal(0, 0.01, 100))["OffsetSin"])
+    with pytest.raises(ValueError, match="same length"):
+        fit_sincos_ellipse(s[:10], c[:9])
