@@ -66,16 +66,23 @@ def run(tmp_path, sensor_cls, periods=1, analyse_periods=None):
 
 
 @pytest.mark.parametrize("periods", [1, 4])
-def test_amplitude_modulation_is_reported_not_taken_for_an_offset(tmp_path, periods):
+def test_amplitude_modulation_is_catalogued_not_taken_for_an_offset(tmp_path, periods):
     """Its radius looks like an offset's at P = 1, but correcting it as one would put an error into the angle
-    (measured before the guard: speed error 0.14 -> 0.85 rad/s); the angle must not get worse."""
+    (measured before the guard: speed error 0.14 -> 0.85 rad/s); the angle must not get worse. It is the
+    catalogued once-per-revolution amplitude (issue 11 point 10), fitted on the radius: depth 3 %, and the
+    expected radius it gives for the health checks is in calibration.toml (commented: not read yet)."""
     e = run(tmp_path, AmplitudeModulated, periods)["wheels"]["FL"]["sincos"]
-    assert e["effects"] == [], [t for t in e["trials"] if t["eligible"]]
+    assert [x["name"] for x in e["effects"]] == ["sincos_amplitude_revolution"], e["effects"]
+    p = e["effects"][0]["params"]
+    assert abs(np.hypot(p["amp_cos"], p["amp_sin"]) - 0.03) < 0.001, p
     assert e["error_after"]["speed_rms"] <= e["error_before"]["speed_rms"]
-    lines = [f for f in e["findings"] if f["kind"] == "order_line" and f["channel"] == "radius"]
-    assert any(abs(f["order"] * periods - 1.0) < 1e-9 for f in lines), e["unexplained"]
-    if periods > 1:
-        assert "mechanical order 1" in e["unexplained"]
+    before, after = e["effects"][0]["radius_rms_vs_expected"]
+    assert after * 3 < before, (before, after)
+    assert e["unexplained"].startswith("Nothing left to explain"), e["unexplained"]
+    cal = (tmp_path / "rep" / "calibration.toml").read_text()
+    assert "# [wheels.FL.sincos.radius_revolution]" in cal
+    from gateway.calibration import load_calibration
+    load_calibration(tmp_path / "rep" / "calibration.toml")        # still loadable
 
 
 def test_sample_timing_jitter_is_named_with_its_size(tmp_path):

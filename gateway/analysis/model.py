@@ -698,11 +698,13 @@ class SinCosAnalysis(SensorAnalysis):
         with speed, acceleration and time per sample."""
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
-        rows = {"angle": [], "t": [], "t_ecu": [], "speed": [], "accel": [], "res_radius": [], "res_angle": []}
+        rows = {"angle": [], "t": [], "t_ecu": [], "speed": [], "accel": [], "res_radius": [], "res_angle": [],
+                "index": []}
         for p in self.pieces(part):
             spl, t, s, c, phi = self._reference(p, corr)
             keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
             th = spl(t)
+            rows["index"].append(p.sel[keep])        # sample indices (the mechanical angle is a stream property)
             rows["t_ecu"].append(t[keep])
             ar = phi - th
             r = np.hypot(s, c)

@@ -91,6 +91,33 @@ def calibration_dict(result, sensor_ctx, vctx):
     return cal, comments
 
 
+def radius_revolution_entries(result) -> dict:
+    """wheel -> the ``radius_revolution`` table of a found once-per-revolution amplitude (expected radius)."""
+    out = {}
+    for w, sensors in result.get("wheels", {}).items():
+        for e in (sensors.get("sincos") or {}).get("effects", []):
+            if e["name"] == "sincos_amplitude_revolution":
+                out[w] = {"amplitude": e["amplitude"], "periods": e["periods"],
+                          "cos": e["params"]["amp_cos"], "sin": e["params"]["amp_sin"]}
+    return out
+
+
+def _pending_keys(result) -> str:
+    """Keys the gateway's calibration loader does not read yet, written as comments so the file stays
+    loadable: the expected Sin-Cos radius of an amplitude varying once per mechanical revolution."""
+    rev = radius_revolution_entries(result)
+    if not rev:
+        return ""
+    lines = ["", "# Expected Sin-Cos radius (sincos_amplitude_revolution): r = amplitude x (1 + cos x cos(th_m) + "
+             "sin x sin(th_m)),", "# th_m = corrected electrical angle unwrapped since the ECU's first sample / "
+             "periods. For the health checks", "# (DEGRADED_SIGNAL, LOSS_OF_SIGNAL), not a correction. Commented "
+             "out until gateway.calibration reads it:"]
+    for w, d in rev.items():
+        lines.append(f"# [wheels.{w}.sincos.radius_revolution]")
+        lines += [f"# {k} = {v!r}" for k, v in d.items()]
+    return "\n".join(lines) + "\n"
+
+
 # ---------------------------------------------------------------- plots
 def _plt():
     import matplotlib
@@ -511,7 +538,8 @@ def write_report(out: Path, result, sensor_ctx, vctx, specs, plots=True):
             plots_by_key[("vehicle", va.kind)] = plot_vehicle(out, va, vsel)
     cal, comments = calibration_dict(result, sensor_ctx, vctx)
     (out / "calibration.toml").write_text(
-        "# Written by can-gateway analyze: sensor corrections for --calibration.\n" + dump_calibration(cal, comments))
+        "# Written by can-gateway analyze: sensor corrections for --calibration.\n" + dump_calibration(cal, comments)
+        + _pending_keys(result))
     result["calibration"] = str(out / "calibration.toml")
     write_markdown(out, result, plots_by_key, specs)
     (out / "report.json").write_text(json.dumps(result, indent=1, default=_default))

@@ -24,6 +24,7 @@ from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_ma
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
 from .pair import relative_delay
+from .revolution import fit_revolution, remove_from_structure
 from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
 from .selection import MIN_GAIN
 from .vehicle import VehicleAnalysis, VehicleData, reference_from_wheels
@@ -39,7 +40,7 @@ def _specs(wheel_specs, present):
     return specs
 
 
-def _entry(an, sel, log_name=""):
+def _entry(an, sel, log=None):
     final, ft, fa = sel.active, sel.fit_train, sel.fit_all
     before = an.metrics([], None, final, ft)
     after = an.metrics(final, ft, final, ft)
@@ -59,6 +60,14 @@ def _entry(an, sel, log_name=""):
             item["pattern_sigma"] = list(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", B, C, B), 0)))
         effects.append(item)
     inp = an.structure_inputs(final, ft)
+    revolution = None
+    if an.kind == "sincos":
+        # an amplitude varying once per mechanical revolution: fitted on the radius after the channel effects
+        revolution = fit_revolution(an, sel, log)
+        if revolution is not None and revolution["eligible"]:
+            effects.append({k: v for k, v in revolution.items() if k not in ("coef_train", "eligible", "wald",
+                                                                               "wald_limit", "implausible")})
+            inp = remove_from_structure(an, sel, inp, revolution)
     findings, spectra, stats = sensor_structure(inp, an.kind, getattr(an, "periods", 1), getattr(an, "ppr", 48))
     if findings:
         unexplained = ("Structure remains that no catalogued effect explains: " + describe(findings) +
@@ -69,6 +78,11 @@ def _entry(an, sel, log_name=""):
                        "floor, and no significant dependence of the residual on speed, acceleration or time.")
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
+    if revolution is not None:
+        trials.append({"round": max([t["round"] for t in trials], default=0) + 1, "effect": revolution["name"],
+                       "heldout_gain": revolution["heldout_gain"], "z": revolution["heldout_z"],
+                       "wald": revolution["wald"], "wald_limit": revolution["wald_limit"],
+                       "eligible": revolution["eligible"]})
     mode = {}
     if an.kind == "encoder" and an.partner_angle is not None:
         mode = {"fit_mode": "against_sincos",
@@ -434,7 +448,7 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
             entries = {}
             for kind in ("sincos", "encoder"):
                 if (w, kind) in analyses:
-                    entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)])
+                    entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)], say)
             common = None
             if len(entries) == 2:
                 enc_an, enc_sel = analyses[(w, "encoder")], selections[(w, "encoder")]

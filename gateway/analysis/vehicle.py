@@ -116,7 +116,8 @@ def band_limited(data: "VehicleData", band_hz=BAND_HZ, rate_hz=RATE_HZ) -> tuple
 
 
 REF_LAGS = 0.3        # s: the speedometer's own filter delay searched over +- this
-REF_SHARED_NOISE = 0.3   # correlation of the high-passed signals above which the reference shares the wheels' noise
+REF_SHARED_NOISE = 0.6   # correlation of the high-passed signals above which the reference shares the wheels' noise
+                         # (a speedometer: 0.88; an exact reference quantised like the wheels: up to 0.44)
 REF_MAX_RESIDUAL = 0.01  # relative RMS of reference - k x wheel mean for a fixed function of the wheels
 
 
