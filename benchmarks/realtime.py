@@ -387,7 +387,7 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
         else float("nan"),
         "frames_per_batch_median": float(np.median(batches[:, 1])) if len(batches) else float("nan"),
         "batches_per_s": len(batches) / dt,
-        "latency_p50_ms": pct(la[sel], 50), "latency_p99_ms": pct(la[sel], 99),
+        "latency_p50_ms": pct(la[sel], 50), "latency_p90_ms": pct(la[sel], 90), "latency_p99_ms": pct(la[sel], 99),
         "latency_max_ms": float(la[sel].max() * 1e3) if sel.any() else float("nan"),
         "processing_latency_p50_ms": pct(pr[sel], 50), "processing_latency_p99_ms": pct(pr[sel], 99),
         "processing_latency_max_ms": float(pr[sel].max() * 1e3) if sel.any() else float("nan"),

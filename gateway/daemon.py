@@ -47,6 +47,7 @@ EXIT_OK, EXIT_BUS_FAILURE = 0, 75   # 75 = EX_TEMPFAIL: worth a restart
 HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs arrived this recently
 DRAIN_PERIOD = 0.010                # s: the longest sleep while no tick is pending (the output cadence)
 HOUSEKEEPING = 0.1                  # s: watchdog, status and interface checks at least this often
+TICK_LEAD = 0.001                   # s: the loop's timer wakes this much before a tick, then sleeps to it exactly
 POLL = 0.001                        # s: re-drain step for a tick waiting for its frame on a bus without a file
 POLL_SPAN = 0.005                   #    descriptor (python-can's virtual bus), for the first POLL_SPAN after it
 
@@ -229,8 +230,13 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 timeout = 0.0
             elif due is None:
                 timeout = DRAIN_PERIOD
+            elif now < due - TICK_LEAD:
+                # slow output rates still drain at the cadence (locks); wake a little early: epoll rounds
+                # its time-out up to the next millisecond, which would leave the tick's frame waiting for it
+                timeout = min(due - TICK_LEAD - now, DRAIN_PERIOD)
             elif now < due:
-                timeout = min(due - now, DRAIN_PERIOD)   # slow output rates still drain at the cadence (locks)
+                time.sleep(due - now)    # the last fraction of a millisecond, precisely (the loop has nothing else)
+                timeout = 0.0
             else:
                 # the tick waits for its first frame; without one the quiet-bus timer speaks at due + GRACE
                 quiet_at = due + GRACE - now
