@@ -24,12 +24,14 @@ model ``ideal angle -> electrical harmonic -> channel timing/quadrature -> gains
 4. electrical harmonics ``z = c + j s``: ``z -= A h exp(j m theta)`` with the
    angle taken from the corrected signal (two fixed-point passes)
 
-Tone wheel, ``wrap_encoder(est)``: the per-tooth angle error table
-``tooth_error[k]`` (rad, indexed by the gateway's unwrapped edge count modulo
-ppr; eccentricity and pitch errors combined) moves each reported edge time to
-the instant the wheel passed the ideal tooth angle, ``t - e_k / omega``, with
-omega the estimator's previous speed; and ``clock_ppm`` rescales the ECU's 1 MHz
-time base. The table is aligned to the edge count of one power-up of the
+Tone wheel, the njit kernel ``correct_encoder`` over the state of
+``build_encoder_correction(corr)`` (the engine's wheel step calls it; ``wrap_encoder(est)``
+and ``EncoderCorrection.correct_times`` are its frame-by-frame and whole-record drivers):
+the per-tooth angle error table ``tooth_error[k]`` (rad, indexed by the gateway's
+unwrapped edge count modulo ppr; eccentricity and pitch errors combined) moves each
+reported edge time to the instant the wheel passed the ideal tooth angle,
+``t - e_k / omega``, with omega the estimator's previous speed; and ``clock_ppm``
+rescales the ECU's 1 MHz time base. The table is aligned to the edge count of one power-up of the
 sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md).
 
 Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): ``wrap_sincos(est)``
@@ -47,6 +49,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 WHEELS = ("FL", "FR", "RL", "RR")
@@ -230,6 +233,12 @@ class _ScaledSinCos:
 
 
 # ---------------------------------------------------------------- tone wheel
+# state of the correction kernel: i = [ppr, 1 if a tooth table], f = [clock scale, tooth_error[0..ppr-1]]
+ENC_PPR, ENC_HAS_TABLE = 0, 1
+ENC_SCALE, ENC_TABLE = 0, 1
+MIN_CORRECTION_OMEGA = 1e-3   # rad/s: below it e_k / omega is meaningless (wheel at rest), edge times kept
+
+
 @dataclass
 class EncoderCorrection:
     ppr: int = 48
@@ -245,21 +254,56 @@ class EncoderCorrection:
         return self._err is None and not self.clock_ppm
 
     def correct_times(self, edge_count, last_edge_time, frame_time, omega):
-        """Vectorised form of what the wrapper does frame by frame (``omega`` = the previous frame's speed,
-        NaN where there was no new estimate: the last one before it is used, as the wrapper keeps it)."""
-        le = np.asarray(last_edge_time, float) * self._scale
-        ft = np.asarray(frame_time, float) * self._scale
-        if self._err is not None:
-            e = self._err[np.mod(np.asarray(edge_count, np.int64), self.ppr)]
-            w = np.asarray(omega, float)
-            last = np.maximum.accumulate(np.where(np.isfinite(w), np.arange(len(w)), -1))
-            w = np.where(last >= 0, w[np.maximum(last, 0)], np.nan)
-            ok = np.isfinite(w) & (np.abs(w) > 1e-3)
-            le = np.where(ok, le - e / np.where(ok, np.abs(w), 1.0), le)
-        return le, ft
+        """Whole-record form of what the wrapper does frame by frame: ``correct_encoder`` in an njit loop
+        (``omega`` = the previous frame's speed, NaN where there was no new estimate: the last one before it
+        is used, as the wrapper keeps it). Returns corrected (last_edge_time, frame_time) arrays."""
+        f, i = build_encoder_correction(self)
+        count = np.ascontiguousarray(edge_count, dtype=np.int64)
+        le = np.ascontiguousarray(last_edge_time, dtype=float)
+        ft = np.ascontiguousarray(frame_time, dtype=float)
+        w = np.ascontiguousarray(omega, dtype=float)
+        le_out, ft_out = np.empty(len(le)), np.empty(len(ft))
+        _correct_encoder_arrays(f, i, count, le, ft, w, le_out, ft_out)
+        return le_out, ft_out
 
     def wrap(self, est):
         return _CalibratedEncoder(est, self)
+
+
+def build_encoder_correction(corr: EncoderCorrection | None) -> tuple[np.ndarray, np.ndarray]:
+    """State (f, i) of ``correct_encoder`` for a tone-wheel correction; None gives the identity."""
+    corr = corr if corr is not None else EncoderCorrection()
+    table = corr._err if corr._err is not None else np.zeros(0)
+    if len(table) not in (0, corr.ppr):
+        raise ValueError(f"tooth_error has {len(table)} entries; expected ppr = {corr.ppr}")
+    f = np.empty(ENC_TABLE + len(table))
+    f[ENC_SCALE] = corr._scale
+    f[ENC_TABLE:] = table
+    i = np.array([corr.ppr, 1 if len(table) else 0], dtype=np.int64)
+    return f, i
+
+
+@numba.njit(cache=True, nogil=True)
+def correct_encoder(f, i, edge_count, last_edge_time, frame_time, omega):
+    """One ENC frame's times as an ideal tone wheel on an exact clock would have given them: the ECU's
+    1 MHz time base rescaled (clock_ppm), and the edge moved to the instant the wheel passed the ideal
+    tooth angle, ``t - e_k / |omega|`` (omega: the estimator's previous speed, NaN when none), never
+    after the frame. Returns (last_edge_time, frame_time)."""
+    le = last_edge_time * f[ENC_SCALE]
+    ft = frame_time * f[ENC_SCALE]
+    if i[ENC_HAS_TABLE] and math.isfinite(omega) and abs(omega) > MIN_CORRECTION_OMEGA:
+        le -= f[ENC_TABLE + edge_count % i[ENC_PPR]] / abs(omega)
+        le = min(le, ft)
+    return le, ft
+
+
+@numba.njit(cache=True, nogil=True)
+def _correct_encoder_arrays(f, i, edge_count, last_edge_time, frame_time, omega, le_out, ft_out):
+    w = math.nan
+    for k in range(len(edge_count)):
+        if math.isfinite(omega[k]):
+            w = omega[k]                       # no new estimate at this frame: the last one is kept
+        le_out[k], ft_out[k] = correct_encoder(f, i, edge_count[k], last_edge_time[k], frame_time[k], w)
 
 
 class _CalibratedEncoder:
@@ -267,6 +311,7 @@ class _CalibratedEncoder:
 
     def __init__(self, inner, corr: EncoderCorrection):
         self._inner, self._corr = inner, corr
+        self._corr_state = build_encoder_correction(corr)
         self._omega = math.nan
 
     def __getattr__(self, name):
@@ -277,11 +322,8 @@ class _CalibratedEncoder:
         self._inner.reset()
 
     def update(self, edge_count, last_edge_time, frame_time):
-        c = self._corr
-        le, ft = last_edge_time * c._scale, frame_time * c._scale
-        if c._err is not None and math.isfinite(self._omega) and abs(self._omega) > 1e-3:
-            le -= float(c._err[int(edge_count) % c.ppr]) / abs(self._omega)
-            le = min(le, ft)
+        le, ft = correct_encoder(*self._corr_state, int(edge_count), float(last_edge_time), float(frame_time),
+                                 self._omega)
         e = self._inner.update(edge_count, le, ft)
         if e is not None and math.isfinite(e.speed):
             self._omega = e.speed

@@ -183,12 +183,17 @@ for name in names:
     rows = np.empty((len(cols["count"]), EST_SIZE))
     encoder_batch(est.kind, est._f, est._i, cols["count"], cols["le"], cols["ft"], rows)
     res[name] = rows
+from gateway.calibration import EncoderCorrection
+corr = EncoderCorrection(48, list(np.linspace(-0.004, 0.004, 48)), 150.0)
+omega = np.where(np.arange(len(cols["count"])) % 3 == 0, np.nan, 60.0)
+res["calibration"] = np.array(corr.correct_times(cols["count"], cols["le"], cols["ft"], omega))
 np.savez(sys.argv[3], **res)
 '''
 
 
 def test_interpreted_source_equals_compiled(tmp_path):
-    """NUMBA_DISABLE_JIT=1 runs the kernels' source as Python: the same numbers as the machine code."""
+    """NUMBA_DISABLE_JIT=1 runs the kernels' source as Python: the same numbers as the machine code
+    (estimators and the tone-wheel correction)."""
     count, le, ft = frames("abs", 4.5)
     np.savez(tmp_path / "in.npz", count=count, le=le, ft=ft, ppr=48)
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
@@ -202,3 +207,38 @@ def test_interpreted_source_equals_compiled(tmp_path):
         encoder_batch(est.kind, est._f, est._i, count, le, ft, rows)
         assert np.isfinite(rows[:, 1]).sum() > 100, name
         same_rows(interpreted[name], rows, rtol=1e-12)
+    corr = EncoderCorrection(48, list(np.linspace(-0.004, 0.004, 48)), 150.0)
+    omega = np.where(np.arange(len(count)) % 3 == 0, np.nan, 60.0)
+    compiled = np.array(corr.correct_times(count, le, ft, omega))
+    assert not np.array_equal(compiled[0], le)
+    assert np.array_equal(interpreted["calibration"], compiled)
+
+
+# ----------------------------------------------------------------------------- the encoder calibration kernel
+from gateway.calibration import EncoderCorrection, build_encoder_correction, correct_encoder
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(-2 ** 40, 2 ** 40), st.floats(0.0, 1e4), st.floats(0.0, 0.01),
+       st.floats(-1e4, 1e4) | st.just(float("nan")) | st.just(0.0), st.floats(-1e3, 1e3),
+       st.sampled_from((1, 4, 48, 60)), st.integers(0, 2 ** 32 - 1))
+def test_encoder_correction_kernel(count, le, lag, omega, ppm, ppr, seed):
+    """correct_encoder: the clock rescaled, the edge moved by e_k / |omega| (never after the frame), no tooth
+    correction without a speed; the identity correction changes nothing."""
+    ft = le + lag
+    table = np.random.default_rng(seed).normal(0.0, 0.005, ppr)
+    f, i = build_encoder_correction(EncoderCorrection(ppr, list(table), ppm))
+    s = 1.0 / (1.0 + ppm * 1e-6)
+    got_le, got_ft = correct_encoder(f, i, count, le, ft, omega)
+    assert got_ft == ft * s
+    if np.isfinite(omega) and abs(omega) > 1e-3:
+        assert got_le == min(le * s - table[count % ppr] / abs(omega), ft * s)
+    else:
+        assert got_le == le * s
+    for ident in (EncoderCorrection(ppr), None):
+        assert correct_encoder(*build_encoder_correction(ident), count, le, ft, omega) == (le, ft)
+
+
+def test_encoder_correction_rejects_a_table_of_the_wrong_size():
+    with pytest.raises(ValueError, match="ppr = 48"):
+        build_encoder_correction(EncoderCorrection(48, [0.001] * 47))
