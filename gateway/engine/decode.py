@@ -22,7 +22,8 @@ import numpy as np
 
 from ..codec import (INPUT_ID_BASE, INPUT_ID_MASK, RESYNC_AFTER, SILENCE_RESYNC, SINCOS_RATE, WHEELS,
                      EncoderFrame, RefSpeedFrame, Rejected, SinCosFrame, load_dbc)
-from ._jit import njit
+from ._jit import njit_noalloc as njit
+from ._jit import njit_noalloc_inline as njit_inline
 
 # ---------------------------------------------------------------- frame flags (the ``flags`` argument)
 FLAG_EXTENDED = 1
@@ -95,7 +96,7 @@ ST_I_COLS, ST_F_COLS = 7, 2
 
 
 # ================================================================ bit extraction
-@njit
+@njit_inline
 def payload_words(data_row):
     """The first 8 bytes as one little-endian and one big-endian 64-bit integer (int64, wrapping)."""
     le = np.int64(0)
@@ -107,7 +108,7 @@ def payload_words(data_row):
     return le, be
 
 
-@njit
+@njit_inline
 def raw_from_words(le, be, start, length, big_endian, signed):
     """cantools' raw integer of one signal from the payload words (``payload_words``)."""
     if big_endian:
@@ -127,20 +128,20 @@ def decode_signal_raw(data_row, start, length, big_endian, signed):
     return raw_from_words(le, be, start, length, big_endian, signed)
 
 
-@njit
+@njit_inline
 def _raw(sig_i, row, le, be):
     return raw_from_words(le, be, sig_i[row, SIG_START], sig_i[row, SIG_LENGTH], sig_i[row, SIG_BIG] != 0,
                           sig_i[row, SIG_SIGNED] != 0)
 
 
-@njit
+@njit_inline
 def nearest_congruent(raw, modulus, expected):
     """The integer congruent to ``raw`` modulo ``modulus`` that is nearest to ``expected`` (ties to even, like round)."""
     return raw + modulus * np.int64(np.rint((expected - raw) / modulus))
 
 
 # ================================================================ the stage
-@njit
+@njit_inline
 def _reject(counts, rec, reason, wheel):
     counts[reason] += 1
     rec[REC_REASON] = reason
@@ -187,7 +188,7 @@ def decode_frame(ids, sig_i, sig_f, st_i, st_f, counts, t, arb_id, flags, dlc, d
 U_FIRST, U_AHEAD, U_RESYNC, U_DUPLICATE, U_REORDERED = range(5)
 
 
-@njit
+@njit_inline
 def _unwrap(st_i, st_f, counts, w, valid_col, value_col, back_col, t_col, raw, modulus, rate, t):
     """(unwrapped value, outcome) of a counter ``raw`` (mod ``modulus``, advancing ``rate`` per second).
 
@@ -209,7 +210,7 @@ def _unwrap(st_i, st_f, counts, w, valid_col, value_col, back_col, t_col, raw, m
     return raw, U_RESYNC
 
 
-@njit
+@njit_inline
 def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     le, be = payload_words(data_row)
     base = w * WHEEL_ROWS
@@ -245,7 +246,7 @@ def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     return SINCOS
 
 
-@njit
+@njit_inline
 def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     le, be = payload_words(data_row)
     base = w * WHEEL_ROWS
@@ -281,7 +282,7 @@ def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     return ENC
 
 
-@njit
+@njit_inline
 def _decode_ref(sig_i, sig_f, st_i, st_f, counts, t, data_row, rec):
     le, be = payload_words(data_row)
     r = st_i.shape[0] - 1

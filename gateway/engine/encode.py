@@ -22,7 +22,8 @@ import can
 import numpy as np
 
 from ..codec import (QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_VALID, WHEELS, load_dbc)
-from ._jit import njit
+from ._jit import njit_noalloc as njit
+from ._jit import njit_noalloc_inline as njit_inline
 from .decode import FRAME_BYTES, decode_signal_raw, signal_row
 
 # ---------------------------------------------------------------- message kinds (rows of the tables)
@@ -56,6 +57,7 @@ ROLL_SPEED, ROLL_ACCEL, ROLL_LOCK = range(3)
 class EncoderTables(NamedTuple):
     ids: np.ndarray        # int64 (N_MSG, n_wheels): arbitration id (GATEWAY_STATUS in column 0)
     lengths: np.ndarray    # int64 (N_MSG, n_wheels): payload bytes
+    n_signals: np.ndarray  # int64 (N_MSG,): signal slots in use
     sig_i: np.ndarray      # int64 (N_MSG, n_wheels, slots, 6): start, length, big-endian, signed, has NA, NA raw
     sig_f: np.ndarray      # float64 (N_MSG, n_wheels, slots, 4): scale, offset, minimum, maximum
 
@@ -63,16 +65,17 @@ class EncoderTables(NamedTuple):
 class EncoderState(NamedTuple):
     rolling: np.ndarray    # int64 (3, n_wheels): last counter sent, -1 before the first frame
     saturated: np.ndarray  # int64 (n_wheels, len(SAT_NAMES))
+    raws: np.ndarray       # int64 (slots,): scratch, the raw values of the frame being packed
 
 
 # ================================================================ bit packing
-@njit
+@njit_inline
 def scaled_to_raw(value, scale, offset):
     """cantools' numeric_scaled_to_raw of an integer signal: round((value - offset) / scale), ties to even."""
     return np.int64(np.rint((value - offset) / scale))
 
 
-@njit
+@njit_inline
 def _byte_of(v, e):
     """Bits e .. e+7 of ``v`` (e may be negative: the byte starts below the value's bit 0)."""
     if e >= 0:
@@ -80,7 +83,7 @@ def _byte_of(v, e):
     return ((v & 0xFF) << -e) & 0xFF
 
 
-@njit
+@njit_inline
 def encode_signal_raw(data_row, start, length, big_endian, raw):
     """OR one signal's raw value (two's complement when negative) into the payload, cantools' bit numbering."""
     v = np.int64(raw) & ((np.int64(1) << length) - 1)
@@ -93,95 +96,79 @@ def encode_signal_raw(data_row, start, length, big_endian, raw):
             data_row[k] |= _byte_of(v, 8 * k - start)
 
 
-@njit
-def _put(etab, k, w, slot, raw, data_row):
-    s = etab.sig_i[k, w, slot]
-    encode_signal_raw(data_row, s[E_START], s[E_LENGTH], s[E_BIG] != 0, raw)
+@njit_inline
+def _pack(etab, k, w, raws, data_row):
+    """The payload of message kind ``k`` of wheel ``w`` from the raw value of each signal slot; its id."""
+    for j in range(data_row.shape[0]):
+        data_row[j] = 0                                  # padding=False: unused bits are 0
+    for slot in range(etab.n_signals[k]):
+        s = etab.sig_i[k, w, slot]
+        encode_signal_raw(data_row, s[E_START], s[E_LENGTH], s[E_BIG] != 0, raws[slot])
+    return etab.ids[k, w]
 
 
-@njit
-def _put_value(etab, k, w, slot, value, data_row):
+@njit_inline
+def _raw(etab, k, w, slot, value):
     f = etab.sig_f[k, w, slot]
-    _put(etab, k, w, slot, scaled_to_raw(value, f[E_SCALE], f[E_OFFSET]), data_row)
+    return scaled_to_raw(value, f[E_SCALE], f[E_OFFSET])
 
 
-@njit
-def _saturate(etab, es, k, w, slot, sat, value):
-    """(value to send, clipped or missing, NotAvailable): OutputEncoder._value."""
+@njit_inline
+def _saturated_raw(etab, es, k, w, slot, sat, value, whole):
+    """OutputEncoder._value, as a raw: (raw, clipped or missing, NotAvailable); ``whole`` rounds the value first."""
     f = etab.sig_f[k, w, slot]
+    bad = True
     if not np.isfinite(value):
         if etab.sig_i[k, w, slot, E_HAS_NA] != 0:
-            return np.nan, True, True
-        return f[E_MIN], True, False
-    if value < f[E_MIN] or value > f[E_MAX]:
+            return etab.sig_i[k, w, slot, E_NA_RAW], True, True
+        v = f[E_MIN]
+    elif value < f[E_MIN] or value > f[E_MAX]:
         es.saturated[w, sat] += 1
-        return (f[E_MIN] if value < f[E_MIN] else f[E_MAX]), True, False
-    return value, False, False
-
-
-@njit
-def _put_saturated(etab, k, w, slot, value, na, data_row):
-    if na:
-        _put(etab, k, w, slot, etab.sig_i[k, w, slot, E_NA_RAW], data_row)
+        v = f[E_MIN] if value < f[E_MIN] else f[E_MAX]
     else:
-        _put_value(etab, k, w, slot, value, data_row)
+        v = value
+        bad = False
+    if whole:
+        v = np.rint(v)
+    return scaled_to_raw(v, f[E_SCALE], f[E_OFFSET]), bad, False
 
 
-@njit
-def _clamped_int(etab, k, w, slot, value):
-    """int(value) clamped into the signal's range (a non-finite count reads as the minimum)."""
+@njit_inline
+def _clamped_raw(etab, k, w, slot, value):
+    """int(value) clamped into the signal's range, as a raw (a NaN count reads as the minimum)."""
     f = etab.sig_f[k, w, slot]
-    if value != value:
-        return f[E_MIN]
-    return min(f[E_MAX], max(f[E_MIN], np.trunc(value)))
+    v = f[E_MIN] if value != value else min(f[E_MAX], max(f[E_MIN], np.trunc(value)))
+    return scaled_to_raw(v, f[E_SCALE], f[E_OFFSET])
 
 
-@njit
+@njit_inline
 def _next_counter(etab, es, roll, k, w, slot):
     c = (es.rolling[roll, w] + 1) & ((np.int64(1) << etab.sig_i[k, w, slot, E_LENGTH]) - 1)
     es.rolling[roll, w] = c
     return c
 
 
-@njit
-def _clear(etab, k, w, data_row):
-    for j in range(data_row.shape[0]):
-        data_row[j] = 0
-    return etab.ids[k, w]
-
-
 # ================================================================ the frames
 @njit
 def encode_speed(etab, es, w, speed, radius, quality, data_row):
     """WHEEL_SPEED_<w>; returns (arbitration id, the Quality sent)."""
-    aid = _clear(etab, MSG_SPEED, w, data_row)
-    v, bad1, na1 = _saturate(etab, es, MSG_SPEED, w, S_SPEED, SAT_SPEED, speed)
+    r = es.raws
+    raw, bad1, na1 = _saturated_raw(etab, es, MSG_SPEED, w, S_SPEED, SAT_SPEED, speed, False)
+    r[S_SPEED] = raw
     lin = radius * abs(speed) if np.isfinite(speed) else np.nan
-    lv, bad2, na2 = _saturate(etab, es, MSG_SPEED, w, S_LINEAR_SPEED, SAT_LINEAR_SPEED, lin)
+    raw, bad2, _ = _saturated_raw(etab, es, MSG_SPEED, w, S_LINEAR_SPEED, SAT_LINEAR_SPEED, lin, False)
+    r[S_LINEAR_SPEED] = raw
     q = quality
     if (bad1 or bad2) and quality == QUALITY_VALID:
         q = QUALITY_DEGRADED
     if na1 and q < QUALITY_INVALID:
         q = QUALITY_INVALID
-    _put_saturated(etab, MSG_SPEED, w, S_SPEED, v, na1, data_row)
-    _put_saturated(etab, MSG_SPEED, w, S_LINEAR_SPEED, lv, na2, data_row)
-    _put_value(etab, MSG_SPEED, w, S_QUALITY, q, data_row)
-    _put(etab, MSG_SPEED, w, S_COUNTER, _next_counter(etab, es, ROLL_SPEED, MSG_SPEED, w, S_COUNTER), data_row)
-    return aid, q
+    r[S_QUALITY] = _raw(etab, MSG_SPEED, w, S_QUALITY, float(q))
+    r[S_COUNTER] = _next_counter(etab, es, ROLL_SPEED, MSG_SPEED, w, S_COUNTER)
+    return _pack(etab, MSG_SPEED, w, r, data_row), q
 
 
-@njit
-def encode_accel(etab, es, w, accel, quality, data_row):
-    """WHEEL_ACCEL_<w> (its Quality: ``accel_quality``); returns the arbitration id."""
-    aid = _clear(etab, MSG_ACCEL, w, data_row)
-    a, bad, na = _saturate(etab, es, MSG_ACCEL, w, A_ACCEL, SAT_ACCEL, accel)
-    _put_saturated(etab, MSG_ACCEL, w, A_ACCEL, a, na, data_row)
-    _put_value(etab, MSG_ACCEL, w, A_QUALITY, accel_quality(bad, na, quality), data_row)
-    _put(etab, MSG_ACCEL, w, A_COUNTER, _next_counter(etab, es, ROLL_ACCEL, MSG_ACCEL, w, A_COUNTER), data_row)
-    return aid
-
-
-@njit
+@njit_inline
 def accel_quality(bad, na, quality):
     """Quality of WHEEL_ACCEL: DEGRADED for a clipped/missing valid value, INVALID when NotAvailable."""
     q = QUALITY_DEGRADED if bad and quality == QUALITY_VALID else quality
@@ -191,45 +178,54 @@ def accel_quality(bad, na, quality):
 
 
 @njit
+def encode_accel(etab, es, w, accel, quality, data_row):
+    """WHEEL_ACCEL_<w> (its Quality: ``accel_quality``); returns the arbitration id."""
+    r = es.raws
+    raw, bad, na = _saturated_raw(etab, es, MSG_ACCEL, w, A_ACCEL, SAT_ACCEL, accel, False)
+    r[A_ACCEL] = raw
+    r[A_QUALITY] = _raw(etab, MSG_ACCEL, w, A_QUALITY, float(accel_quality(bad, na, quality)))
+    r[A_COUNTER] = _next_counter(etab, es, ROLL_ACCEL, MSG_ACCEL, w, A_COUNTER)
+    return _pack(etab, MSG_ACCEL, w, r, data_row)
+
+
+@njit
 def encode_lock(etab, es, w, locked, slip_percent, locked_time_ms, data_row):
     """WHEEL_LOCK_<w>; returns the arbitration id."""
-    aid = _clear(etab, MSG_LOCK, w, data_row)
-    s, _, na = _saturate(etab, es, MSG_LOCK, w, L_SLIP, SAT_SLIP, slip_percent)
-    _put(etab, MSG_LOCK, w, L_LOCKED, 1 if locked else 0, data_row)
-    _put_saturated(etab, MSG_LOCK, w, L_SLIP, np.rint(s), na, data_row)      # whole percent, ties to even
-    _put_value(etab, MSG_LOCK, w, L_LOCKED_TIME, _clamped_int(etab, MSG_LOCK, w, L_LOCKED_TIME, locked_time_ms),
-               data_row)
-    _put(etab, MSG_LOCK, w, L_COUNTER, _next_counter(etab, es, ROLL_LOCK, MSG_LOCK, w, L_COUNTER), data_row)
-    return aid
+    r = es.raws
+    r[L_LOCKED] = 1 if locked else 0
+    raw, _, _ = _saturated_raw(etab, es, MSG_LOCK, w, L_SLIP, SAT_SLIP, slip_percent, True)  # whole percent
+    r[L_SLIP] = raw
+    r[L_LOCKED_TIME] = _clamped_raw(etab, MSG_LOCK, w, L_LOCKED_TIME, float(locked_time_ms))
+    r[L_COUNTER] = _next_counter(etab, es, ROLL_LOCK, MSG_LOCK, w, L_COUNTER)
+    return _pack(etab, MSG_LOCK, w, r, data_row)
 
 
 @njit
 def encode_diag(etab, es, w, model, fault_code, data_row):
     """WHEEL_DIAG_<w> from ``model`` (float64, DIAG_FIELDS order, NaN = missing); returns the arbitration id."""
-    aid = _clear(etab, MSG_DIAG, w, data_row)
-    _put_value(etab, MSG_DIAG, w, D_FAULT_CODE, _clamped_int(etab, MSG_DIAG, w, D_FAULT_CODE, fault_code),
-               data_row)
+    r = es.raws
     for j in range(len(DIAG_FIELDS)):
-        v, _, na = _saturate(etab, es, MSG_DIAG, w, j, SAT_DIAG + j, model[j])
-        _put_saturated(etab, MSG_DIAG, w, j, v, na, data_row)
-    return aid
+        raw, _, _ = _saturated_raw(etab, es, MSG_DIAG, w, j, SAT_DIAG + j, model[j], False)
+        r[j] = raw
+    r[D_FAULT_CODE] = _clamped_raw(etab, MSG_DIAG, w, D_FAULT_CODE, float(fault_code))
+    return _pack(etab, MSG_DIAG, w, r, data_row)
 
 
 @njit
 def encode_status(etab, es, uptime_s, faults, received, rejected, lost, bus_load_percent, data_row):
     """GATEWAY_STATUS (``faults``: fault class per wheel, 3 for an unconfigured one); returns the arbitration id."""
-    aid = _clear(etab, MSG_STATUS, 0, data_row)
-    _put_value(etab, MSG_STATUS, 0, ST_UPTIME, _clamped_int(etab, MSG_STATUS, 0, ST_UPTIME, uptime_s), data_row)
-    _put_value(etab, MSG_STATUS, 0, ST_RECEIVED, _clamped_int(etab, MSG_STATUS, 0, ST_RECEIVED, received), data_row)
-    _put_value(etab, MSG_STATUS, 0, ST_REJECTED, _clamped_int(etab, MSG_STATUS, 0, ST_REJECTED, rejected), data_row)
-    _put_value(etab, MSG_STATUS, 0, ST_LOST, _clamped_int(etab, MSG_STATUS, 0, ST_LOST, lost), data_row)
+    r = es.raws
+    r[ST_UPTIME] = _clamped_raw(etab, MSG_STATUS, 0, ST_UPTIME, float(uptime_s))
+    r[ST_RECEIVED] = _clamped_raw(etab, MSG_STATUS, 0, ST_RECEIVED, float(received))
+    r[ST_REJECTED] = _clamped_raw(etab, MSG_STATUS, 0, ST_REJECTED, float(rejected))
+    r[ST_LOST] = _clamped_raw(etab, MSG_STATUS, 0, ST_LOST, float(lost))
     f = etab.sig_f[MSG_STATUS, 0, ST_BUS_LOAD]
     load = np.rint(bus_load_percent / f[E_SCALE]) * f[E_SCALE]             # the signal's resolution
     load = min(f[E_MAX], max(f[E_MIN], load)) if np.isfinite(load) else f[E_MIN]
-    _put_value(etab, MSG_STATUS, 0, ST_BUS_LOAD, load, data_row)
-    for w in range(faults.shape[0]):
-        _put_value(etab, MSG_STATUS, 0, ST_FAULT + w, float(faults[w]), data_row)
-    return aid
+    r[ST_BUS_LOAD] = _raw(etab, MSG_STATUS, 0, ST_BUS_LOAD, load)
+    for w in range(etab.ids.shape[1]):
+        r[ST_FAULT + w] = _raw(etab, MSG_STATUS, 0, ST_FAULT + w, float(faults[w]))
+    return _pack(etab, MSG_STATUS, 0, r, data_row)
 
 
 # ================================================================ tables from cantools
@@ -269,12 +265,15 @@ def build_encoder(db=None, wheels: tuple = WHEELS) -> EncoderTables:
                                      f"{s.length} bits")
                 sig_i[k, w, slot] = ti
                 sig_f[k, w, slot] = tf + [float(s.minimum), float(s.maximum)]
-    return EncoderTables(ids, lengths, sig_i, sig_f)
+    n_signals = np.array([len(names) for names in SLOT_NAMES[:MSG_STATUS]] + [len(SLOT_NAMES[MSG_STATUS]) + nw],
+                         np.int64)
+    return EncoderTables(ids, lengths, n_signals, sig_i, sig_f)
 
 
 def new_state(tables: EncoderTables) -> EncoderState:
     nw = tables.ids.shape[1]
-    return EncoderState(np.full((3, nw), -1, np.int64), np.zeros((nw, len(SAT_NAMES)), np.int64))
+    return EncoderState(np.full((3, nw), -1, np.int64), np.zeros((nw, len(SAT_NAMES)), np.int64),
+                        np.zeros(tables.sig_i.shape[2], np.int64))
 
 
 def saturated_total(state: EncoderState) -> int:
