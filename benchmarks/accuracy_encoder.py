@@ -19,8 +19,9 @@ Metrics, per scenario and method (outputs from the first estimate on):
 
 speed_rmse, accel_rmse  RMS of value - truth, the truth taken at the instant each output
                         declares (``Estimate.t``, i.e. shifted by the method's declared
-                        delay; ECU clock mapped to true time), over every frame's output
-                        (stale holds included) after ``converge_s`` (enc60 scenarios: the
+                        delay; ECU clock mapped to true time), over every output (stale
+                        holds included; m/t/mt/dlmt give one per calculation, none between)
+                        after ``converge_s`` (enc60 scenarios: the
                         first 3 s, while tsa-nrls converges; others: none).
                         ``*_all``: the same over the whole record.
 bias                    mean speed error (same samples as speed_rmse).
@@ -31,8 +32,9 @@ lag_fit_s               the lag that minimises the speed RMSE against the truth 
                         only where the speed varies, NaN at constant speed).
 speed_rmse_at_frame     value vs truth at the frame time (what a consumer that ignores
                         ``Estimate.t`` gets: includes every delay).
-us_per_sample           wall time of the streaming run / frames, same run (pure Python;
-                        depends on the machine and its load).
+us_per_sample           wall time of the streaming run / frames, same run (each frame from
+                        Python through the class into its njit kernel; depends on the machine
+                        and its load).
 
 Scenarios
 ---------

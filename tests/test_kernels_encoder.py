@@ -129,15 +129,15 @@ def test_between_calculations_nothing_new_and_never_stale_at_speed(name):
     assert np.all(rows[got, 4] == 0.0)
 
 
-def _random_record(steps, gaps, phase):
-    """Edge counts (stops included) and edge times inside their frame intervals at 1 us ticks; ``gaps``
-    frames lost on the bus (frame time jumps by 10 or 15 ms)."""
+def _random_record(steps, gaps, phase, count0=123456):
+    """Edge counts from ``count0`` (stops included) and edge times inside their frame intervals at 1 us
+    ticks; ``gaps`` frames lost on the bus (frame time jumps by 10 or 15 ms)."""
     n = len(steps)
     jump = np.ones(n)
     for g in gaps:
         jump[g % n] += 1 + g % 2
     ft = np.round((3.0 + 0.005 * np.cumsum(jump)) * 1e6) * 1e-6
-    count = 123456 + np.cumsum(steps)
+    count = count0 + np.cumsum(steps)
     rng = np.random.default_rng(int(phase * 1e6))
     le = np.zeros(n)
     last = 0.0
@@ -151,11 +151,11 @@ def _random_record(steps, gaps, phase):
 @settings(max_examples=30, deadline=None)
 @given(st.lists(st.integers(0, 9) | st.just(0), min_size=1, max_size=200),
        st.lists(st.integers(0, 199), max_size=6), st.lists(st.integers(1, 199), max_size=3),
-       st.floats(0.0, 1.0), st.sampled_from(KERNEL_METHODS))
-def test_streaming_equals_batch_on_random_streams(steps, gaps, resets, phase, name):
-    """batch (the njit driver) == update frame by frame, bit for bit, with stops, lost frames and resets
-    (the batch restarted from a reset state at each reset)."""
-    count, le, ft = _random_record(steps, gaps, phase)
+       st.floats(0.0, 1.0), st.sampled_from(KERNEL_METHODS), st.integers(-2 ** 40, 2 ** 40))
+def test_streaming_equals_batch_on_random_streams(steps, gaps, resets, phase, name, count0):
+    """batch (the njit driver) == update frame by frame, bit for bit, with stops, lost frames, resets
+    (the batch restarted from a reset state at each reset) and any unwrapped count (negative, past 2^24)."""
+    count, le, ft = _random_record(steps, gaps, phase, count0)
     resets = sorted({r for r in resets if r < len(count)})
     ref = stream(ESTIMATORS[name](), count, le, ft, resets)
     est = ESTIMATORS[name]()

@@ -211,7 +211,7 @@ def update_mt(f, i, edge_count, last_edge_time, frame_time, out):
         return False                                  # between calculations: nothing new
     x = edge_count - i[MT_REF_COUNT]
     t_mt = last_edge_time - f[MT_REF_TIME]
-    if x <= 0 or t_mt <= 0.0:
+    if x <= 0 or not t_mt > 0.0:
         return _held(f, i, out, MT_HAVE_LAST, MT_LAST_T)   # no edge in this calculation period
     if not i[MT_REF_VALID]:
         # first period with an edge: its last edge is the first trustworthy reference
