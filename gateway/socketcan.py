@@ -170,14 +170,16 @@ def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_fla
     classic frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp)."""
     n = len(frames)
     if n == 0:
-        return FrameTable.empty()
+        return _EMPTY
     no = np.zeros(n, bool)
+    plain = False
     if all(len(f) == CAN_MTU for f in frames):
         a = np.frombuffer(b"".join(frames), _CAN_FRAME)
         is_fd = brs = esi = no
         can_id, ln = a["can_id"].astype(np.int64), a["len"].astype(np.int64)
         data = a["data"].copy()
-        if ln.max() > 8 or a["len8_dlc"].any():      # odd lengths: the general rule below
+        plain = can_id.max() < CAN_ERR_FLAG          # no EFF/RTR/ERR flag on any frame: the usual drain
+        if (a["len"] | a["len8_dlc"]).max() > 8:     # odd lengths (len > 8, or len8_dlc in use): the general rule
             ln = _FD_LENGTHS[np.minimum(ln, 64)]
             len8 = a["len8_dlc"].astype(np.int64)
             dlc = np.where((ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
@@ -207,12 +209,19 @@ def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_fla
         now = time.time()
         ts = np.array([now if st is None else (lambda v: v[0] + v[1] * 1e-9)(_TIMESPEC.unpack_from(st))
                        for st in stamps], np.float64)
-    ext = (can_id & CAN_EFF_FLAG) != 0
     is_rx = (np.array(msg_flags, np.int64) & socket.MSG_DONTROUTE) == 0 if any(msg_flags) else ~no
-    return FrameTable(ts=ts, arb_id=np.where(ext, can_id & 0x1FFFFFFF, can_id & 0x7FF), is_ext=ext,
-                      is_remote=(can_id & CAN_RTR_FLAG) != 0, is_error=(can_id & CAN_ERR_FLAG) != 0, is_fd=is_fd,
-                      brs=brs, esi=esi, is_rx=is_rx, dlc=dlc, dlen=dlen, data=data,
-                      chan=np.zeros(n, np.int32), channels=[channel])
+    if plain:
+        ext = rtr = err = no
+        arb_id = can_id & 0x7FF
+    else:
+        ext, rtr, err = (can_id & CAN_EFF_FLAG) != 0, (can_id & CAN_RTR_FLAG) != 0, (can_id & CAN_ERR_FLAG) != 0
+        arb_id = np.where(ext, can_id & 0x1FFFFFFF, can_id & 0x7FF)
+    return FrameTable(ts=ts, arb_id=arb_id, is_ext=ext, is_remote=rtr, is_error=err, is_fd=is_fd, brs=brs,
+                      esi=esi, is_rx=is_rx, dlc=dlc, dlen=dlen, data=data, chan=np.zeros(n, np.int32),
+                      channels=[channel])
+
+
+_EMPTY = FrameTable.empty()     # a drain that found nothing (read-only: nobody writes into an input table)
 
 
 class FrameReader:

@@ -102,10 +102,10 @@ def input_frames(scenario="lock", seconds=1.2, config=None, seed=3):
     return generate_frames(make_scenario(scenario, seconds), sensors_for(cfg), seed=seed)
 
 
-async def live_run(tmp_path, kind, frames, config, *, paced=True, burst_after=None, stall=0.0, quiet_tail=0.3):
+async def live_run(tmp_path, kind, frames, config, *, paced=True, queued=False, quiet_tail=0.3):
     """The daemon (``serve``, with --record) on ``kind`` ("virtual" or "pair") fed with ``frames``; returns
-    (core, record, ECU peer or None). ``burst_after``: send the frames at once, while the loop is stalled for
-    ``stall`` s (a descheduled daemon) so that they wait in the queue."""
+    (core, record, ECU peer or None). ``queued``: every frame is already waiting in the socket (the bus's
+    queue) when the daemon starts - a burst, as after a stall of the daemon."""
     core = Counting(GatewayCore(config))
     rec = Recorder(tmp_path / "rec", "can0")
     ecu_peer = None
@@ -132,14 +132,15 @@ async def live_run(tmp_path, kind, frames, config, *, paced=True, burst_after=No
     def on_outputs(msgs):
         now = time.time()
         core.handed += [(now, m) for m in msgs]
+    if queued:
+        send(frames)
     task = asyncio.create_task(serve(core, bus, stop, recorder=rec, on_outputs=on_outputs))
     await asyncio.sleep(0.15)
-    sender = threading.Thread(target=send, args=(frames,), daemon=True)
-    sender.start()
-    if stall:
-        time.sleep(stall)            # the loop's thread blocked: frames pile up in the socket / queue
-    while sender.is_alive():
-        await asyncio.sleep(0.05)
+    if not queued:
+        sender = threading.Thread(target=send, args=(frames,), daemon=True)
+        sender.start()
+        while sender.is_alive():
+            await asyncio.sleep(0.05)
     deadline = time.monotonic() + 20
     while core.stats.received < len(frames) and time.monotonic() < deadline:
         await asyncio.sleep(0.02)
@@ -163,8 +164,9 @@ def out_key(m):
 
 
 def assert_replay_of_record_gives_the_live_outputs(core, record, config, min_outputs=100):
-    """Replay the record's inputs through a fresh core whose clock starts where the daemon's did: every
-    output up to the last input (after it only the daemon's timer ran) is the daemon's, byte for byte."""
+    """Replay the record's inputs through a fresh core whose clock starts where the daemon's did, then let its
+    timer speak up to the daemon's last output (after the last input only the daemon's timer ran): every
+    output is the daemon's, byte for byte, stamp for stamp, in the same order."""
     # a frame reaching the daemon after the timer spoke for its tick (held > GRACE between its stamp and the
     # queue; here the stamp is taken as it is queued) is the one case where the replay may differ, by design
     assert core.stats.late_frames == 0
@@ -175,9 +177,9 @@ def assert_replay_of_record_gives_the_live_outputs(core, record, config, min_out
     rep.start_clock(core.start)
     replayed = []
     replay_frames(rep, inputs, replayed.append)
-    last = inputs[-1].timestamp + 1e-7
-    got = [out_key(m) for m in live if m.timestamp <= last]
-    want = [out_key(m) for m in replayed if m.timestamp <= last]
+    replayed += rep.on_time(max(m.timestamp for m in live) + 1e-6)
+    got = [out_key(m) for m in live]
+    want = [out_key(m) for m in replayed]
     assert len(got) > min_outputs
     first_diff = next((i for i, (a, b) in enumerate(zip(got, want)) if a != b), None)
     assert got == want, (len(got), len(want), first_diff)
@@ -215,7 +217,7 @@ async def test_burst_larger_than_one_drain(tmp_path, kind, monkeypatch):
     monkeypatch.setattr(daemon, "DRAIN_LIMIT", 128)
     cfg = two_wheels()
     frames = input_frames("constant", 0.5, cfg)[:900]
-    core, record, _ = await live_run(tmp_path, kind, frames, cfg, paced=False, stall=0.4)
+    core, record, _ = await live_run(tmp_path, kind, frames, cfg, paced=False, queued=True)
     assert core.stats.received == len(frames) and sum(core.batches) == len(frames)
     assert max(core.batches) == 128 and sum(b == 128 for b in core.batches) >= 3, core.batches
     assert_replay_of_record_gives_the_live_outputs(core, record, cfg, min_outputs=20)
