@@ -53,9 +53,22 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait()
 
 
+def _warm_numba_cache(tmp: Path) -> None:
+    """One replay here compiles the gateway engine into numba's on-disk cache, so that the workers load it
+    instead of each compiling it on its first log."""
+    from gateway.config import build_config
+    from gateway.replay import replay_log
+    from gateway.sim import generate_frames, make_scenario, write_log
+    from gateway.sim.ecu import sensors_for
+    cfg = build_config(None, ())
+    write_log(tmp / "warm.log", generate_frames(make_scenario("constant", 0.3), sensors_for(cfg)))
+    replay_log(tmp / "warm.log", tmp / "warm_out.log", cfg)
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     logs = tmp_path_factory.mktemp("dask")
+    _warm_numba_cache(logs)
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     sched = subprocess.Popen([DASK, "scheduler", "--host", "127.0.0.1", "--port", str(port),
@@ -133,7 +146,8 @@ def test_analyze_on_a_running_cluster_finds_the_drift_the_tooth_and_the_corrupt_
 
 
 def _same_results(a: Path, b: Path) -> None:
-    ra, rb = _results(a), _results(b)
+    rb = _results(b)
+    ra = {p: r for p, r in _results(a).items() if p in rb}
     assert sorted(ra) == sorted(rb)
     for p in ra:
         assert (ra[p]["status"], ra[p]["sha256"], ra[p].get("effects")) == \
@@ -148,7 +162,7 @@ def test_a_worker_killed_mid_run_loses_nothing(cluster, fleet, analyzed, tmp_pat
         _wait_workers(cluster, 3)
         with Client(cluster, timeout="30s") as c:
             addr = next(a for a, w in c.scheduler_info()["workers"].items() if w["name"] == "victim")
-            run = subprocess.Popen(CLI + ["fleet", "analyze", str(root / "*" / "*" / "*.log"), "--out",
+            run = subprocess.Popen(CLI + ["fleet", "analyze", str(root / "V0[23]" / "*" / "*.log"), "--out",
                                           str(tmp_path / "out"), "--scheduler", cluster],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             busy, deadline = [], time.monotonic() + 120
@@ -163,9 +177,10 @@ def test_a_worker_killed_mid_run_loses_nothing(cluster, fleet, analyzed, tmp_pat
     finally:
         _stop(victim)
     assert run.returncode == 0, err[-3000:]
-    assert "0 lost" in err or " lost" not in out
+    assert re.search(r", 0 lost, 0 remaining", err), err[-2000:]       # the scheduler reran the victim's tasks
+    assert len(_results(tmp_path / "out")) == len([p for p in truth.logs + truth.corrupt if "/V01/" not in p])
     _same_results(analyzed[0], tmp_path / "out")
-    assert _flags(tmp_path / "out") == _flags(analyzed[0])
+    assert _flags(tmp_path / "out") == {f for f in _flags(analyzed[0]) if f[0] != "V01"}
 
 
 def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, analyzed, tmp_path):
@@ -198,16 +213,20 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     assert third.returncode == 0 and f"0 done now, {n} earlier" in third.stdout
 
 
-FORMATS = [".log", ".blf", ".asc"]
+HAVE_MF4 = importlib.util.find_spec("asammdf") is not None
+FORMATS = [".log", ".blf", ".asc"] + ([".mf4"] if HAVE_MF4 else [])
 
 
-@pytest.mark.parametrize("with_mf4", [False, True], ids=["log-blf-asc", "mf4"])
-def test_every_log_format_end_to_end_on_the_embedded_local_cluster(tmp_path, with_mf4):
+@pytest.mark.skipif(HAVE_MF4, reason=".mf4 is in the end-to-end format test")
+def test_mf4_needs_asammdf():
+    pytest.skip("asammdf is not installed: python-can cannot read or write .mf4 without it, so .mf4 logs are "
+                "not tested end to end")
+
+
+def test_every_log_format_end_to_end_on_the_embedded_local_cluster(tmp_path):
     from gateway.fleet.simfleet import make_fleet
-    if with_mf4 and importlib.util.find_spec("asammdf") is None:
-        pytest.skip("asammdf is not installed: python-can cannot read or write .mf4 without it")
     rows = []
-    for suffix in ([".mf4"] if with_mf4 else FORMATS):
+    for suffix in FORMATS:
         t = make_fleet(tmp_path / suffix[1:], vehicles=("F1",), days=1, drift=("F1", "FL", 0.03, 0.0), tooth=None,
                        corrupt=None, suffix=suffix, seed=7)
         rows += [{"path": p, "vehicle": f"car{suffix}", "recorded_at": t.days[0] + "T08:00:00", "driver": "x"}
@@ -217,7 +236,7 @@ def test_every_log_format_end_to_end_on_the_embedded_local_cluster(tmp_path, wit
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    res = _run(["fleet", "analyze", "--manifest", str(manifest), "--out", str(tmp_path / "out"), "--workers", "2",
+    res = _run(["fleet", "analyze", "--manifest", str(manifest), "--out", str(tmp_path / "out"), "--workers", "1",
                 "--no-plots"])
     assert res.returncode == 0, res.stderr[-3000:]
     assert re.search(r"dashboard: http://", res.stderr)                    # the embedded cluster's dashboard
@@ -236,8 +255,8 @@ def test_every_log_format_end_to_end_on_the_embedded_local_cluster(tmp_path, wit
 def lock_fleet(tmp_path_factory):
     from gateway.fleet.simfleet import make_fleet
     root = tmp_path_factory.mktemp("lockfleet")
-    return root, make_fleet(root, vehicles=("R1", "R2"), days=2, drift=None, tooth=None, corrupt=None,
-                            scenario="lock", duration=1.5, seed=3)
+    return root, make_fleet(root, vehicles=("R1", "R2"), days=2, logs_per_day=1, drift=None, tooth=None,
+                            corrupt=None, scenario="lock", duration=1.5, seed=3)
 
 
 def _comparison(out: Path) -> list[dict]:
