@@ -391,7 +391,5 @@ def test_encoder_equals_codec_on_random_calls(which, seed, n):
     rng = random.Random(seed)
     ours, ref = enc.Encoder(DBS[which]), codec.OutputEncoder(DBS[which])
     for op, args in random_outputs(rng, n):
-        if op == "diag" and any(v is None for v in args[2].values()):
-            continue                    # OutputEncoder takes a missing value as an absent key, not None
         assert _frame(getattr(ours, op)(*args)) == _frame(getattr(ref, op)(*args)), (op, args)
     assert ours.saturated == ref.saturated

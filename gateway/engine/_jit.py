@@ -9,7 +9,7 @@ njit = numba.njit(cache=True, nogil=True)
 
 #: kernels that allocate no array (the decode and encode stages): numba's ``_nrt=False`` drops the reference
 #: counting of their array arguments and views, an atomic call each, which cost most of a call's time
-#: (benchmarks/engine_codec.py: decode_frame 230 -> 30 ns in a njit loop)
+#: (benchmarks/engine_codec.py, CPU time in a njit loop: decode_frame 220-260 -> 33-84 ns, encode_speed 460 -> 40 ns)
 njit_noalloc = numba.njit(cache=True, nogil=True, _nrt=False)
 #: their helpers, inlined into the caller at numba's IR level (no call, no argument passing)
 njit_noalloc_inline = numba.njit(cache=True, nogil=True, _nrt=False, inline="always")
