@@ -106,9 +106,20 @@ def _pending_keys(result) -> str:
     """Keys the gateway's calibration loader does not read yet, written as comments so the file stays
     loadable: the expected Sin-Cos radius of an amplitude varying once per mechanical revolution."""
     rev = radius_revolution_entries(result)
+    lines = []
+    for w, sensors in result.get("wheels", {}).items():
+        for e in (sensors.get("sincos") or {}).get("effects", []):
+            if e["name"] == "sincos_offset_drift":
+                raw = e["raw"]
+                lines += ["", "# Drifting Sin-Cos offsets (sincos_offset_drift), this run only: offset(t) = offset + "
+                          "rate x (t - t_ref_s), t = ECU", "# time since the ECU's first sample; replaces the constant "
+                          "offset_sin/offset_cos. Commented out until gateway.calibration reads it:",
+                          f"# [wheels.{w}.sincos.offset_drift]",
+                          f"# t_ref_s = {e['t_ref_s']!r}",
+                          *(f"# {k} = {v!r}" for k, v in raw.items())]
     if not rev:
-        return ""
-    lines = ["", "# Expected Sin-Cos radius (sincos_amplitude_revolution): r = amplitude x (1 + cos x cos(th_m) + "
+        return "\n".join(lines) + "\n" if lines else ""
+    lines += ["", "# Expected Sin-Cos radius (sincos_amplitude_revolution): r = amplitude x (1 + cos x cos(th_m) + "
              "sin x sin(th_m)),", "# th_m = corrected electrical angle unwrapped since the ECU's first sample / "
              "periods. For the health checks", "# (DEGRADED_SIGNAL, LOSS_OF_SIGNAL), not a correction. Commented "
              "out until gateway.calibration reads it:"]
@@ -479,6 +490,25 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                 L.append("")
             L.append(f"**What remains.** {e['unexplained']}")
             L.append("")
+            for eff in e["effects"]:
+                if eff["name"] == "sincos_offset_drift":
+                    b, a = eff.get("speed_rms_heldout", [math.nan, math.nan])
+                    L.append(f"**Time-dependent.** The offsets drift ({eff['summary']}): the constant offset is "
+                             f"their mean, right only mid-log. Undone as a function of the time since the ECU's "
+                             f"first sample, the gateway's estimator's held-out speed error goes {_f(b)} -> "
+                             f"{_f(a)} rad/s. This line holds for this run only (a restart, another temperature "
+                             "history: another drift); a live tracker would re-estimate the offsets online - the "
+                             "gateway's ellipse fit (`sincos_model.py`) with a forgetting factor of a few seconds, "
+                             "validated against the radius - instead of replaying this line.")
+                    L.append("")
+                if eff["name"] == "sincos_amplitude_revolution":
+                    b, a = eff.get("radius_rms_vs_expected", [math.nan, math.nan])
+                    L.append(f"**Expected radius.** The amplitude varies once per mechanical revolution "
+                             f"({eff['summary']}); the angle is exact and nothing is corrected. Against the expected "
+                             f"radius the held-out radius residual is {_f(a)} V instead of {_f(b)} V: the health "
+                             "checks (DEGRADED_SIGNAL, LOSS_OF_SIGNAL) should judge the radius against it "
+                             "(`radius_revolution`, commented in calibration.toml until the gateway reads it).")
+                    L.append("")
             for eff in e["effects"]:
                 L.append(f"* `{eff['name']}`: {eff['signature']}.")
             if e["effects"]:

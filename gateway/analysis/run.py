@@ -24,6 +24,7 @@ from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_ma
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
 from .pair import relative_delay
+from .drift import fit_drift, remove_from_structure as remove_drift
 from .revolution import fit_revolution, remove_from_structure
 from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
 from .selection import MIN_GAIN
@@ -60,9 +61,15 @@ def _entry(an, sel, log=None):
             item["pattern_sigma"] = list(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", B, C, B), 0)))
         effects.append(item)
     inp = an.structure_inputs(final, ft)
-    revolution = None
+    revolution = drift = None
     if an.kind == "sincos":
-        # an amplitude varying once per mechanical revolution: fitted on the radius after the channel effects
+        # offsets drifting in time, then an amplitude varying once per mechanical revolution: both fitted on the
+        # radius after the constant channel effects, judged held-out like them
+        drift = fit_drift(an, sel, log)
+        if drift is not None and drift["eligible"]:
+            effects.append({k: v for k, v in drift.items() if k not in ("eligible", "wald", "wald_limit",
+                                                                         "implausible", "line_train")})
+            inp = remove_drift(an, sel, inp, drift)
         revolution = fit_revolution(an, sel, log)
         if revolution is not None and revolution["eligible"]:
             effects.append({k: v for k, v in revolution.items() if k not in ("coef_train", "eligible", "wald",
@@ -78,11 +85,12 @@ def _entry(an, sel, log=None):
                        "floor, and no significant dependence of the residual on speed, acceleration or time.")
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
-    if revolution is not None:
-        trials.append({"round": max([t["round"] for t in trials], default=0) + 1, "effect": revolution["name"],
-                       "heldout_gain": revolution["heldout_gain"], "z": revolution["heldout_z"],
-                       "wald": revolution["wald"], "wald_limit": revolution["wald_limit"],
-                       "eligible": revolution["eligible"]})
+    for extra in (revolution, drift) if an.kind == "sincos" else ():
+        if extra is None:
+            continue
+        trials.append({"round": max([t["round"] for t in trials], default=0) + 1, "effect": extra["name"],
+                       "heldout_gain": extra["heldout_gain"], "z": extra["heldout_z"],
+                       "wald": extra["wald"], "wald_limit": extra["wald_limit"], "eligible": extra["eligible"]})
     mode = {}
     if an.kind == "encoder" and an.partner_angle is not None:
         mode = {"fit_mode": "against_sincos",

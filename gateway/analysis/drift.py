@@ -1,0 +1,188 @@
+"""Sin-Cos channel offsets that drift slowly with time (thermal drift), fitted after the constant effects.
+
+A constant ``sincos_offset`` fitted on a log whose offsets drift is their mean: right in the middle of the
+log, wrong at both ends. Here the offsets left after the selected constant correction are measured per
+chunk of ~1 s by the algebraic circle fit (``s^2 + c^2 = 2 o_s s + 2 o_c c + k``, linear: Kasa 1976), and
+a straight line in ECU time is fitted to the training chunks' offsets (weighted by their LS variance);
+the held-out blocks judge it, with the line fixed, on the radius of the samples corrected by it (the radius
+needs no motion reference). It is a catalogued effect like the others (gain >= 2 %, z >= 3, Wald), and
+the gateway's own estimator measures its effect on the speed. The line holds for this run only: it is a
+function of the time since the ECU's first sample; a live tracker would need the offsets re-estimated
+online (the gateway's online ellipse fit, ``sincos_model.py``, with a forgetting factor).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..codec import SINCOS_RATE
+from ..estimators import ESTIMATORS
+from .common import heldout_test, motion_reference, rms
+from .effects import SinCosEffect, register
+from .selection import MIN_GAIN, MIN_Z, WALD_P
+
+CHUNK_S = 1.0          # s of samples per offset estimate
+MAX_RATE = 0.2         # V/s: a faster "drift" is no thermal drift (a fault, a step)
+
+
+class OffsetDrift(SinCosEffect):
+    name = "sincos_offset_drift"
+    tied_to = ("the channels' DC offsets drifting with the ECU's or sensor's temperature: a slow, steady "
+               "change over the run")
+    signature = ("offsets of the per-second circle fits of the corrected samples changing linearly in time; "
+                 "radius line at electrical order 1 growing towards the ends of the log")
+    params = ("rate_sin", "rate_cos")
+    units = {"rate_sin": "V/s", "rate_cos": "V/s"}
+    action = ("offset_sin/offset_cos as a function of the time since the ECU's first sample (this run only; "
+              "commented in calibration.toml until the gateway reads it)")
+
+    def applicable(self, analysis) -> bool:
+        return False       # fitted after the constant effects (fit_drift), not in the selection loop
+
+    def summary(self, params, sigma):
+        return ", ".join(f"{k.replace('rate_', 'offset_')} {1e3 * params[k]:+.2f} ± "
+                         f"{1e3 * sigma.get(k, math.nan):.2f} mV/s" for k in ("rate_sin", "rate_cos"))
+
+    def implausible(self, params, analysis):
+        return [f"{k} {v:+.3f} V/s beyond {MAX_RATE} V/s: not a thermal drift (a step, a fault)"
+                for k, v in params.items() if abs(v) > MAX_RATE]
+
+
+OFFSET_DRIFT = register(OffsetDrift())
+
+
+def _chunks(an, corr, part):
+    """(ECU time, offset_sin, offset_cos, sigma) of every ~1 s chunk of ``part`` after ``corr``."""
+    out = []
+    for p in an.pieces(part):
+        s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+        t = an.t_ecu[p.sel]
+        n = max(1, int(round((t[-1] - t[0]) / CHUNK_S)))
+        for idx in np.array_split(np.arange(len(t)), n):
+            if len(idx) < 200:
+                continue
+            X = np.column_stack([2 * s[idx], 2 * c[idx], np.ones(len(idx))])
+            y = s[idx] ** 2 + c[idx] ** 2
+            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+            res = y - X @ coef
+            cov = np.linalg.pinv(X.T @ X) * float(res @ res) / max(len(idx) - 3, 1)
+            out.append((float(np.mean(t[idx])), coef[0], coef[1], math.sqrt(max(cov[0, 0], 1e-18)),
+                        math.sqrt(max(cov[1, 1], 1e-18))))
+    return np.array(out) if out else np.zeros((0, 5))
+
+
+def _line(t, y, sig, t_ref):
+    """Weighted LS of y = a + b (t - t_ref) -> (a, b, var_b)."""
+    w = 1.0 / np.maximum(sig, 1e-12) ** 2
+    X = np.column_stack([np.ones(len(t)), t - t_ref])
+    A = X.T @ (X * w[:, None])
+    coef = np.linalg.solve(A, X.T @ (w * y))
+    res = y - X @ coef
+    # scale the covariance by the fit's own scatter (chunk residuals are not exactly their LS variance)
+    s2 = float(np.sum(w * res ** 2)) / max(len(t) - 2, 1)
+    cov = np.linalg.inv(A) * max(s2, 1.0)
+    return float(coef[0]), float(coef[1]), float(cov[1, 1])
+
+
+def _drift_corrected(an, corr, p, line):
+    s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+    t = an.t_ecu[p.sel]
+    (a_s, b_s), (a_c, b_c), t_ref = line
+    return s - (a_s + b_s * (t - t_ref)), c - (a_c + b_c * (t - t_ref)), t
+
+
+def _radius(an, corr, part, line):
+    out = []
+    for p in an.pieces(part):
+        if line is None:
+            s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+        else:
+            s, c, _ = _drift_corrected(an, corr, p, line)
+        r = np.hypot(s, c)
+        out.append(r - r.mean())
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _speed_rms(an, corr, line, part="test"):
+    """The gateway's estimator on the (drift-)corrected samples against the zero-phase reference of the best
+    correction (the drift-corrected angle), held-out."""
+    errs = []
+    for p in an.pieces(part):
+        s_ref, c_ref, t = _drift_corrected(an, corr, p, line[1])
+        spl, _ = motion_reference(t, np.unwrap(np.arctan2(s_ref, c_ref)), 2 * np.pi)
+        if line[0] is None:
+            s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+        else:
+            s, c = s_ref, c_ref
+        b = ESTIMATORS[an.estimator].batch(t, s, c, sample_rate=SINCOS_RATE, periods=an.periods)
+        ok = np.isfinite(b["speed"]) & (b["t"] > t[0] + 0.05) & (b["t"] < t[-1] - 0.05)
+        errs.append(b["speed"][ok] - spl(b["t"][ok], 1) / an.periods)
+    return rms(np.concatenate(errs)) if errs else math.nan
+
+
+def fit_drift(an, sel, log=None) -> dict | None:
+    """Fit and judge a linear drift of the offsets left after the selected correction."""
+    sc_eff = [e for e in sel.active if isinstance(e, SinCosEffect)]
+    corr = an.correction(sc_eff, sel.fit_train if sc_eff else None)
+    tr, al = _chunks(an, corr, "train"), _chunks(an, corr, "all")
+    if len(tr) < 4 or len(al) < 6:
+        return None
+    t_ref = float(np.mean(al[:, 0]))           # the constant offsets hold at the log's mean time
+    (as_, bs, vbs), (ac, bc, vbc) = _line(tr[:, 0], tr[:, 1], tr[:, 3], t_ref), _line(tr[:, 0], tr[:, 2], tr[:, 4], t_ref)
+    line = ((as_, bs), (ac, bc), t_ref)
+    gain, z = heldout_test(_radius(an, corr, "test", None), _radius(an, corr, "test", line))
+    wald = bs * bs / max(vbs, 1e-30) + bc * bc / max(vbc, 1e-30)
+    limit = float(chi2.isf(WALD_P, 2))
+    params_train = {"rate_sin": bs, "rate_cos": bc}
+    problems = OFFSET_DRIFT.implausible(params_train, an)
+    eligible = gain >= MIN_GAIN and z >= MIN_Z and wald >= limit and not problems
+    if log:
+        log(f"  {OFFSET_DRIFT.name} (per-second circle fits): held-out gain {gain:+.4f} z {z:.1f} wald "
+            f"{wald:.1f}/{limit:.1f}{' eligible' if eligible else ''}")
+    (as2, bs2, vbs2), (ac2, bc2, vbc2) = _line(al[:, 0], al[:, 1], al[:, 3], t_ref), _line(al[:, 0], al[:, 2], al[:, 4], t_ref)
+    p_all = {"rate_sin": bs2, "rate_cos": bc2}
+    sig = {"rate_sin": math.sqrt(vbs2), "rate_cos": math.sqrt(vbc2)}
+    item = {"name": OFFSET_DRIFT.name, "params": p_all, "uncertainty": sig, "heldout_gain": gain, "heldout_z": z,
+            "wald": float(wald), "wald_limit": limit, "eligible": bool(eligible), "implausible": problems,
+            "tied_to": OFFSET_DRIFT.tied_to, "signature": OFFSET_DRIFT.signature, "corrects": True,
+            "action": OFFSET_DRIFT.action, "summary": OFFSET_DRIFT.summary(p_all, sig),
+            # offset(t) = offset_<ch> + rate_<ch> x (t - t_ref_s), t = ECU time since the ECU's first sample
+            "t_ref_s": t_ref - float(an.t_ecu[0]),
+            # in raw ADC volts: the correction scales the sine by 1/sqrt(g) and the cosine by sqrt(g)
+            "raw": {"offset_sin": float(corr.offset_sin + as2 * math.sqrt(corr.gain_ratio)),
+                    "offset_cos": float(corr.offset_cos + ac2 / math.sqrt(corr.gain_ratio)),
+                    "rate_sin": float(bs2 * math.sqrt(corr.gain_ratio)),
+                    "rate_cos": float(bc2 / math.sqrt(corr.gain_ratio))},
+            "line_train": [as_, bs, ac, bc, t_ref]}
+    if eligible:
+        item["speed_rms_heldout"] = [_speed_rms(an, corr, (None, line)), _speed_rms(an, corr, (line, line))]
+    return item
+
+
+def remove_from_structure(an, sel, inp, item) -> dict:
+    """The structure inputs (as ``SinCosAnalysis.structure_inputs``) of the samples corrected by the drift
+    too, each held-out piece against its own zero-phase reference."""
+    from .model import TRIM
+    sc_eff = [e for e in sel.active if isinstance(e, SinCosEffect)]
+    corr = an.correction(sc_eff, sel.fit_train if sc_eff else None)
+    a_s, b_s, a_c, b_c, t_ref = item["line_train"]
+    line = ((a_s, b_s), (a_c, b_c), t_ref)
+    rows = {k: [] for k in ("angle", "t", "t_ecu", "speed", "accel", "res_radius", "res_angle", "index")}
+    for p in an.pieces("test"):
+        s, c, t = _drift_corrected(an, corr, p, line)
+        phi = np.unwrap(np.arctan2(s, c))
+        spl, _ = motion_reference(t, phi, 2 * np.pi)
+        keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
+        th = spl(t)
+        ar, r = phi - th, np.hypot(s, c)
+        rows["index"].append(p.sel[keep])
+        rows["t_ecu"].append(t[keep])
+        rows["angle"].append(th[keep])
+        rows["t"].append(an.t_bus[p.sel][keep])
+        rows["speed"].append(spl(t, 1)[keep] / an.periods)
+        rows["accel"].append(spl(t, 2)[keep] / an.periods)
+        rows["res_radius"].append((r - np.mean(r))[keep])
+        rows["res_angle"].append((ar - np.mean(ar))[keep])
+    return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in rows.items()}
