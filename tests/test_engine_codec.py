@@ -9,6 +9,7 @@ import os
 import random
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -79,7 +80,7 @@ def _check_message_decode(m, payload):
         r = dec.decode_signal_raw(row, ti[dec.SIG_START], ti[dec.SIG_LENGTH], bool(ti[dec.SIG_BIG]),
                                   bool(ti[dec.SIG_SIGNED]))
         assert r == raw[s.name], (m.name, s.name)
-        if isinstance(scaled[s.name], float) or abs(scaled[s.name]) < 2 ** 53:   # the engine's values are float64
+        if abs(r * s.scale) < 2 ** 53:     # the engine computes in float64: exact below 2**53
             assert r * tf[dec.SIG_SCALE] + tf[dec.SIG_OFFSET] == scaled[s.name], (m.name, s.name)
 
 
@@ -214,13 +215,18 @@ def test_decoder_equals_codec_on_random_streams(which, seed, n):
     rng = random.Random(seed)      # a seed, not st.randoms: a stream draws more than hypothesis' entropy budget
     db = DBS[which]
     ours, ref = dec.Decoder(db), codec.InputDecoder(db)
+    returned = Counter()                # what GatewayCore counted: the Rejected results
     for msg, t in random_frames(rng, n, db):
         if msg == "reset":
             ours.reset_wheel(t)
             ref.reset_wheel(t)
             continue
-        assert ours.decode(msg, t) == ref.decode(msg, t), msg
+        r = ref.decode(msg, t)
+        assert ours.decode(msg, t) == r, msg
         assert decoder_counts(ours) == decoder_counts(ref)
+        if isinstance(r, codec.Rejected):
+            returned[r.reason] += 1
+    assert dec.rejected_counts(ours.state.counts) == +returned
 
 
 def test_streams_exercise_every_reason():

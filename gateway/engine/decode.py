@@ -10,8 +10,8 @@ Bit numbering is cantools': a little-endian (Intel) signal occupies bits ``start
 one little-endian integer; a big-endian (Motorola) signal's ``start`` is its most significant bit in the
 "sawtooth" numbering, i.e. network bit ``8*(start//8) + 7 - start%8`` counted from the MSB of byte 0.
 
-Counters of one decoder (``counts``): rejects by reason code (``REJECT_REASONS``, the two the core adds
-included), then accepted / ignored / lost frames and the flagged oddities (``FLAGGED_NAMES``).
+Counters of one decoder (``counts``): the frames rejected, by reason code (``REJECT_REASONS``, the two the
+core adds included), then accepted / ignored / lost frames and the flagged oddities (``FLAGGED_NAMES``).
 """
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def _raw(sig_i, row, le, be):
 
 @njit_inline
 def nearest_congruent(raw, modulus, expected):
-    """The integer congruent to ``raw`` modulo ``modulus`` that is nearest to ``expected`` (ties to even, like round)."""
+    """The integer congruent to ``raw`` modulo ``modulus`` nearest to ``expected`` (ties to even, like round)."""
     return raw + modulus * np.int64(np.rint((expected - raw) / modulus))
 
 
@@ -205,8 +205,7 @@ def _unwrap(st_i, st_f, counts, w, valid_col, value_col, back_col, t_col, raw, m
     st_i[w, back_col] += 1
     if st_i[w, back_col] < RESYNC_AFTER:
         return value, U_DUPLICATE if value == last else U_REORDERED
-    counts[R_REORDERED] += 1          # counted, but the frame opens the ECU's new epoch
-    counts[C_FLAG_ECU_RESTART] += 1
+    counts[C_FLAG_ECU_RESTART] += 1   # the frame is accepted: it opens the ECU's new epoch
     return raw, U_RESYNC
 
 
@@ -332,7 +331,8 @@ class DecoderTables(NamedTuple):
 
 
 def signal_row(sig, owner: str = "") -> tuple[list[int], list[float]]:
-    """One signal's table entries; ValueError naming it (``owner.signal``) for a layout the compiled codec cannot handle."""
+    """One signal's table entries; ValueError naming it (``owner.signal``) for a layout the compiled codec
+    cannot handle."""
     where = f"{owner}.{sig.name}" if owner else sig.name
     if sig.conversion.is_float:
         raise ValueError(f"signal {where}: IEEE float signals are not supported by the compiled codec")
@@ -432,9 +432,14 @@ def message_flags(msg) -> int:
             | FLAG_ERROR * bool(msg.is_error_frame) | FLAG_FD * bool(getattr(msg, "is_fd", False)))
 
 
-def rejected_counts(counts) -> Counter:
-    """The reject counters as ``codec.InputDecoder.rejected`` gives them (reasons never seen left out)."""
-    return Counter({name: int(counts[i]) for i, name in enumerate(REJECT_REASONS) if counts[i]})
+def rejected_counts(counts, decoder_view: bool = False) -> Counter:
+    """The rejects by reason (reasons never seen left out): the frames the engine rejected, as GatewayCore
+    counted them; ``decoder_view``: as ``codec.InputDecoder.rejected``, which also counted as "reordered" the
+    older-looking frame that, accepted, opened an ECU restart's epoch (one per ``ecu_restart`` flag)."""
+    c = Counter({name: int(counts[i]) for i, name in enumerate(REJECT_REASONS) if counts[i]})
+    if decoder_view and counts[C_FLAG_ECU_RESTART]:
+        c["reordered"] += int(counts[C_FLAG_ECU_RESTART])
+    return c
 
 
 def flagged_counts(counts) -> Counter:
@@ -454,7 +459,7 @@ class Decoder:
 
     @property
     def rejected(self) -> Counter:
-        return rejected_counts(self.state.counts)
+        return rejected_counts(self.state.counts, decoder_view=True)
 
     @property
     def flagged(self) -> Counter:

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import can
 import numpy as np
 
-from ..codec import (QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_VALID, WHEELS, load_dbc)
+from ..codec import QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_VALID, WHEELS, load_dbc
 from ._jit import njit_noalloc as njit
 from ._jit import njit_noalloc_inline as njit_inline
 from .decode import FRAME_BYTES, decode_signal_raw, signal_row
