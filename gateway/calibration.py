@@ -7,10 +7,11 @@ Every key is validated; errors name the file, the key and what was expected.
 What a ``WheelCalibration`` undoes (only sensor imperfections; never true wheel
 motion, which the analysis reports but does not write here):
 
-Sin-Cos channels, ``apply(sin0, cos0, sin1, cos1)`` once per frame, plain float
-arithmetic (a few microseconds per frame), in the reverse order of the sensor
-model ``ideal angle -> electrical harmonic -> channel timing/quadrature -> gains
--> offsets``:
+Sin-Cos channels, the njit kernel ``correct_sincos(f, i, s, c)`` over the state of
+``build_sincos_correction(corr)``, once per sample (the engine's wheel step calls it;
+``SinCosCorrection.apply`` and ``apply_arrays`` are its frame-by-frame and whole-record
+drivers), in the reverse order of the sensor model ``ideal angle -> electrical
+harmonic -> channel timing/quadrature -> gains -> offsets``:
 
 1. offsets: ``s -= offset_sin``, ``c -= offset_cos`` (V)
 2. unequal gains: ``s /= sqrt(gain_ratio)``, ``c *= sqrt(gain_ratio)`` with
@@ -34,8 +35,10 @@ reported edge time to the instant the wheel passed the ideal tooth angle,
 rescales the ECU's 1 MHz time base. The table is aligned to the edge count of one power-up of the
 sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md).
 
-Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): ``wrap_sincos(est)``
-scales speed and acceleration by ``1 + clock_ppm 1e-6``; the engine's wheel step applies it (``gateway/engine/wheel.py``).
+Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): speed and acceleration are
+scaled by ``k = 1 + clock_ppm 1e-6`` (k and k^2), the factor ``f[SC_CLOCK]`` of the correction's
+state, applied by the kernel ``scale_sincos_estimate`` (the engine's wheel step, ``gateway/engine/wheel.py``;
+``wrap_sincos(est)`` for a class).
 
 Relative latency of the two sensors of a wheel (``[wheels.POS] sensor_lag_s``, s, positive when the
 Sin-Cos speed lags the tone wheel's): the Sin-Cos/tone-wheel cross-check (fault SENSOR_DISAGREEMENT)
@@ -52,6 +55,8 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from .estimators.kinds import EST_ACCEL, EST_SIZE, EST_SPEED
+
 WHEELS = ("FL", "FR", "RL", "RR")
 MAX_OMEGA_E = 3000.0       # rad/s electrical: clamp of the tracked speed (a gap or a glitch cannot blow it up)
 OMEGA_SMOOTHING = 0.25     # first-order smoothing of the electrical speed used for the delay correction
@@ -63,6 +68,22 @@ class CalibrationError(ValueError):
 
 
 # ---------------------------------------------------------------- Sin-Cos
+# state of the correction kernel (docs/engine.md): f = the slots below, then (re, im) x A per harmonic;
+# i = [number of harmonics, offset of their (re, im) in f, their orders ...]
+SC_OFFSET_SIN, SC_OFFSET_COS = 0, 1   # V
+SC_GAIN_SIN, SC_GAIN_COS = 2, 3       # 1 / sqrt(gain_ratio), sqrt(gain_ratio)
+SC_QUADRATURE = 4                     # rad
+SC_SIN_Q, SC_COS_Q = 5, 6             # sin and cos of the static quadrature
+SC_CHANNEL_DELAY = 7                  # s
+SC_SAMPLE_DT = 8                      # s
+SC_CLOCK = 9                          # 1 + clock_ppm 1e-6: speed x k, acceleration x k^2
+SC_PREV = 10                          # state: corrected angle of the previous sample (NaN: none)
+SC_OMEGA = 11                         # state: tracked electrical speed, rad/s
+SC_F = 12
+SC_NHARM, SC_HARM, SC_ORDERS = 0, 1, 2
+TWO_PI = 2.0 * math.pi
+
+
 @dataclass
 class SinCosCorrection:
     offset_sin: float = 0.0
@@ -81,7 +102,7 @@ class SinCosCorrection:
         self._sq, self._cq = math.sin(self.quadrature), math.cos(self.quadrature)
         self._harm = [(int(m), self.amplitude * re, self.amplitude * im) for m, re, im in self.harmonics
                       if re or im]
-        self.reset()
+        self._f, self._i = build_sincos_correction(self)
 
     @property
     def identity(self) -> bool:
@@ -89,99 +110,63 @@ class SinCosCorrection:
                     or self.channel_delay or self._harm)
 
     def reset(self) -> None:
-        self._prev = None      # corrected angle of the previous sample
-        self._omega = 0.0      # tracked electrical speed, rad/s
+        """Forget the delay correction's speed tracker (a gap the sample stream cannot bridge)."""
+        reset_sincos_correction(self._f, self._i)
 
     # -- one sample
     def _one(self, s: float, c: float) -> tuple[float, float]:
-        s = (s - self.offset_sin) * self._gs
-        c = (c - self.offset_cos) * self._gc
-        if self.channel_delay:
-            # electrical speed from the statically corrected angle (the delay part changes it only slightly)
-            c_st = (c + s * self._sq) / self._cq
-            ss, cc = _remove_harmonics(s, c_st, self._harm) if self._harm else (s, c_st)
-            phi = math.atan2(ss, cc)
-            q = self.quadrature + self.channel_delay * self._omega
-            if self._prev is not None:
-                d = phi - self._prev
-                d -= 2 * math.pi * round(d / (2 * math.pi))
-                w = min(MAX_OMEGA_E, max(-MAX_OMEGA_E, d / self.sample_dt))
-                self._omega += OMEGA_SMOOTHING * (w - self._omega)
-            self._prev = phi
-            sq, cq = math.sin(q), math.cos(q)
-        else:
-            sq, cq = self._sq, self._cq
-        if sq:
-            c = (c + s * sq) / cq
-        if self._harm:
-            s, c = _remove_harmonics(s, c, self._harm)
-        return s, c
+        return correct_sincos(self._f, self._i, float(s), float(c))
 
     def apply(self, sin0, cos0, sin1, cos1):
-        s0, c0 = self._one(sin0, cos0)
-        s1, c1 = self._one(sin1, cos1)
+        f, i = self._f, self._i
+        s0, c0 = correct_sincos(f, i, float(sin0), float(cos0))
+        s1, c1 = correct_sincos(f, i, float(sin1), float(cos1))
         return s0, c0, s1, c1
 
-    # -- whole records (the analysis): the same arithmetic, vectorised where it is causal-free
+    # -- whole records (the analysis): the same kernel in an njit loop
     def apply_arrays(self, sin: np.ndarray, cos: np.ndarray, segment: np.ndarray | None = None):
-        """Correct whole arrays of samples; equal (to rounding) to calling ``apply`` sample by sample
+        """Correct whole arrays of samples from a fresh tracker; equal to calling ``apply`` sample by sample
         (the delay correction's speed tracker restarts at each new ``segment`` id, where the streaming
         form cannot know of the gap)."""
-        s = (np.asarray(sin, float) - self.offset_sin) * self._gs
-        c = (np.asarray(cos, float) - self.offset_cos) * self._gc
-        if self.channel_delay:
-            # angle for the speed tracker: the statically corrected angle, exactly as the streaming form uses it
-            q0 = self.quadrature
-            c_static = (c + s * math.sin(q0)) / math.cos(q0)
-            ss, cc = (_remove_harmonics_arr(s, c_static, self._harm) if self._harm else (s, c_static))
-            phi = np.arctan2(ss, cc)
-            d = np.diff(phi, prepend=phi[:1])
-            d -= 2 * np.pi * np.round(d / (2 * np.pi))
-            w = np.clip(d / self.sample_dt, -MAX_OMEGA_E, MAX_OMEGA_E)
-            if segment is not None:
-                w[np.flatnonzero(np.diff(segment, prepend=segment[:1] - 1) != 0)] = 0.0
-            else:
-                w[0] = 0.0
-            omega = _tracker(w, segment)
-            q = self.quadrature + self.channel_delay * omega
-            c = (c + s * np.sin(q)) / np.cos(q)
-        elif self._sq:
-            c = (c + s * self._sq) / self._cq
-        if self._harm:
-            s, c = _remove_harmonics_arr(s, c, self._harm)
-        return s, c
+        f, i = build_sincos_correction(self)
+        s = np.ascontiguousarray(sin, dtype=float)
+        c = np.ascontiguousarray(cos, dtype=float)
+        seg = np.zeros(len(s), np.int64) if segment is None else np.ascontiguousarray(segment, dtype=np.int64)
+        if not len(s) == len(c) == len(seg):
+            raise ValueError(f"sin, cos and segment must have the same length, got {len(s)}, {len(c)}, {len(seg)}")
+        out_s, out_c = np.empty(len(s)), np.empty(len(s))
+        _correct_sincos_arrays(f, i, s, c, seg, out_s, out_c)
+        return out_s, out_c
 
 
-def _tracker(w: np.ndarray, segment) -> np.ndarray:
-    """omega used for sample k = smoothed speed up to sample k-1 (as in the streaming form)."""
-    from scipy.signal import lfilter
-    out = np.zeros_like(w)
-    if segment is None:
-        starts = [0]
-    else:
-        starts = list(np.flatnonzero(np.diff(segment, prepend=segment[:1] - 1) != 0))
-    bounds = starts + [len(w)]
-    a = OMEGA_SMOOTHING
-    for i0, i1 in zip(bounds[:-1], bounds[1:]):
-        y = lfilter([a], [1.0, -(1.0 - a)], w[i0:i1])   # state after sample k
-        out[i0:i1] = np.concatenate(([0.0], y[:-1]))
-    return out
+def build_sincos_correction(corr: SinCosCorrection | None) -> tuple[np.ndarray, np.ndarray]:
+    """State (f, i) of ``correct_sincos`` for a Sin-Cos correction, tracker reset; None gives the identity."""
+    corr = corr if corr is not None else SinCosCorrection()
+    harm = [(int(m), corr.amplitude * re, corr.amplitude * im) for m, re, im in corr.harmonics if re or im]
+    f = np.zeros(SC_F + 2 * len(harm))
+    i = np.zeros(SC_ORDERS + len(harm), dtype=np.int64)
+    f[SC_OFFSET_SIN], f[SC_OFFSET_COS] = corr.offset_sin, corr.offset_cos
+    f[SC_GAIN_SIN], f[SC_GAIN_COS] = 1.0 / math.sqrt(corr.gain_ratio), math.sqrt(corr.gain_ratio)
+    f[SC_QUADRATURE] = corr.quadrature
+    f[SC_SIN_Q], f[SC_COS_Q] = math.sin(corr.quadrature), math.cos(corr.quadrature)
+    f[SC_CHANNEL_DELAY] = corr.channel_delay
+    f[SC_SAMPLE_DT] = corr.sample_dt
+    f[SC_CLOCK] = 1.0 + corr.clock_ppm * 1e-6
+    i[SC_NHARM], i[SC_HARM] = len(harm), SC_F
+    for k, (m, hr, hi) in enumerate(harm):
+        i[SC_ORDERS + k] = m
+        f[SC_F + 2 * k], f[SC_F + 2 * k + 1] = hr, hi
+    reset_sincos_correction(f, i)
+    return f, i
 
 
-def _remove_harmonics(s, c, harm):
-    s0, c0 = s, c
-    for _ in range(2):
-        r = math.hypot(s, c) or 1.0
-        u, v = c / r, s / r               # cos, sin of the current angle estimate
-        s, c = s0, c0
-        for m, hr, hi in harm:
-            cm, sm = _cos_sin_m(u, v, m)
-            # z -= A h e^{j m theta}:  (hr + j hi)(cm + j sm) = hr cm - hi sm + j (hr sm + hi cm)
-            c -= hr * cm - hi * sm
-            s -= hr * sm + hi * cm
-    return s, c
+@numba.njit(cache=True, nogil=True)
+def reset_sincos_correction(f, i):
+    f[SC_PREV] = math.nan
+    f[SC_OMEGA] = 0.0
 
 
+@numba.njit(cache=True, nogil=True)
 def _cos_sin_m(u, v, m):
     """cos(m theta), sin(m theta) from cos and sin by repeated complex multiplication (m may be negative)."""
     cm, sm = 1.0, 0.0
@@ -191,42 +176,100 @@ def _cos_sin_m(u, v, m):
     return cm, sm
 
 
-def _remove_harmonics_arr(s, c, harm):
+@numba.njit(cache=True, nogil=True)
+def _remove_harmonics(f, i, s, c):
+    """z -= A h exp(j m theta) for every harmonic, theta from the corrected signal (two fixed-point passes)."""
     s0, c0 = s, c
     for _ in range(2):
-        th = np.arctan2(s, c)
-        s, c = s0.copy(), c0.copy()
-        for m, hr, hi in harm:
-            cm, sm = np.cos(m * th), np.sin(m * th)
+        r = math.sqrt(s * s + c * c)   # not hypot: CPython's and libm's differ in the last bit
+        if r == 0.0:
+            r = 1.0
+        u, v = c / r, s / r               # cos, sin of the current angle estimate
+        s, c = s0, c0
+        for k in range(i[SC_NHARM]):
+            cm, sm = _cos_sin_m(u, v, i[SC_ORDERS + k])
+            hr = f[i[SC_HARM] + 2 * k]
+            hi = f[i[SC_HARM] + 2 * k + 1]
+            # (hr + j hi)(cm + j sm) = hr cm - hi sm + j (hr sm + hi cm)
             c -= hr * cm - hi * sm
             s -= hr * sm + hi * cm
     return s, c
 
 
+@numba.njit(cache=True, nogil=True)
+def correct_sincos(f, i, s, c):
+    """One Sin-Cos sample corrected (module docstring, steps 1-4); stateful when there is a channel delay
+    (its electrical-speed tracker). Returns (sin, cos)."""
+    s = (s - f[SC_OFFSET_SIN]) * f[SC_GAIN_SIN]
+    c = (c - f[SC_OFFSET_COS]) * f[SC_GAIN_COS]
+    nh = i[SC_NHARM]
+    if f[SC_CHANNEL_DELAY] != 0.0:
+        # electrical speed from the statically corrected angle (the delay part changes it only slightly)
+        c_st = (c + s * f[SC_SIN_Q]) / f[SC_COS_Q]
+        ss, cc = _remove_harmonics(f, i, s, c_st) if nh else (s, c_st)
+        phi = math.atan2(ss, cc)
+        q = f[SC_QUADRATURE] + f[SC_CHANNEL_DELAY] * f[SC_OMEGA]
+        prev = f[SC_PREV]
+        if prev == prev:   # not NaN: there is a previous sample
+            d = phi - prev
+            d -= TWO_PI * np.rint(d / TWO_PI)
+            w = min(MAX_OMEGA_E, max(-MAX_OMEGA_E, d / f[SC_SAMPLE_DT]))
+            f[SC_OMEGA] += OMEGA_SMOOTHING * (w - f[SC_OMEGA])
+        f[SC_PREV] = phi
+        sq, cq = math.sin(q), math.cos(q)
+    else:
+        sq, cq = f[SC_SIN_Q], f[SC_COS_Q]
+    if sq != 0.0:
+        c = (c + s * sq) / cq
+    if nh:
+        s, c = _remove_harmonics(f, i, s, c)
+    return s, c
+
+
+@numba.njit(cache=True, nogil=True)
+def _correct_sincos_arrays(f, i, s, c, segment, out_s, out_c):
+    for k in range(len(s)):
+        if k > 0 and segment[k] != segment[k - 1]:
+            reset_sincos_correction(f, i)
+        out_s[k], out_c[k] = correct_sincos(f, i, s[k], c[k])
+
+
+@numba.njit(cache=True, nogil=True)
+def scale_sincos_estimate(f, i, out):
+    """The Sin-Cos ECU's clock error undone on an estimate (EST_* slots): speed x k, acceleration x k^2."""
+    k = f[SC_CLOCK]
+    out[EST_SPEED] = out[EST_SPEED] * k
+    out[EST_ACCEL] = out[EST_ACCEL] * k * k
+
+
 class _ScaledSinCos:
     """A Sin-Cos estimator whose speed and acceleration are rescaled for the ECU's clock error."""
 
-    def __init__(self, inner, factor: float):
-        self._inner, self._factor = inner, factor
+    def __init__(self, inner, corr):
+        from .estimators.dispatch_sincos import sincos_kernel_state
+        self._inner = inner
+        self._state = sincos_kernel_state(inner)
+        self._corr_f, self._corr_i = build_sincos_correction(corr)
+        self._out = np.empty(EST_SIZE)
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
 
     def update(self, t, sin, cos):
-        return self._scaled(self._inner.update(t, sin, cos))
+        self._inner.push(t, sin, cos)
+        return self.estimate()
 
     def push(self, t, sin, cos):
         self._inner.push(t, sin, cos)
 
     def estimate(self):
-        return self._scaled(self._inner.estimate())
-
-    def _scaled(self, e):
-        if e is None:
-            return None
         from .estimators import Estimate
-        return Estimate(e.t, e.speed * self._factor, e.accel * self._factor * self._factor, e.radius,
-                        e.source, e.stale)
+        from .estimators.dispatch_sincos import sincos_estimate
+        if not sincos_estimate(*self._state, self._out):
+            return None
+        scale_sincos_estimate(self._corr_f, self._corr_i, self._out)
+        t, speed, accel, radius, stale = self._out.tolist()
+        return Estimate(t, speed, accel, radius, "sincos", stale != 0.0)
 
     def reset(self):
         self._inner.reset()
@@ -352,7 +395,7 @@ class WheelCalibration:
     def wrap_sincos(self, est):
         if self.sincos is None or not self.sincos.clock_ppm:
             return est
-        return _ScaledSinCos(est, 1.0 + self.sincos.clock_ppm * 1e-6)
+        return _ScaledSinCos(est, self.sincos)
 
 
 # ---------------------------------------------------------------- file

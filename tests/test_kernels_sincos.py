@@ -1,6 +1,7 @@
-"""Sin-Cos estimator kernels (docs/engine.md): the njit kernels are the estimators. Streaming through the
-class == the njit batch driver == the engine's dispatchers, with resets and radius dropouts; the compiled
-code == the same source interpreted (NUMBA_DISABLE_JIT=1); the exact IEEE remainder numba lacks."""
+"""Sin-Cos kernels (docs/engine.md): the njit kernels are the estimators, the WHEEL_DIAG ellipse fit and
+the Sin-Cos calibration. Streaming through the class == the njit batch driver == the engine's dispatchers,
+with resets and radius dropouts; the compiled code == the same source interpreted (NUMBA_DISABLE_JIT=1);
+the exact IEEE remainder numba lacks."""
 import math
 import os
 import subprocess
@@ -12,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from gateway.calibration import SinCosCorrection, build_sincos_correction, correct_sincos, scale_sincos_estimate
 from gateway.estimators import ESTIMATORS
 from gateway.estimators.dispatch_sincos import (sincos_estimate, sincos_kernel_state, sincos_push,
                                                 sincos_reset)
@@ -124,6 +126,7 @@ def test_engine_dispatchers_step_the_same_state(name, params):
 
 _INTERPRETED = """
 import sys, numpy as np
+from gateway.calibration import SinCosCorrection, build_sincos_correction, correct_sincos, scale_sincos_estimate
 from gateway.estimators import ESTIMATORS
 from gateway.estimators.phase import remainder_2pi
 spec = eval(sys.argv[1]); d = np.load(sys.argv[2])
@@ -131,6 +134,8 @@ res = {f"{k}": np.column_stack([ESTIMATORS[n].batch(d["t"], d["s"], d["c"], **p)
                                 for x in ("t", "speed", "accel", "radius")]) for k, (n, p) in enumerate(spec)}
 res["rem"] = np.array([remainder_2pi(x) for x in d["x"]])
 from gateway.sincos_model import fit_sincos_ellipse
+from gateway.calibration import SinCosCorrection
+res["corr"] = np.column_stack(SinCosCorrection(**eval(sys.argv[4])).apply_arrays(d["s"], d["c"]))
 res["ellipse"] = np.array([list(fit_sincos_ellipse(d["s"][k:k + 100], d["c"][k:k + 100]).values())
                            for k in range(0, len(d["s"]) - 100, 50)])
 np.savez(sys.argv[3], **res)
@@ -149,7 +154,7 @@ def test_compiled_equals_interpreted(tmp_path):
     np.savez(tmp_path / "in.npz", t=np.arange(n) / FS, s=s, c=c, x=x)
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     subprocess.run([sys.executable, "-c", _INTERPRETED, repr(KERNELS), str(tmp_path / "in.npz"),
-                    str(tmp_path / "out.npz")], check=True, env=env, cwd=ROOT)
+                    str(tmp_path / "out.npz"), repr(CORRECTIONS[3])], check=True, env=env, cwd=ROOT)
     got = np.load(tmp_path / "out.npz")
     for k, (name, params) in enumerate(KERNELS):
         jit = rows_of(ESTIMATORS[name].batch(np.arange(n) / FS, s, c, **params))
@@ -158,6 +163,7 @@ def test_compiled_equals_interpreted(tmp_path):
     ell = [list(fit_sincos_ellipse(s[k:k + 100], c[k:k + 100]).values()) for k in range(0, n - 100, 50)]
     np.testing.assert_array_equal(got["ellipse"], ell)
     assert np.isfinite(got["ellipse"]).all(axis=1).sum() > 10     # the full fit was exercised
+    np.testing.assert_array_equal(got["corr"], np.column_stack(SinCosCorrection(**CORRECTIONS[3]).apply_arrays(s, c)))
 
 
 @given(st.floats(-1e12, 1e12) | st.integers(-10 ** 6, 10 ** 6).map(lambda k: k * math.pi))
@@ -254,3 +260,68 @@ def test_ellipse_fit_reports_only_the_radius_when_it_cannot_fit():
     assert math.isnan(fit_sincos_ellipse(rng.normal(0, 0.01, 100), rng.normal(0, 0.01, 100))["OffsetSin"])
     with pytest.raises(ValueError, match="same length"):
         fit_sincos_ellipse(s[:10], c[:9])
+
+
+# ----------------------------------------------------------------------------- the Sin-Cos calibration kernel
+CORRECTIONS = [dict(offset_sin=0.05, offset_cos=-0.02, gain_ratio=1.03, quadrature=0.02),
+               dict(channel_delay=2e-4, quadrature=-0.01, gain_ratio=0.98),
+               dict(offset_cos=0.01, harmonics=[(3, 0.01, -0.004), (-1, 0.002, 0.001), (2, 0.0, 0.0)]),
+               dict(offset_sin=0.02, channel_delay=-3e-4, harmonics=[(3, 0.01, 0.002)], clock_ppm=120.0)]
+
+
+@pytest.mark.parametrize("kw", CORRECTIONS)
+@SETTINGS
+@given(data=st.data())
+def test_correction_streaming_equals_arrays_with_segments(kw, data):
+    """apply (per frame, the streaming form) and apply_arrays (one njit loop) are one kernel: equal to the
+    bit, the delay's speed tracker restarting at each new segment as a reset does in the streaming form."""
+    n = 2 * data.draw(st.integers(1, 150))
+    t, s, c = random_signal(data, n)
+    cuts = sorted(set(2 * k for k in data.draw(st.lists(st.integers(1, n // 2 - 1), max_size=2)))) if n > 2 else []
+    seg = np.zeros(n, np.int64)
+    for k in cuts:
+        seg[k:] += 1
+    corr = SinCosCorrection(**kw)
+    got = np.empty((n, 2))
+    for k in range(0, n, 2):
+        if k in cuts:
+            corr.reset()
+        got[k, 0], got[k, 1], got[k + 1, 0], got[k + 1, 1] = corr.apply(s[k], c[k], s[k + 1], c[k + 1])
+    want = np.column_stack(SinCosCorrection(**kw).apply_arrays(s, c, seg))
+    np.testing.assert_array_equal(got, want)
+
+
+def test_correction_kernel_state_identity_and_engine_use():
+    """build_sincos_correction(None) and an identity correction change nothing; correct_sincos on the built
+    state is what apply does; the clock factor scales speed by k and acceleration by k^2."""
+    rng = np.random.default_rng(5)
+    s, c = rng.normal(0, 3, 50), rng.normal(0, 3, 50)
+    for corr in (None, SinCosCorrection()):
+        f, i = build_sincos_correction(corr)
+        assert all(correct_sincos(f, i, a, b) == (a, b) for a, b in zip(s, c))
+    kw = CORRECTIONS[3]
+    f, i = build_sincos_correction(SinCosCorrection(**kw))
+    ref = SinCosCorrection(**kw)
+    for k in range(0, 50, 2):
+        mine = correct_sincos(f, i, s[k], c[k]) + correct_sincos(f, i, s[k + 1], c[k + 1])
+        assert mine == ref.apply(s[k], c[k], s[k + 1], c[k + 1])
+    out = np.array([1.0, 100.0, -50.0, 4.5, 0.0])
+    scale_sincos_estimate(f, i, out)
+    k = 1 + 120e-6
+    assert out.tolist() == [1.0, 100.0 * k, -50.0 * k * k, 4.5, 0.0]
+
+
+def test_correction_undoes_a_delayed_cosine_channel():
+    """The delay correction (tracked speed x channel_delay added to the quadrature) takes the angle error
+    of a cosine sampled 300 us late at 200 rad/s electrical (0.06 rad) down by more than 10x."""
+    m = make_scenario("constant", 1.0, speed=200.0).wheels["FL"]
+    t = np.arange(1000) / FS
+    rs, rc, _ = SinCosSensor(noise=0.0, channel_delay=3e-4).sample(m, t, np.random.default_rng(0))
+    s, c = rs * 0.0025, rc * 0.0025
+    th = m.at(t)[0]
+    raw = np.abs(np.angle(np.exp(1j * (np.arctan2(s, c) - th))))
+    cs, cc = SinCosCorrection(channel_delay=3e-4).apply_arrays(s, c)
+    err = np.abs(np.angle(np.exp(1j * (np.arctan2(cs, cc) - th))))
+    assert raw[50:].max() > 0.05 and err[50:].max() < 0.1 * raw[50:].max()   # the rest: the ADC step, 2nd order
+    cs, cc = SinCosCorrection(channel_delay=-3e-4).apply_arrays(s, c)       # the wrong sign doubles it
+    assert np.abs(np.angle(np.exp(1j * (np.arctan2(cs, cc) - th))))[50:].max() > 1.5 * raw[50:].max()
