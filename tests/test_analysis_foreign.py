@@ -175,6 +175,7 @@ def test_same_id_on_two_buses_is_an_error_naming_them_then_read_from_the_named_b
     assert check["ok"], check
     report = (tmp_path / "report" / "report.md").read_text()
     assert "| can1 |" in report and "0x0D0" in report
+    assert "1. **Buses**: 2 in the log (can0, can1)" in report           # the per-point account
 
 
 def test_a_bus_per_message_overrides_the_default(tmp_path):

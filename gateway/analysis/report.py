@@ -333,6 +333,56 @@ def _reading_section(result):
     return L
 
 
+def _foreign_checklist(result):
+    """For a log read through --map: what was done about each way a foreign log misleads (issue 11)."""
+    if "roles" not in result:
+        return []
+    veh = result.get("vehicle") or {}
+    vr = veh.get("wheel_speed_vs_ref") or veh.get("wheel_speed") or {}
+    buses = result.get("buses") or {}
+    L = ["## How this foreign log was read and judged", ""]
+    L.append(f"1. **Buses**: {len(buses)} in the log ({', '.join(buses) or 'no channel names'}); every mapped "
+             "message read from one bus (table below), the rest ignored.")
+    n = result.get("dbc_dropped", 0)
+    L.append("2. **DBC**: loaded as it is (`strict=False`)" + (f"; {n} line(s) cantools refuses and no mapped signal "
+             "needs were dropped (listed below)" if n else "; nothing had to be dropped") + ".")
+    parts = []
+    for role, r in result["roles"].items():
+        extra = ", ".join(f"{k} {v}" for k, v in r.items() if k not in ("signal", "unit"))
+        parts.append(f"{role} = `{r['signal']}`" + (f" [{r['unit']}]" if r.get("unit") else "") +
+                     (f" ({extra})" if extra else ""))
+    L.append("3. **Roles and units**: " + "; ".join(parts) + ".")
+    checks = [c for v in veh.values() for c in v.get("input_checks", [])]
+    first = {}
+    for c in checks:                       # the same check of both vehicle analyses: report it once
+        first.setdefault((c["input"], c["against"]), c)
+    bad = [c["verdict"] for c in first.values() if not c["ok"]]
+    rej = sorted({f"`{r['name']}`" for v in veh.values() for r in v.get("implausible", [])})
+    L.append("4. **Plausibility and sign**: every fitted parameter checked against its physical range; " +
+             (f"rejected as implausible: {', '.join(rej)}" if rej else "none outside") + "; inputs: " +
+             ("; ".join(bad) if bad else "all checks consistent") + ".")
+    rc = vr.get("reference_check")
+    if rc:
+        L.append(f"5. **Reference**: " + (f"derived from the wheels ({rc['scale']:.4f} x the {rc['wheels']} mean, "
+                 f"{'declared' if rc.get('declared') else 'found'}): a common scale is the speedometer's, no "
+                 "radius_scale written" if rc["from_wheels"] else
+                 f"an independent measurement (best match {rc['scale']:.4f} x the {rc['wheels']} mean, shared noise "
+                 f"{rc['noise_correlation']:+.2f}): a common scale would be the tyres'") + ".")
+    else:
+        L.append("5. **Reference**: none mapped; only differences between the wheels are analysed.")
+    joint = sorted({e["name"] for v in veh.values() for e in v.get("effects", []) if e.get("joint_with")})
+    L.append("6. **Joint selection**: " + (f"added as a pair: {', '.join(joint)}" if joint else
+             "pairs tried when no single effect paid; none was needed or none paid") + ".")
+    band = vr.get("band") or {}
+    L.append("7. **Bandwidth**: " + (f"judged after a {band['band_hz']:g} Hz zero-phase low-pass, decimated "
+             f"{band['from_hz']:.0f} -> {band['rate_hz']:.0f} Hz" if band.get("applied") else "signals already at "
+             "the vehicle's bandwidth, used as they are") + ".")
+    L.append("8-10. **Sensor-level checks** (self-made findings on clean logs, time-dependent Sin-Cos offsets, "
+             "once-per-revolution amplitude): apply to Sin-Cos/tone-wheel sensors, which this log does not carry.")
+    L.append("")
+    return L
+
+
 def _vehicle_checks(v):
     """The vehicle analysis' judgement of its inputs: bandwidth, reference, signs/scales, implausible fits."""
     L = []
@@ -451,6 +501,7 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                      f"{d['uncertainty']['sincos_lag_s'] * 1e3:.2f} ms, held-out gain {d['heldout_gain']:.1%} "
                      f"(needs >= 2 %, z >= 3 and 5 sigma).")
         L.append("")
+    L += _foreign_checklist(result)
     L += _reading_section(result)
     L.append("## Method")
     L.append("")

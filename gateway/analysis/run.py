@@ -401,6 +401,12 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
         vd = vehicle_from_map(frames, db, m, notes=dbc_warnings)
         result["buses"] = vd.buses
         result["notes"] = list(vd.notes)
+        result["dbc_dropped"] = len(dbc_warnings)
+        roles = {f"{w} {'speed' if 'speed' in t else 'pulses'}": t.get("speed") or t.get("pulses")
+                 for w, t in m["wheels"].items()}
+        roles.update(m.get("vehicle", {}))
+        result["roles"] = {k: {kk: v for kk, v in r.items() if kk != "signal" and kk != "message"} |
+                           {"signal": f"{r['message']}.{r['signal']}"} for k, r in roles.items()}
         t0, dur = float(vd.t[0]), float(vd.t[-1] - vd.t[0])
         n_blocks = choose_blocks(dur, blocks)
         edges = block_edges(t0, t0 + dur, n_blocks)

@@ -282,7 +282,8 @@ class VehicleAnalysis:
         if m.sum() < 20:
             return out
 
-        def check(role, x, ref, what, unit_ok=(0.7, 1.4), slope_check=True):
+        def check(role, x, ref, what, unit_ok=(0.7, 1.4), slope_check=True, other=None):
+            """``other``: the mapped role ``ref`` comes from - then either may be the wrong one."""
             x, ref = np.asarray(x, float)[m], np.asarray(ref, float)[m]
             ok = np.isfinite(x) & np.isfinite(ref)
             x, ref = x[ok], ref[ok]
@@ -291,14 +292,19 @@ class VehicleAnalysis:
             c = float(np.corrcoef(x, ref)[0, 1])
             slope = float(np.sum((x - x.mean()) * (ref - ref.mean())) / np.sum((ref - ref.mean()) ** 2))
             name = d.inputs.get(role, role)
-            if c < -0.3:
+            if c < -0.3 and other is not None:
+                verdict = (f"{role} ({name}) runs against {what} ({d.inputs.get(other, other)}): one of the two has "
+                           f"the opposite sign convention (scale = -1 on it; the cornering fit tells whether it is "
+                           f"{role}: a negative track)")
+            elif c < -0.3:
                 verdict = f"{role} ({name}) runs against {what}: its sign looks wrong (scale = -1)"
             elif c < 0.3:
                 verdict = f"{role} ({name}) barely follows {what}: another signal, or a wrong mapping"
             elif slope_check and not unit_ok[0] <= slope <= unit_ok[1]:
                 from .effects import _unit_hint
                 verdict = (f"{role} ({name}) is {slope:.2f} x {what}: " +
-                           (_unit_hint(slope) or "its scale looks wrong"))
+                           (_unit_hint(slope) or ("the scale of one of the two looks wrong" if other else
+                                                  "its scale looks wrong")))
             else:
                 verdict = "consistent"
             out.append({"input": role, "signal": name, "against": what, "correlation": c, "slope": slope,
@@ -308,10 +314,10 @@ class VehicleAnalysis:
             check("accel_long", d.ax, dV, "d(speed)/dt", unit_ok=(0.8, 1.25))
         if d.yaw is not None and d.accel_lat is not None:
             check("yaw_rate", np.asarray(d.yaw) * V * (d.direction if d.direction is not None else 1.0),
-                  d.accel_lat, "lateral acceleration / speed", unit_ok=(0.7, 1.4))
+                  d.accel_lat, "lateral acceleration / speed", unit_ok=(0.8, 1.25), other="accel_lat")
         if d.yaw is not None and d.steer is not None:
             check("yaw_rate", np.asarray(d.yaw) * (d.direction if d.direction is not None else 1.0), d.steer,
-                  "the steering angle", slope_check=False)
+                  "the steering angle", slope_check=False, other="steer_angle")
         return out
 
     # -------------------------------------------------------- the context effects build columns from
