@@ -6,13 +6,25 @@ issue-14 quality rule: between two calculations there is nothing new, which is n
 """
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from gateway.calibration import EncoderCorrection, build_encoder_correction, correct_encoder
 from gateway.config import build_config
 from gateway.core import GatewayCore
+from gateway.estimators import ESTIMATORS, MTMethod, make_estimator
+from gateway.estimators.dispatch_encoder import encoder_batch, encoder_kernel_state, encoder_reset, encoder_update
+from gateway.estimators.kinds import EST_SIZE, K_MT
 from gateway.outputs import decode_outputs
-from gateway.sim import generate_frames, make_scenario
+from gateway.sim import ToneWheel, generate_frames, make_scenario
 from gateway.sim.ecu import sensors_for
 
 WHEELS = ("FL", "FR", "RL", "RR")
@@ -42,20 +54,6 @@ def test_encoder_only_wheels_at_steady_speed_are_quality_0(wheels):
 
 
 # ----------------------------------------------------------------------------- the kernels behind the classes
-import json
-import os
-import subprocess
-import sys
-from pathlib import Path
-
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from gateway.estimators import ESTIMATORS, make_estimator
-from gateway.estimators.dispatch_encoder import encoder_batch, encoder_kernel_state, encoder_reset, encoder_update
-from gateway.estimators.kinds import EST_SIZE
-from gateway.sim import ToneWheel
-
 ROOT = Path(__file__).resolve().parent.parent
 KERNEL_METHODS = ("m", "t", "mt", "dlmt", "tsa", "tsa-nrls", "notch")
 CALC_METHODS = ("m", "t", "mt", "dlmt")           # one calculation every calc_frames frames
@@ -215,7 +213,6 @@ def test_interpreted_source_equals_compiled(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the encoder calibration kernel
-from gateway.calibration import EncoderCorrection, build_encoder_correction, correct_encoder
 
 
 @settings(max_examples=40, deadline=None)
@@ -237,6 +234,14 @@ def test_encoder_correction_kernel(count, le, lag, omega, ppm, ppr, seed):
         assert got_le == le * s
     for ident in (EncoderCorrection(ppr), None):
         assert correct_encoder(*build_encoder_correction(ident), count, le, ft, omega) == (le, ft)
+
+
+def test_kernel_state_of_a_calibrated_estimator_is_the_estimators():
+    """The engine steps the estimator's own arrays; the calibration wrapper's correction comes separately."""
+    est = MTMethod(ppr=48)
+    wrapped = EncoderCorrection(48, [0.001] * 48, 10.0).wrap(est)
+    kind, f, i = encoder_kernel_state(wrapped)
+    assert kind == K_MT and f is est._f and i is est._i
 
 
 def test_encoder_correction_rejects_a_table_of_the_wrong_size():
