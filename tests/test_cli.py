@@ -53,7 +53,7 @@ def test_replay_of_the_abs_braking_locks_and_reports_it(tmp_path):
         assert len(locked) and locked[0] >= sc.lock_time[w] - 0.005 and locked[0] - sc.lock_time[w] < 0.03
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv"])
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".trc", ".csv", ".mf4"])
 def test_every_python_can_log_format_round_trips_through_simulate_and_replay(tmp_path, suffix):
     """The same frames in any format python-can writes give the same estimates as the candump log; ASC and
     TRC store times relative to their start, which moves the output grid, so there only accuracy is compared."""
@@ -133,3 +133,39 @@ def test_one_process_per_ecu_gives_the_same_vehicle(tmp_path):
         return round(m.timestamp, 6), m.arbitration_id, bytes(m.data)
     whole = sorted(key(m) for m in can.LogReader(str(tmp_path / "all.log")))
     assert sorted(key(m) for p in parts for m in p) == whole
+
+
+def test_mf4_out_of_replay_is_the_candump_outputs(tmp_path):
+    """.mf4 (python-can's mf4 extra, asammdf) both ways: simulate writes it, replay reads it and writes it."""
+    args = ["--scenario", "constant", "--duration", 0.4, "--wheel", "FL", "--seed", 2]
+    cli("simulate", *args, "--out", tmp_path / "in.mf4")
+    cli("simulate", *args, "--out", tmp_path / "in.log")
+    cli("replay", tmp_path / "in.mf4", "--out", tmp_path / "out.mf4", "--wheel", "FL")
+    cli("replay", tmp_path / "in.log", "--out", tmp_path / "out.log", "--wheel", "FL")
+    got, ref = (list(can.LogReader(str(tmp_path / n))) for n in ("out.mf4", "out.log"))
+    assert len(ref) > 30
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in ref]
+
+
+def test_the_command_says_which_wheels_it_runs(tmp_path):
+    """--wheel FL runs FL only (it replaces the default four): replay and demo say so on stderr, one line."""
+    cli("simulate", "--scenario", "constant", "--duration", 0.3, "--out", tmp_path / "in.log")
+    p = cli("replay", tmp_path / "in.log", "--out", tmp_path / "out.log", "--wheel", "FL:estimator=mt")
+    lines = [x for x in p.stderr.splitlines() if x.startswith("wheels:")]
+    assert lines == ["wheels: FL (sincos+encoder, mt); not run: FR, RL, RR (each needs its own --wheel)"]
+    assert set(decode_outputs(can.LogReader(str(tmp_path / "out.log")), DB)) == {"FL"}
+    p = cli("replay", tmp_path / "in.log", "--out", tmp_path / "out4.log")
+    assert "wheels: FL, FR, RL, RR (sincos+encoder, phase-fit)" in p.stderr.splitlines()
+    p = cli("demo", "--duration", 0.3, "--wheel", "RR:sensors=encoder", "--out", tmp_path / "demo.log")
+    assert "wheels: RR (encoder, mt); not run: FL, FR, RL (each needs its own --wheel)" in p.stderr.splitlines()
+
+
+def test_allow_empty_replays_a_log_without_gateway_input(tmp_path):
+    log = tmp_path / "foreign.log"
+    log.write_text("".join(f"({1 + i / 100:.6f}) can0 140#0011223344556677\n" for i in range(20)))
+    p = cli("replay", log, "--out", tmp_path / "out.log", check=False)
+    assert p.returncode == 2 and "none of its 20 frames is a usable gateway input" in p.stderr
+    assert not (tmp_path / "out.log").exists()
+    cli("replay", log, "--out", tmp_path / "out.log", "--allow-empty")
+    dec = decode_outputs(can.LogReader(str(tmp_path / "out.log")), DB)
+    assert dec and all(np.all(c["quality"] != 0) for c in dec.values())     # every output flagged, none valid

@@ -16,19 +16,21 @@ import time
 
 import click
 
-from .common import make_config, wheel_option
+from .common import OutputFile, announce_wheels, duration_option, make_config, scenario_type, wheel_option
 
 
 @click.command("demo")
-@click.option("--scenario", default="lock", show_default=True, help="Simulator scenario (see 'simulate --help').")
-@click.option("--duration", type=float, help="Seconds (default: the scenario's length).")
-@click.option("--out", default="demo.log", show_default=True, type=click.Path(dir_okay=False),
+@click.option("--scenario", type=scenario_type(), default="lock", show_default=True,
+              help="Simulator scenario (see 'simulate --help').")
+@duration_option("Seconds, at most 600 (default: the scenario's length).", maximum=600.0)
+@click.option("--out", default="demo.log", show_default=True, type=OutputFile(log=True),
               help="Log of every frame on the bus (inputs and outputs); format by suffix.")
 @wheel_option
 @click.option("--seed", type=int, default=1, show_default=True)
 def command(scenario, duration, out, wheels, seed):
     """A braking manoeuvre of a few seconds, live, with the truth beside the gateway's outputs."""
     cfg = make_config(None, wheels)
+    announce_wheels(cfg)
     ok = asyncio.run(_demo(cfg, scenario, duration, out, seed))
     sys.exit(0 if ok else 1)
 

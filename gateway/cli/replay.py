@@ -5,39 +5,46 @@ import json
 
 import click
 
-from .common import config_option, dbc_option, make_config, wheel_option
+from .common import (OutputFile, UserError, announce_wheels, config_option, dbc_option, load_calibration_file,
+                     make_config, wheel_option)
 
 
 @click.command("replay")
 @click.argument("input_log", type=click.Path(exists=True, dir_okay=False))
-@click.option("--out", "output_log", required=True, type=click.Path(dir_okay=False),
+@click.option("--out", "output_log", required=True, type=OutputFile(log=True),
               help="Output log of the gateway's frames only; format by suffix.")
 @dbc_option
 @wheel_option
 @config_option
 @click.option("--calibration", type=click.Path(exists=True, dir_okay=False),
               help="calibration.toml written by 'can-gateway analyze'.")
-@click.option("--stats", type=click.Path(dir_okay=False),
+@click.option("--stats", type=OutputFile(),
               help="Write the gateway's counters as JSON here (and, under \"replay\", which path ran).")
 @click.option("--streaming", is_flag=True,
               help="Force the streaming path (frame by frame through the daemon's core, the reference) instead "
                    "of the fast whole-log path; both give the same outputs, the fast one falls back by itself "
                    "whenever it cannot guarantee that.")
-def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, streaming):
+@click.option("--allow-empty", is_flag=True,
+              help="Write the outputs even when the log holds no usable gateway input frame (they are then all "
+                   "'not available'); without it such a log is an error (exit 2).")
+def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, streaming, allow_empty):
     """Replay INPUT_LOG through the gateway and write its output frames, on the input's time base."""
-    from ..replay import replay_log
     cfg = make_config(config_file, wheels, dbc=dbc, calibration=calibration)
-    cal = None
-    if cfg.calibration:
-        from ..calibration import load_calibration
-        cal = load_calibration(cfg.calibration)
+    cal = load_calibration_file(cfg.calibration) if cfg.calibration else None
+    announce_wheels(cfg)
+    from ..offline.frames import LogFormatError
+    from ..replay import replay_log
     info: dict = {}
     try:
-        counters = replay_log(input_log, output_log, cfg, calibration=cal, streaming=streaming, info=info)
+        counters = replay_log(input_log, output_log, cfg, calibration=cal, streaming=streaming, info=info,
+                              allow_empty=allow_empty)
+    except LogFormatError as exc:
+        raise UserError(str(exc)) from None
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     sent = sum(counters["sent"].values())
-    path = "fast path" if info.get("path") == "fast" else f"streaming path: {info.get('fallback_reason')}"
+    reason = info.get("fallback_reason")
+    path = f"{info.get('path', '?')} path" + (f": {reason}" if reason else "")
     click.echo(f"{counters['received']} frames in, {sent} out -> {output_log}; rejected "
                f"{sum(counters['rejected'].values())}, lost {counters['lost_input_frames']} ({path})")
     if stats:

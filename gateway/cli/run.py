@@ -9,7 +9,8 @@ import threading
 
 import click
 
-from .common import config_option, dbc_option, make_config, wheel_option
+from .common import (FiniteFloatRange, check_interface, config_option, dbc_option, load_calibration_file,
+                     make_config, scenario_type, wheel_option)
 
 log = logging.getLogger("gateway")
 
@@ -24,31 +25,27 @@ log = logging.getLogger("gateway")
               help="calibration.toml written by 'can-gateway analyze'.")
 @click.option("--record", "record_dir", type=click.Path(file_okay=False),
               help="Write every frame received and sent to rotating candump logs in this directory.")
-@click.option("--record-max-mb", type=click.FloatRange(0.1, 10000), default=64.0, show_default=True,
+@click.option("--record-max-mb", type=FiniteFloatRange(0.1, 10000), default=64.0, show_default=True,
               help="Size at which a record file is rotated.")
-@click.option("--simulate", "scenario", help="With --interface virtual: also run the simulated sensor ECUs "
+@click.option("--simulate", "scenario", type=scenario_type(), help="With --interface virtual: also run the simulated sensor ECUs "
               "of this scenario in this process (the embedded default), paced in real time.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for --simulate.")
-@click.option("--duration", type=float, help="Stop after this many seconds (default: run until SIGINT/SIGTERM).")
+@click.option("--duration", type=FiniteFloatRange(0.0, min_open=True), help="Stop after this many seconds (default: run until SIGINT/SIGTERM).")
 @click.option("--rcvbuf", type=click.IntRange(1024), help="SocketCAN receive buffer in bytes (default: room "
               "for 3 s of full load, about 8 MiB; the kernel counts what overflows it).")
 def command(interface, channel, dbc, wheels, config_file, calibration, record_dir, record_max_mb, scenario, seed,
             duration, rcvbuf):
     """Run the gateway daemon until SIGINT or SIGTERM (exit 0), or a bus failure (exit 75)."""
-    from ..core import GatewayCore
-    from ..daemon import acceptance_filters, open_bus, serve
     cfg = make_config(config_file, wheels, interface=interface, channel=channel, dbc=dbc, calibration=calibration)
+    check_interface(cfg.bus.interface, "--interface" if interface else "[bus] interface")
     if scenario and cfg.bus.interface != "virtual":
         raise click.UsageError("--simulate needs --interface virtual (on a real bus use 'can-gateway simulate')")
-    cal = None
-    if cfg.calibration:
-        from ..calibration import load_calibration
-        try:
-            cal = load_calibration(cfg.calibration)
-        except ValueError as exc:
-            raise click.UsageError(str(exc)) from None
+    cal = load_calibration_file(cfg.calibration) if cfg.calibration else None
+    from ..core import GatewayCore          # the engine (numba) only once the command line has been checked
+    from ..daemon import acceptance_filters, open_bus, serve
     logging.getLogger().setLevel(min(logging.getLogger().level, logging.INFO))
     core = GatewayCore(cfg, calibration=cal)
+    log.info("engine ready in %.2f s (compiled, or loaded from numba's cache)", core.warm_up())
     recorder = None
     if record_dir:
         from ..record import Recorder

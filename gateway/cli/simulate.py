@@ -1,19 +1,22 @@
 """``can-gateway simulate``: the simulated sensor ECUs, into a log file or live on a bus."""
 from __future__ import annotations
 
+import math
+
 import click
 
-from ..sim import SCENARIOS
-from .common import make_config, wheel_option
+from .common import (FiniteFloatRange, OutputFile, announce_wheels, check_interface, duration_option, make_config,
+                     scenario_type, wheel_option)
 
 
 @click.command("simulate")
-@click.option("--scenario", type=click.Choice(sorted(SCENARIOS)), default="abs", show_default=True)
-@click.option("--duration", type=float, help="Seconds (default: the scenario's own length).")
-@click.option("--out", "out", type=click.Path(dir_okay=False), help="Log file; format by suffix (.log = candump).")
+@click.option("--scenario", type=scenario_type(), default="abs", show_default=True)
+@duration_option("Seconds, at most 3600 (default: the scenario's own length).", maximum=3600.0)
+@click.option("--out", "out", type=OutputFile(log=True), help="Log file; format by suffix (.log = candump).")
 @wheel_option
 @click.option("--seed", type=int, default=0, show_default=True, help="Noise and ECU clock seed.")
-@click.option("--speed", type=float, help="Constant speed in rad/s for constant/highspeed.")
+@click.option("--speed", type=FiniteFloatRange(-400.0, 400.0),
+              help="Constant speed in rad/s for constant/highspeed (|speed| <= 400).")
 @click.option("--no-ref", is_flag=True, help="Do not send VEHICLE_REF.")
 @click.option("--interface", help="Send live on this python-can interface instead of writing a log.")
 @click.option("--channel", help="Channel for --interface.")
@@ -26,11 +29,14 @@ from .common import make_config, wheel_option
                    "Run one process per ECU this way; the same --seed keeps them one consistent vehicle.")
 def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, channel, afap, effects, ecus):
     """Generate the frames of the simulated sensor ECUs for a scenario."""
-    from ..sim import generate_frames, make_scenario, send_frames, write_log
-    from ..sim.ecu import sensors_for
     if not out and not interface:
         raise click.UsageError("give --out LOG or --interface/--channel")
+    if interface:
+        check_interface(interface)
     cfg = make_config(None, wheels)
+    announce_wheels(cfg)
+    from ..sim import generate_frames, make_scenario, send_frames, write_log
+    from ..sim.ecu import sensors_for
     radius = next(iter(cfg.wheels.values())).radius if cfg.wheels else 0.30
     sc = make_scenario(scenario, duration, radius=radius, speed=speed)
     parsed = {}
@@ -40,6 +46,8 @@ def command(scenario, duration, out, wheels, seed, speed, no_ref, interface, cha
             parsed[key.strip()] = float(value)
         except ValueError:
             raise click.UsageError(f"--effect {e!r}: expected KEY=NUMBER") from None
+        if not math.isfinite(parsed[key.strip()]):
+            raise click.UsageError(f"--effect {e!r}: expected KEY=NUMBER (a finite number)")
     try:
         sensors = sensors_for(cfg, parsed)
     except ValueError as exc:
