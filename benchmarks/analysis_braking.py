@@ -54,6 +54,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--no-replay", action="store_true", help="Only the analysis (skip replay --calibration).")
     args = ap.parse_args()
     db = load_dbc()
     cfg = build_config(None, ("FL",))
@@ -83,7 +84,7 @@ def main():
                                          "rms_after": d["heldout_rms_after"]}
             cal_path = tmp / name / "calibration.toml"
             cal = load_calibration(cal_path)
-            if cal:
+            if cal and not args.no_replay:
                 r = {}
                 for label, c in (("without", None), ("with", cal)):
                     o = tmp / f"{name}_{label}.log"
