@@ -47,7 +47,7 @@ import numpy as np
 from .bounds import phase_noise_sigma, polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_KF
 from .phase import TR_F, TR_GAIN, TR_I, TR_MIN_RADIUS, remainder_2pi, tracker_push, tracker_reset
-from .sincos_wrapper import KernelSinCos, njit
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
 
 
 
@@ -119,10 +119,7 @@ KF_I = TR_I + 12
 
 def _design(sample_rate, periods, delay, q, phase_noise, min_radius, init_samples):
     """(f, i, LagGains, sigma_phi): the state arrays and what they were computed from."""
-    if not sample_rate > 0:
-        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
-    if int(periods) != periods or periods < 1:
-        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    sample_rate, periods = check_rate_and_periods(sample_rate, periods)
     if not delay >= 0:
         raise ValueError(f"delay must be >= 0 s, got {delay!r}")
     if int(init_samples) < 3:
@@ -190,17 +187,12 @@ def reset_phase_kf(f, i):
 def _ring_push(f, i, nu, w, a, r):
     m = i[KF_LAG] + 1
     k = i[KF_N] % m
-    f[i[KF_FW] + k] = w
-    f[i[KF_FW] + k + m] = w
-    f[i[KF_FA] + k] = a
-    f[i[KF_FA] + k + m] = a
-    f[i[KF_FR] + k] = r
-    f[i[KF_FR] + k + m] = r
+    ring_put(f, i[KF_FW], m, k, w)
+    ring_put(f, i[KF_FA], m, k, a)
+    ring_put(f, i[KF_FR], m, k, r)
     L = i[KF_LAG]
     if L:
-        j = i[KF_N] % L
-        f[i[KF_NU] + j] = nu
-        f[i[KF_NU] + j + L] = nu
+        ring_put(f, i[KF_NU], L, i[KF_N] % L, nu)
     i[KF_N] += 1
 
 

@@ -64,7 +64,7 @@ import numpy as np
 
 from .bounds import polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_FIT
-from .sincos_wrapper import KernelSinCos, njit
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
 
 TWO_PI = 2.0 * math.pi
 
@@ -228,10 +228,7 @@ def build_phase_fit(sample_rate: float = 1000.0, periods: int = 1, delay: float 
                     speed_order: int = 2, accel_order: int = 3, min_radius: float = 0.2,
                     unwrap_gain: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """State arrays of ``phase-fit`` (parameters as ``UnwrappedPhaseFit``), reset."""
-    if not sample_rate > 0:
-        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
-    if int(periods) != periods or periods < 1:
-        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    sample_rate, periods = check_rate_and_periods(sample_rate, periods)
     dt = 1.0 / float(sample_rate)
     lag, lv, la = _windows(float(sample_rate), float(delay), speed_window, accel_window, speed_order,
                            accel_order)
@@ -272,11 +269,8 @@ def push_phase_fit(f, i, t, sin, cos):
     ph, r = tracker_push(f, i, 0, 0, sin, cos)
     w = i[PF_W]
     k = i[PF_N] % w
-    # doubled rings: the newest w samples are always one contiguous slice
-    f[i[PF_PH] + k] = ph
-    f[i[PF_PH] + k + w] = ph
-    f[i[PF_R] + k] = r
-    f[i[PF_R] + k + w] = r
+    ring_put(f, i[PF_PH], w, k, ph)
+    ring_put(f, i[PF_R], w, k, r)
     i[PF_N] += 1
     f[PF_T] = t
 

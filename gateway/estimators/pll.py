@@ -55,7 +55,7 @@ import numpy as np
 
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PLL
 from .phase import remainder_2pi
-from .sincos_wrapper import KernelSinCos, njit
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit
 
 
 def _loop_matrices(kp1, ki1, kp2, ki2, tau, dt, g):
@@ -104,10 +104,7 @@ def build_pll(sample_rate: float = 1000.0, periods: int = 1, kp1: float = 60.0, 
               kp2: float = 400.0, ki2: float = 0.1, tau: float = 0.005, amplitude: float = 4.5,
               normalize: bool = False, delay_freq: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """State arrays of ``pll`` (parameters as ``DualPLL``), reset; raises ValueError for unstable gains."""
-    if not sample_rate > 0:
-        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
-    if int(periods) != periods or periods < 1:
-        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    sample_rate, periods = check_rate_and_periods(sample_rate, periods)
     if tau <= 0 or amplitude <= 0:
         raise ValueError(f"tau and amplitude must be > 0, got tau={tau!r}, amplitude={amplitude!r}")
     dt = 1.0 / float(sample_rate)

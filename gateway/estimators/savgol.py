@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_SG
-from .sincos_wrapper import KernelSinCos, njit
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
 
 
 def savgol_derivative_kernels(side_points: int, order: int, dt: float) -> np.ndarray:
@@ -53,10 +53,7 @@ def build_sg(sample_rate: float = 1000.0, periods: int = 1, side_points: int = 5
              order: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """State arrays of ``sg`` / ``sg-offline`` (parameters as ``SavitzkyGolaySinCos``), reset. The
     coefficients are scipy.signal.savgol_coeffs', computed here at build time."""
-    if not sample_rate > 0:
-        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
-    if int(periods) != periods or periods < 1:
-        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    sample_rate, periods = check_rate_and_periods(sample_rate, periods)
     if int(side_points) != side_points or side_points < 1:
         raise ValueError(f"side_points must be an integer >= 1, got {side_points!r}")
     dt = 1.0 / float(sample_rate)
@@ -87,11 +84,8 @@ def reset_sg(f, i):
 def push_sg(f, i, t, sin, cos):
     w = i[SG_W]
     k = i[SG_N] % w
-    # doubled rings: the newest w samples are always one contiguous slice
-    f[i[SG_X] + k] = cos
-    f[i[SG_X] + k + w] = cos
-    f[i[SG_Y] + k] = sin
-    f[i[SG_Y] + k + w] = sin
+    ring_put(f, i[SG_X], w, k, cos)
+    ring_put(f, i[SG_Y], w, k, sin)
     i[SG_N] += 1
     f[SG_T] = t
 

@@ -14,6 +14,23 @@ from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
 njit = numba.njit(cache=True, nogil=True)
 
 
+def check_rate_and_periods(sample_rate, periods) -> tuple[float, int]:
+    """The parameters every Sin-Cos kernel's build takes, validated: (sample rate Hz, periods)."""
+    if not sample_rate > 0:
+        raise ValueError(f"sample_rate must be > 0 Hz, got {sample_rate!r}")
+    if int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be an integer >= 1, got {periods!r}")
+    return float(sample_rate), int(periods)
+
+
+@njit
+def ring_put(f, at, w, k, value):
+    """Write slot k of a doubled ring of w entries at f[at:at + 2 w]: the newest w entries are then always
+    one contiguous slice (oldest first), whatever k."""
+    f[at + k] = value
+    f[at + k + w] = value
+
+
 class KernelSinCos(SinCosEstimator):
     """Subclasses set ``kind`` (kinds.py) and the three kernels, and fill ``self._f``, ``self._i`` in
     ``__init__`` from their module's ``build_<kind>``."""
@@ -31,7 +48,8 @@ class KernelSinCos(SinCosEstimator):
         self._reset_kernel(self._f, self._i)
 
     def push(self, t: float, sin: float, cos: float) -> None:
-        self._push_kernel(self._f, self._i, t, sin, cos)
+        # floats here: one compiled signature, whatever numeric types the caller holds
+        self._push_kernel(self._f, self._i, float(t), float(sin), float(cos))
 
     def estimate(self) -> Estimate | None:
         if not self._estimate_kernel(self._f, self._i, self._out):
@@ -40,7 +58,7 @@ class KernelSinCos(SinCosEstimator):
         return Estimate(t, speed, accel, radius, "sincos", stale != 0.0)
 
     def update(self, t: float, sin: float, cos: float) -> Estimate | None:
-        self._push_kernel(self._f, self._i, t, sin, cos)
+        self._push_kernel(self._f, self._i, float(t), float(sin), float(cos))
         return self.estimate()
 
     def run_batch(self, t, sin, cos) -> dict[str, np.ndarray]:
