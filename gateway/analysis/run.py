@@ -70,6 +70,8 @@ def _entry(an, sel, log=None):
             effects.append({k: v for k, v in drift.items() if k not in ("eligible", "wald", "wald_limit",
                                                                          "implausible", "line_train")})
             inp = remove_drift(an, sel, inp, drift)
+            # the gateway's estimator with the constant correction only vs with the drift undone (held-out)
+            before["speed_rms_drift_undone"], after["speed_rms_drift_undone"] = drift["speed_rms_heldout"]
         revolution = fit_revolution(an, sel, log)
         if revolution is not None and revolution["eligible"]:
             effects.append({k: v for k, v in revolution.items() if k not in ("coef_train", "eligible", "wald",
