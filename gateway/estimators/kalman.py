@@ -202,16 +202,13 @@ def _start(f, i):
     n0 = i[KF_N0]
     ib = i[KF_IB]
     last = f[ib + n0 - 1]
-    c = np.zeros(3)
-    for d in range(3):
+    for d, slot in ((0, KF_PHI), (1, KF_W), (2, KF_A)):    # no array: the per-frame path allocates nothing
         kd = i[KF_IK] + d * n0
         acc = 0.0
         for k in range(n0):
             acc += f[kd + k] * (f[ib + k] - last)
-        c[d] = acc
-    f[KF_PHI] = last + c[0]
-    f[KF_W] = c[1]
-    f[KF_A] = c[2]
+        f[slot] = acc
+    f[KF_PHI] += last
 
 
 @njit
