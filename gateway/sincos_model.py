@@ -30,38 +30,43 @@ MODEL_SIZE = 7
 njit = numba.njit(cache=True, nogil=True)
 
 
+W_A, W_B, W_ROW = 0, 25, 30   # the fit's work array: normal matrix, right-hand side, one data row
+WORK_SIZE = 35
+
+
 @njit
-def _solve5(a, b):
-    """Solve a x = b in place (x in b) by Gaussian elimination with partial pivoting, LAPACK gesv's
-    method; False when a pivot is exactly zero (np.linalg.solve's LinAlgError). Not np.linalg.solve:
-    compiled, it loads scipy's LAPACK at every start (0.9 s measured here, of a 2 s start budget)."""
+def _solve5(w):
+    """Solve a x = b in place (a = w[A:A+25] row-major, b = w[B:B+5], x in b) by Gaussian elimination with
+    partial pivoting, LAPACK gesv's method; False when a pivot is exactly zero (np.linalg.solve's
+    LinAlgError). Not np.linalg.solve: compiled, it loads scipy's LAPACK at every start (0.9 s measured
+    here, of a 2 s start budget), and it allocates, which the per-frame path may not."""
     n = 5
     for col in range(n):
         piv = col
         for r in range(col + 1, n):
-            if abs(a[r, col]) > abs(a[piv, col]):
+            if abs(w[W_A + 5 * r + col]) > abs(w[W_A + 5 * piv + col]):
                 piv = r
-        if a[piv, col] == 0.0:
+        if w[W_A + 5 * piv + col] == 0.0:
             return False
         if piv != col:
             for q in range(n):
-                a[col, q], a[piv, q] = a[piv, q], a[col, q]
-            b[col], b[piv] = b[piv], b[col]
+                w[W_A + 5 * col + q], w[W_A + 5 * piv + q] = w[W_A + 5 * piv + q], w[W_A + 5 * col + q]
+            w[W_B + col], w[W_B + piv] = w[W_B + piv], w[W_B + col]
         for r in range(col + 1, n):
-            m = a[r, col] / a[col, col]
+            m = w[W_A + 5 * r + col] / w[W_A + 5 * col + col]
             for q in range(col, n):
-                a[r, q] -= m * a[col, q]
-            b[r] -= m * b[col]
+                w[W_A + 5 * r + q] -= m * w[W_A + 5 * col + q]
+            w[W_B + r] -= m * w[W_B + col]
     for r in range(n - 1, -1, -1):
-        acc = b[r]
+        acc = w[W_B + r]
         for q in range(r + 1, n):
-            acc -= a[r, q] * b[q]
-        b[r] = acc / a[r, r]
+            acc -= w[W_A + 5 * r + q] * w[W_B + q]
+        w[W_B + r] = acc / w[W_A + 5 * r + r]
     return True
 
 
 @njit
-def ellipse_fit_ring(sin, cos, start, n, model):
+def ellipse_fit_ring(sin, cos, start, n, model, work):
     """Fit the ``n`` samples sin[(start + k) % len], cos[...] (k = 0 .. n-1, oldest first: the coverage test
     unwraps the angle in time order) and write MODEL_FIELDS into ``model`` (NaN where undetermined)."""
     model[:] = math.nan
@@ -102,28 +107,28 @@ def ellipse_fit_ring(sin, cos, start, n, model):
         return
     # conic a x^2 + b xy + c y^2 + d x + e y = 1 by least squares (normal equations), data scaled to O(1)
     s = mean
-    ata = np.zeros((5, 5))
-    coef = np.zeros(5)
-    row = np.empty(5)
+    w = work                       # caller's storage: the per-frame path allocates nothing
+    for p in range(W_ROW):
+        w[p] = 0.0
     for k in range(n):
         j = (start + k) % cap
         xs = cos[j] / s
         ys = sin[j] / s
-        row[0] = xs * xs
-        row[1] = xs * ys
-        row[2] = ys * ys
-        row[3] = xs
-        row[4] = ys
+        w[W_ROW + 0] = xs * xs
+        w[W_ROW + 1] = xs * ys
+        w[W_ROW + 2] = ys * ys
+        w[W_ROW + 3] = xs
+        w[W_ROW + 4] = ys
         for p in range(5):
-            coef[p] += row[p]
+            w[W_B + p] += w[W_ROW + p]
             for q in range(5):
-                ata[p, q] += row[p] * row[q]
-    if not _solve5(ata, coef):
+                w[W_A + 5 * p + q] += w[W_ROW + p] * w[W_ROW + q]
+    if not _solve5(w):
         return
     for p in range(5):
-        if not math.isfinite(coef[p]):
+        if not math.isfinite(w[W_B + p]):
             return
-    a, b, c, d, e = coef[0], coef[1], coef[2], coef[3], coef[4]
+    a, b, c, d, e = w[W_B + 0], w[W_B + 1], w[W_B + 2], w[W_B + 3], w[W_B + 4]
     det = 4 * a * c - b * b
     if det <= 0 or a <= 0 or c <= 0:
         return
@@ -159,7 +164,7 @@ def ellipse_fit_ring(sin, cos, start, n, model):
 @njit
 def ellipse_fit_kernel(sin, cos, model):
     """``ellipse_fit_ring`` over whole arrays (oldest first)."""
-    ellipse_fit_ring(sin, cos, 0, len(sin), model)
+    ellipse_fit_ring(sin, cos, 0, len(sin), model, np.empty(WORK_SIZE))
 
 
 def fit_sincos_ellipse(sin: np.ndarray, cos: np.ndarray) -> dict[str, float]:

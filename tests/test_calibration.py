@@ -149,3 +149,40 @@ def test_replay_with_calibration_reduces_the_speed_error(tmp_path, wheel, effect
     assert r.exit_code == 0, r.output
     before, after = _truth_rms(tmp_path / "nominal.log", sc), _truth_rms(tmp_path / "cal.log", sc)
     assert after * 3 < before, (before, after)
+
+
+@pytest.mark.parametrize("effects,table", [
+    ({"sincos.offset_sin": 0.15}, {"sincos": {"offset_sin": 0.15}}),
+    ({"encoder.eccentricity": 0.004}, None),   # tone wheel: its pitch table comes from analyze
+])
+def test_a_calibration_reaches_the_fused_output(tmp_path, effects, table):
+    """``estimator=fused`` is a policy over the wheel's two calibrated estimators: a calibration changes
+    what it sends (it once ran private, uncalibrated estimators)."""
+    from gateway.calibration import calibration_from_dict
+    from gateway.core import GatewayCore
+    from gateway.offline.frames import FrameTable
+    wheel = "FL:estimator=fused,sensors=sincos+encoder"
+    cfg = build_config(None, (wheel,))
+    sc = make_scenario("constant", 2.0, speed=100.0)
+    frames = generate_frames(sc, sensors_for(cfg, effects), seed=5)
+    if table is None:
+        log = tmp_path / "in.log"
+        write_log(log, frames)
+        analyze(log, tmp_path / "rep", wheel_specs=(wheel,), plots=False)
+        from gateway.calibration import load_calibration
+        cal = load_calibration(tmp_path / "rep" / "calibration.toml")
+        # make the Sin-Cos signal unusable so the fused output is the (calibrated) tone wheel
+        from gateway.sim import faults as F
+        frames = F.scale_sincos(frames, "FL", 0.0, 2.0, 0.1)
+    else:
+        cal = calibration_from_dict({"wheels": {"FL": table}})
+    tab = FrameTable.from_messages(frames)
+    plain = GatewayCore(cfg).on_table(tab)
+    fixed = GatewayCore(cfg, calibration=cal).on_table(tab)
+    o0, o1 = decode_outputs(plain)["FL"], decode_outputs(fixed)["FL"]
+    ok = np.isfinite(o0["speed"]) & np.isfinite(o1["speed"]) & (o0["t"] > 0.3)
+    assert ok.sum() > 100
+    truth = sc.wheels["FL"].at(o0["t"][ok])[1]
+    e0 = np.sqrt(np.mean((o0["speed"][ok] - truth) ** 2))
+    e1 = np.sqrt(np.mean((o1["speed"][ok] - truth) ** 2))
+    assert e1 < 0.8 * e0, (e0, e1)

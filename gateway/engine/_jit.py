@@ -1,13 +1,44 @@
-"""The one decorator every engine kernel uses: numba's njit with an on-disk cache.
+"""The decorators every engine kernel uses: numba's njit with an on-disk cache.
 
-``cache=True`` keeps the machine code across starts (numba's cache directory, or NUMBA_CACHE_DIR);
-``NUMBA_DISABLE_JIT=1`` runs the very same source as plain Python (coverage, and to check the compiled
-code against the interpreted one)."""
+``cache=True`` keeps the machine code across starts; ``NUMBA_DISABLE_JIT=1`` runs the very same source as
+plain Python (coverage, and to check the compiled code against the interpreted one).
+
+The cache lives in one directory per version of the package's source (a hash of every ``gateway/*.py``),
+under ``NUMBA_CACHE_DIR`` when set (the systemd unit's CacheDirectory), else ``$XDG_CACHE_HOME/can-gateway``
+or ``~/.cache/can-gateway``. Numba checks only the file that defines a function, so a kernel whose callee
+in another file changed would otherwise run stale machine code.
+"""
+import hashlib
+import os
+from pathlib import Path
+
 import numba
+
+_PACKAGE = Path(__file__).resolve().parent.parent
+
+
+def source_stamp() -> str:
+    """A short hash of the package's Python source: a new one after any edit or install of another version."""
+    h = hashlib.sha1()
+    for p in sorted(_PACKAGE.rglob("*.py")):
+        h.update(str(p.relative_to(_PACKAGE)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "can-gateway")
+    return Path(base) / f"numba-{source_stamp()}"
+
+
+if not getattr(numba.config, "_gateway_cache_set", False):
+    numba.config.CACHE_DIR = str(cache_dir())
+    numba.config._gateway_cache_set = True
 
 njit = numba.njit(cache=True, nogil=True)
 
-#: kernels that allocate no array (the decode and encode stages): numba's ``_nrt=False`` drops the reference
+#: kernels that allocate no array (the per-frame path): numba's ``_nrt=False`` drops the reference
 #: counting of their array arguments and views, an atomic call each, which cost most of a call's time
 #: (benchmarks/engine_codec.py, CPU time in a njit loop: decode_frame 220-260 -> 33-84 ns, encode_speed 460 -> 40 ns)
 njit_noalloc = numba.njit(cache=True, nogil=True, _nrt=False)

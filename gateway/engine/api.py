@@ -29,12 +29,8 @@ SOURCE_NAMES = {W.SRC_NONE: "none", W.SRC_SINCOS: "sincos", W.SRC_ENCODER: "enco
 
 def _calibration_arrays(calibration, spec):
     """The wheel's Sin-Cos and tone-wheel correction kernels' state (identity where none is given)."""
-    try:
-        from ..calibration import build_encoder_correction, build_sincos_correction
-    except ImportError:   # TEMPORARY until the kernels land
-        return (np.zeros(1), np.zeros(1, np.int64)), (np.zeros(1), np.zeros(1, np.int64))
-    from ..calibration import EncoderCorrection, SinCosCorrection
-    sc = getattr(calibration, "sincos", None) or SinCosCorrection()
+    from ..calibration import EncoderCorrection, build_encoder_correction, build_sincos_correction
+    sc = getattr(calibration, "sincos", None)
     en = getattr(calibration, "encoder", None) or EncoderCorrection(ppr=spec.ppr)
     return build_sincos_correction(sc), build_encoder_correction(en)
 
@@ -118,7 +114,7 @@ class Engine:
         self.est_i = np.concatenate(parts_i) if parts_i else np.zeros(0, np.int64)
         self.est_off = off
         self.events = np.zeros((R.EVENTS_CAP, 4))
-        self.scratch = np.zeros(32)
+        self.scratch = np.zeros(32 + 35)   # run.py: outputs, model, the ellipse fit's work array
         self.rec = np.zeros(D.REC_SIZE)
         self.est = np.zeros(EST_SIZE)
         self.out_ts = np.zeros(OUT_CAPACITY)

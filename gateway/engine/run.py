@@ -21,7 +21,7 @@ import numpy as np
 from . import decode as D
 from . import encode as E
 from . import wheel as W
-from ._jit import njit
+from ._jit import njit_noalloc as njit
 
 N_WHEELS = 4
 GRACE = 0.05          # s: a tick is emitted by the timer only after this long without frames (a quiet bus);
@@ -71,7 +71,8 @@ GI_NEXT_DIAG = GI_NEXT_LOCK + N_WHEELS
 GI_CONFIGURED = GI_NEXT_DIAG + N_WHEELS
 GI_LAST_FAULT = GI_CONFIGURED + N_WHEELS
 GI_NEVENTS = GI_LAST_FAULT + N_WHEELS   # events in the log buffer
-GI_SIZE = GI_NEVENTS + 1
+GI_FAULTS = GI_NEVENTS + 1              # N_WHEELS slots: scratch for GATEWAY_STATUS's fault classes
+GI_SIZE = GI_FAULTS + N_WHEELS
 
 # log events the Python layer turns into log lines: (time, kind, wheel, value)
 EV_LOCK, EV_FAULT, EV_LATE = 0, 1, 2
@@ -192,13 +193,13 @@ def _speed_frames(gi, wf, wi, last_out, etab, es, w, T, stamp, out_ts, out_id, o
 
 
 @njit
-def _diag_frame(gi, wf, wi, etab, es, events, model, w, T, stamp, out_ts, out_id, out_data, n):
+def _diag_frame(gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, out_id, out_data, n):
     code = W.fault_code(wf[w], T)
     if code != gi[GI_LAST_FAULT + w]:
         _event(gi, events, T, EV_FAULT, w, code)
         gi[GI_LAST_FAULT + w] = code
     gi[GI_SENT + 3] += 1
-    W.sensor_model(wf[w], wi[w], model)
+    W.sensor_model(wf[w], wi[w], model, work)
     aid = E.encode_diag(etab, es, w, model, code, out_data[n])
     return _put(out_ts, out_id, n, stamp, aid)
 
@@ -275,8 +276,9 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limi
                 if kind == K_SPEED:
                     gi[GI_SKIPPED_TICKS] += skipped
                 gi[slot] += skipped
-    faults = scratch[:N_WHEELS].astype(np.int64)
+    faults = gi[GI_FAULTS:GI_FAULTS + N_WHEELS]
     model = scratch[N_WHEELS:N_WHEELS + 7]
+    work = scratch[32:32 + 35]     # the ellipse fit's work array (sincos_model.WORK_SIZE)
     while True:
         # the earliest pending tick over all grids; ties in (kind, wheel) order
         best_T, best_kind, best_w = np.inf, -1, -1
@@ -299,7 +301,7 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limi
         elif best_kind == K_LOCK:
             n = _lock_frame(gi, wf, wi, etab, es, best_w, T, stamp, out_ts, out_id, out_data, n)
         elif best_kind == K_DIAG:
-            n = _diag_frame(gi, wf, wi, etab, es, events, model, best_w, T, stamp, out_ts, out_id, out_data, n)
+            n = _diag_frame(gi, wf, wi, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id, out_data, n)
         else:
             n = _status_frame(gf, gi, wf, counts, etab, es, faults, T, stamp, out_ts, out_id, out_data, n)
     _set_due_at(gf, gi, rates)

@@ -19,7 +19,8 @@ import math
 
 import numpy as np
 
-from ._pending import correct_encoder, correct_sincos, ellipse_fit_kernel
+from ..calibration import correct_encoder, correct_sincos
+from ..sincos_model import ellipse_fit_ring
 from ..estimators.dispatch_encoder import encoder_reset, encoder_update
 from ..estimators.dispatch_sincos import sincos_estimate, sincos_push, sincos_reset
 from ..estimators.fused import (P_SC_OK, P_SOURCE, POLICY_SIZE, SRC_ENCODER, SRC_NONE, SRC_SINCOS,
@@ -27,7 +28,7 @@ from ..estimators.fused import (P_SC_OK, P_SOURCE, POLICY_SIZE, SRC_ENCODER, SRC
 from ..estimators.kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
 from ..faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, HOLD_S, LOS_RADIUS,
                       MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND)
-from ._jit import njit
+from ._jit import njit_noalloc as njit
 
 ADC_RAIL = 5.115          # V: within one LSB of the 12-bit rails (+5.1175 / -5.12)
 DRIFT_ALLOWANCE = 100e-6  # s/s the clock offset may rise (ECU crystal tolerance)
@@ -118,6 +119,13 @@ def new_wheel_state() -> tuple[np.ndarray, np.ndarray]:
     wf[WF_SC_SCALE] = 1.0
     wf[WF_SENSOR_LAG] = 0.0
     return wf, wi
+
+
+@njit
+def _copy(est, wf, base):
+    """An estimate into its slots (element by element: a slice-to-slice copy needs numba's runtime)."""
+    for k in range(EST_SIZE):
+        wf[base + k] = est[k]
 
 
 # ---------------------------------------------------------------- fault latch
@@ -235,7 +243,7 @@ def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, statu
         k = wf[WF_SC_SCALE]
         est[EST_SPEED] *= k
         est[EST_ACCEL] *= k * k
-        wf[WF_SC_EST:WF_SC_EST + EST_SIZE] = est
+        _copy(est, wf, WF_SC_EST)
         wi[WI_SC_VALID] = 1
         wi[WI_CNT + C_ESTIMATES] += 1
     # the online sensor model sees the corrected samples (what the estimator sees)
@@ -301,7 +309,7 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     le, ft = correct_encoder(calf, cali, edge_count, last_edge_time, frame_time, wf[WF_EN_OMEGA])
     new = encoder_update(kind, enf, eni, edge_count, le, ft, est)
     if new:
-        wf[WF_EN_EST:WF_EN_EST + EST_SIZE] = est
+        _copy(est, wf, WF_EN_EST)
         wi[WI_EN_VALID] = 1
         if math.isfinite(est[EST_SPEED]):
             wf[WF_EN_OMEGA] = est[EST_SPEED]
@@ -479,14 +487,9 @@ def locked_time_ms(wf, wi, t) -> float:
 
 
 @njit
-def sensor_model(wf, wi, model) -> None:
+def sensor_model(wf, wi, model, work) -> None:
     """The online Sin-Cos ellipse fit over the last DIAG_WINDOW samples into ``model`` (NaN where none)."""
     n = wi[WI_DIAG_N]
-    if n < DIAG_WINDOW:
-        ellipse_fit_kernel(wf[WF_DIAG_SIN:WF_DIAG_SIN + n], wf[WF_DIAG_COS:WF_DIAG_COS + n], model)
-        return
-    # a full ring: oldest first (the fit's coverage test unwraps the angle in time order)
-    p = wi[WI_DIAG_POS]
-    s = np.concatenate((wf[WF_DIAG_SIN + p:WF_DIAG_SIN + DIAG_WINDOW], wf[WF_DIAG_SIN:WF_DIAG_SIN + p]))
-    c = np.concatenate((wf[WF_DIAG_COS + p:WF_DIAG_COS + DIAG_WINDOW], wf[WF_DIAG_COS:WF_DIAG_COS + p]))
-    ellipse_fit_kernel(s, c, model)
+    start = wi[WI_DIAG_POS] if n == DIAG_WINDOW else 0    # a full ring's oldest sample is where the next goes
+    ellipse_fit_ring(wf[WF_DIAG_SIN:WF_DIAG_SIN + DIAG_WINDOW], wf[WF_DIAG_COS:WF_DIAG_COS + DIAG_WINDOW],
+                     start, n, model, work)

@@ -41,7 +41,7 @@ import numpy as np
 from .base import Estimate
 
 
-from ..engine._jit import njit
+from ..engine._jit import njit_noalloc as njit
 from .kinds import EST_RADIUS, EST_SIZE, EST_SPEED
 
 # the policy's state: int64[POLICY_SIZE]
@@ -50,6 +50,12 @@ P_ENC_SINCE_SC = 1   # ENC frames since the last Sin-Cos sample
 P_SOURCE = 2         # which estimate the fused output holds: SRC_*
 POLICY_SIZE = 3
 SRC_NONE, SRC_SINCOS, SRC_ENCODER = 0, 1, 2
+
+
+@njit
+def _copy(src, dst):
+    for k in range(EST_SIZE):   # element by element: a slice-to-slice copy needs numba's runtime
+        dst[k] = src[k]
 
 
 @njit
@@ -62,10 +68,10 @@ def fused_on_sincos(p, fu, sc_valid, sc, en_valid, en, los_radius):
     ok = sc_valid and math.isfinite(sc[EST_SPEED]) and sc[EST_RADIUS] >= los_radius
     p[P_SC_OK] = 1 if ok else 0
     if ok:
-        fu[:] = sc
+        _copy(sc, fu)
         p[P_SOURCE] = SRC_SINCOS
     elif en_valid:
-        fu[:] = en
+        _copy(en, fu)
         p[P_SOURCE] = SRC_ENCODER
     else:
         p[P_SOURCE] = SRC_NONE
@@ -80,7 +86,7 @@ def fused_on_encoder(p, fu, new_estimate, en, stale_frames) -> bool:
     if p[P_ENC_SINCE_SC] > stale_frames:
         p[P_SC_OK] = 0
     if new_estimate and p[P_SC_OK] == 0:
-        fu[:] = en
+        _copy(en, fu)
         p[P_SOURCE] = SRC_ENCODER
         return True
     return False
