@@ -48,6 +48,7 @@ HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs a
 DRAIN_PERIOD = 0.010                # s: the longest sleep while no tick is pending (the output cadence)
 HOUSEKEEPING = 0.1                  # s: watchdog, status and interface checks at least this often
 TICK_LEAD = 0.001                   # s: the loop's timer wakes this much before a tick, then sleeps to it exactly
+TICK_SETTLE = 0.0003                # s: ... and this much past it (the mean frame gap at full load, 2,900/s)
 POLL = 0.001                        # s: re-drain step for a tick waiting for its frame on a bus without a file
 POLL_SPAN = 0.005                   #    descriptor (python-can's virtual bus), for the first POLL_SPAN after it
 
@@ -235,7 +236,9 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 # its time-out up to the next millisecond, which would leave the tick's frame waiting for it
                 timeout = min(due - TICK_LEAD - now, DRAIN_PERIOD)
             elif now < due:
-                time.sleep(due - now)    # the last fraction of a millisecond, precisely (the loop has nothing else)
+                # the last fraction of a millisecond, precisely (the loop has nothing else to do), and one mean
+                # frame gap more: at full load the tick's deciding frame is then mostly there already
+                time.sleep(due - now + TICK_SETTLE)
                 timeout = 0.0
             else:
                 # the tick waits for its first frame; without one the quiet-bus timer speaks at due + GRACE
