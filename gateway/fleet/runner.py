@@ -164,12 +164,16 @@ def _collect(fut, e: LogEntry, store: ResultStore, key_of, s: RunSummary) -> Non
     r = fut.result()
     if r["status"] == "already_done":
         key = key_of(r["sha256"], e.vehicle)
-        old = store.path(e.vehicle, key)
-        if old.exists():
+        # the same content stored before, perhaps under another vehicle's directory (a copied log)
+        old = next(iter(sorted(store.dir.glob(f"*/{key}.json"))), None)
+        if old is not None:
             import json
             s.skipped += 1
-            s.results[e.path] = (key, json.loads(old.read_text()))
+            s.results[e.path] = (key, {**json.loads(old.read_text()), "path": e.path, "vehicle": e.vehicle,
+                                       "recorded_at": e.recorded_at})
             return
+        s.lost.append((e, "its stored result vanished while the run went on"))
+        return
     if not r.get("sha256"):
         # unreadable: no content hash to key it by, so not stored; reported in this run's table
         s.done += 1
