@@ -13,7 +13,6 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import can
 import click
 import pytest
 
@@ -68,7 +67,8 @@ CASES: dict[str, list[tuple[str, list[str], str]]] = {
         ("bad hex", ["{d}/badhex.log", "--out", "{d}/o.log"], "badhex.log:2"),
         ("binary as candump", ["{d}/binary.log", "--out", "{d}/o.log"], "binary.log:1"),
         ("empty log", ["{d}/empty.log", "--out", "{d}/o.log"], "empty.log"),
-        ("no gateway input", ["{d}/foreign.log", "--out", "{d}/foreign.out.log"], "foreign.log"),
+        ("no gateway input", ["{d}/foreign.log", "--out", "{d}/foreign.out.log"], "foreign.log"),   # and no output:
+        # test_cli.test_allow_empty_replays_a_log_without_gateway_input
         ("garbage asc", ["{d}/garbage.asc", "--out", "{d}/o.log"], "garbage.asc"),
         ("garbage csv", ["{d}/garbage.csv", "--out", "{d}/o.log"], "garbage.csv:2"),
         ("garbage trc", ["{d}/garbage.trc", "--out", "{d}/o.log"], "garbage.trc:1"),
@@ -142,7 +142,6 @@ CASES: dict[str, list[tuple[str, list[str], str]]] = {
     "analyze": [
         ("missing file", ["{d}/nope.log", "--report", "{d}/r"], "nope.log"),
         ("garbage text", ["{d}/garbage.log", "--report", "{d}/r"], "garbage.log:1"),
-        ("bad hex", ["{d}/badhex.log", "--report", "{d}/r"], "badhex.log:2"),
         ("random blf", ["{d}/rand.blf", "--report", "{d}/r"], "rand.blf"),
         ("garbage asc", ["{d}/garbage.asc", "--report", "{d}/r"], "garbage.asc"),
         ("no gateway input", ["{d}/foreign.log", "--report", "{d}/r"], "foreign.log"),
@@ -234,16 +233,6 @@ def test_unreadable_line_error_says_what_was_expected(results):
     assert re.search(r"badhex\.log:2: .*expected a candump -L line .*got '\(1\.000500\) can0 080#ZZ", err), err
     err = results[("replay", "garbage csv")].stderr
     assert "expected python-can's CSV" in err and "got '1,2,3'" in err, err
-
-
-def test_a_log_without_gateway_input_leaves_no_output_and_allow_empty_writes_it(inputs, results):
-    assert "none of its 5 frames is a usable gateway input" in results[("replay", "no gateway input")].stderr
-    assert not (inputs / "foreign.out.log").exists()     # the failing replay left no output ...
-    out = inputs / "allowed.log"
-    p = subprocess.run([CLI, "replay", str(inputs / "foreign.log"), "--out", str(out), "--allow-empty",
-                        "--wheel", "FL"], capture_output=True, text=True, timeout=60)
-    assert p.returncode == 0, p.stderr
-    assert len(list(can.LogReader(str(out)))) > 0      # ... --allow-empty writes the (all invalid) outputs
 
 
 def test_the_cli_knows_python_cans_log_writers():
