@@ -23,8 +23,8 @@ def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quie
     residual (validated on held-out time), and write the report and a calibration."""
     if wheels:
         make_config(None, wheels)      # a bad --wheel is an error before the log is read
-    if dbc:
-        check_dbc(dbc, gateway=not map_file)
+    if dbc and not map_file:      # a maker's DBC (--map) is read leniently by the analysis, each drop named
+        check_dbc(dbc, gateway=True)
     from ..analysis import analyze
     from ..analysis.mapping import MapError
     from ..config import ConfigError
