@@ -194,6 +194,10 @@ def test_maker_dbc_unused_val_entry_and_stray_attribute_are_dropped_with_a_warni
     assert res["vehicle"]["wheel_speed"]["effects"], "the analysis went on"
     report = (tmp_path / "report" / "report.md").read_text()
     assert "VAL_ 295 GEAR" in report
+    # the same DBC given with --dbc on the command line
+    r = CliRunner().invoke(main, ["analyze", str(log), "--report", str(tmp_path / "cli"), "--map",
+                                  str(write_map(tmp_path)), "--dbc", str(tmp_path / "vehicle.dbc"), "--no-plots"])
+    assert r.exit_code == 0 and "warning: DBC vehicle.dbc line 28: dropped `VAL_ 295 GEAR" in r.output, r.output
 
 
 def test_dbc_that_cannot_be_read_is_one_line_with_file_and_line(tmp_path):
