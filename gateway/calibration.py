@@ -55,6 +55,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from .engine._jit import njit_noalloc
 from .estimators.kinds import EST_ACCEL, EST_SIZE, EST_SPEED
 
 WHEELS = ("FL", "FR", "RL", "RR")
@@ -160,13 +161,13 @@ def build_sincos_correction(corr: SinCosCorrection | None) -> tuple[np.ndarray, 
     return f, i
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def reset_sincos_correction(f, i):
     f[SC_PREV] = math.nan
     f[SC_OMEGA] = 0.0
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def _cos_sin_m(u, v, m):
     """cos(m theta), sin(m theta) from cos and sin by repeated complex multiplication (m may be negative)."""
     cm, sm = 1.0, 0.0
@@ -176,7 +177,7 @@ def _cos_sin_m(u, v, m):
     return cm, sm
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def _remove_harmonics(f, i, s, c):
     """z -= A h exp(j m theta) for every harmonic, theta from the corrected signal (two fixed-point passes)."""
     s0, c0 = s, c
@@ -196,7 +197,7 @@ def _remove_harmonics(f, i, s, c):
     return s, c
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def correct_sincos(f, i, s, c):
     """One Sin-Cos sample corrected (module docstring, steps 1-4); stateful when there is a channel delay
     (its electrical-speed tracker). Returns (sin, cos)."""
@@ -226,7 +227,7 @@ def correct_sincos(f, i, s, c):
     return s, c
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def _correct_sincos_arrays(f, i, s, c, segment, out_s, out_c):
     for k in range(len(s)):
         if k > 0 and segment[k] != segment[k - 1]:
@@ -234,7 +235,7 @@ def _correct_sincos_arrays(f, i, s, c, segment, out_s, out_c):
         out_s[k], out_c[k] = correct_sincos(f, i, s[k], c[k])
 
 
-@numba.njit(cache=True, nogil=True)
+@njit_noalloc
 def scale_sincos_estimate(f, i, out):
     """The Sin-Cos ECU's clock error undone on an estimate (EST_* slots): speed x k, acceleration x k^2."""
     k = f[SC_CLOCK]

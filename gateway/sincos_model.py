@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from .engine._jit import njit, njit_noalloc
 
 MIN_COVERAGE = math.pi  # rad of electrical angle the window must sweep for the full fit
 MIN_SAMPLES = 8
@@ -26,15 +27,12 @@ MODEL_FIELDS = ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "Qu
 M_AMPLITUDE, M_OFFSET_SIN, M_OFFSET_COS, M_GAIN_SIN, M_GAIN_COS, M_QUADRATURE, M_RESIDUAL = range(7)
 MODEL_SIZE = 7
 
-# the engine's decorator (gateway/engine/_jit.py); not imported from there, gateway.engine imports this
-njit = numba.njit(cache=True, nogil=True)
-
 
 W_A, W_B, W_ROW = 0, 25, 30   # the fit's work array: normal matrix, right-hand side, one data row
 WORK_SIZE = 35
 
 
-@njit
+@njit_noalloc
 def _solve5(w):
     """Solve a x = b in place (a = w[A:A+25] row-major, b = w[B:B+5], x in b) by Gaussian elimination with
     partial pivoting, LAPACK gesv's method; False when a pivot is exactly zero (np.linalg.solve's
@@ -65,7 +63,7 @@ def _solve5(w):
     return True
 
 
-@njit
+@njit_noalloc
 def ellipse_fit_ring(sin, cos, start, n, model, work):
     """Fit the ``n`` samples sin[(start + k) % len], cos[...] (k = 0 .. n-1, oldest first: the coverage test
     unwraps the angle in time order) and write MODEL_FIELDS into ``model`` (NaN where undetermined)."""

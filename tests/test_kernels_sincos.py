@@ -23,7 +23,8 @@ from gateway.estimators.phase import build_phase_fit, remainder_2pi
 from gateway.estimators.pll import build_pll
 from gateway.estimators.savgol import build_sg
 from gateway.sim import SinCosSensor, make_scenario
-from gateway.sincos_model import MODEL_FIELDS, MODEL_SIZE, ellipse_fit_kernel, ellipse_fit_ring, fit_sincos_ellipse
+from gateway.sincos_model import (MODEL_FIELDS, MODEL_SIZE, WORK_SIZE, ellipse_fit_kernel, ellipse_fit_ring,
+                                  fit_sincos_ellipse)
 
 FS = 1000.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,10 +241,11 @@ def test_ellipse_fit_over_a_ring_is_the_fit_in_time_order():
     s, c = imperfect()
     ring_s, ring_c = np.roll(s[:100], 37), np.roll(c[:100], 37)   # oldest sample at index 37
     a, b = np.empty(MODEL_SIZE), np.empty(MODEL_SIZE)
-    ellipse_fit_ring(ring_s, ring_c, 37, 100, a)
+    work = np.full(WORK_SIZE, np.nan)           # the caller's storage, whatever it held before
+    ellipse_fit_ring(ring_s, ring_c, 37, 100, a, work)
     ellipse_fit_kernel(s[:100], c[:100], b)
     np.testing.assert_array_equal(a, b)
-    ellipse_fit_ring(ring_s, ring_c, 37 + 95, 5, a)               # a partly filled ring: too few samples
+    ellipse_fit_ring(ring_s, ring_c, 37 + 95, 5, a, work)         # a partly filled ring: too few samples
     assert np.isnan(a).all()
 
 

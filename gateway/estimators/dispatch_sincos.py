@@ -7,15 +7,15 @@ import math
 
 import numpy as np
 
+from ..engine._jit import njit, njit_noalloc
 from .kalman import estimate_phase_kf, push_phase_kf, reset_phase_kf
 from .kinds import EST_SIZE, K_PHASE_FIT, K_PHASE_KF, K_PLL, K_SG, K_SG_OFFLINE
 from .phase import estimate_phase_fit, push_phase_fit, reset_phase_fit
 from .pll import estimate_pll, push_pll, reset_pll
 from .savgol import estimate_sg, push_sg, reset_sg
-from .sincos_wrapper import njit
 
 
-@njit
+@njit_noalloc
 def sincos_push(kind, f, i, t, s, c):
     """Take one sample (sensor time ``t`` s, sine, cosine V) into the estimator of kind ``kind``."""
     if kind == K_PHASE_FIT:
@@ -30,7 +30,7 @@ def sincos_push(kind, f, i, t, s, c):
         raise ValueError("sincos_push: unknown Sin-Cos kernel kind")
 
 
-@njit
+@njit_noalloc
 def sincos_estimate(kind, f, i, out):
     """Write the estimate for the newest pushed sample into ``out`` (EST_* slots); False while warming up."""
     if kind == K_PHASE_FIT:
@@ -44,7 +44,7 @@ def sincos_estimate(kind, f, i, out):
     raise ValueError("sincos_estimate: unknown Sin-Cos kernel kind")
 
 
-@njit
+@njit_noalloc
 def sincos_reset(kind, f, i):
     """Forget all history."""
     if kind == K_PHASE_FIT:
@@ -59,7 +59,7 @@ def sincos_reset(kind, f, i):
         raise ValueError("sincos_reset: unknown Sin-Cos kernel kind")
 
 
-@njit
+@njit    # allocates its estimate row: reference counting on
 def sincos_batch(kind, f, i, t, s, c, rows):
     """Driver loop of ``batch``: push every sample and estimate after each; a row is NaN while warming up."""
     out = np.empty(EST_SIZE)

@@ -44,10 +44,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..engine._jit import njit_noalloc as njit
 from .bounds import phase_noise_sigma, polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_KF
 from .phase import TR_F, TR_GAIN, TR_I, TR_MIN_RADIUS, remainder_2pi, tracker_push, tracker_reset
-from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, ring_put
 
 
 

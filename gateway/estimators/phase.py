@@ -62,9 +62,10 @@ import math
 
 import numpy as np
 
+from ..engine._jit import njit_noalloc as njit
 from .bounds import polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_FIT
-from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, ring_put
 
 TWO_PI = 2.0 * math.pi
 

@@ -53,9 +53,10 @@ import math
 
 import numpy as np
 
+from ..engine._jit import njit_noalloc as njit
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PLL
 from .phase import remainder_2pi
-from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods
 
 
 def _loop_matrices(kp1, ki1, kp2, ki2, tau, dt, g):

@@ -20,8 +20,9 @@ import math
 
 import numpy as np
 
+from ..engine._jit import njit_noalloc as njit
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_SG
-from .sincos_wrapper import KernelSinCos, check_rate_and_periods, njit, ring_put
+from .sincos_wrapper import KernelSinCos, check_rate_and_periods, ring_put
 
 
 def savgol_derivative_kernels(side_points: int, order: int, dt: float) -> np.ndarray:

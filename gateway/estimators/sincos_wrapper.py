@@ -3,15 +3,11 @@ calls the module's njit ``push``/``estimate``/``reset`` and, for ``batch``, the 
 ``dispatch_sincos.sincos_batch`` over the same kernels. No arithmetic of its own."""
 from __future__ import annotations
 
-import numba
 import numpy as np
 
+from ..engine._jit import njit_noalloc
 from .base import Estimate, SinCosEstimator
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
-
-# the engine's decorator (gateway/engine/_jit.py), not imported from there: gateway.engine imports the
-# estimators, so importing it from here would be circular
-njit = numba.njit(cache=True, nogil=True)
 
 
 def check_rate_and_periods(sample_rate, periods) -> tuple[float, int]:
@@ -23,7 +19,7 @@ def check_rate_and_periods(sample_rate, periods) -> tuple[float, int]:
     return float(sample_rate), int(periods)
 
 
-@njit
+@njit_noalloc
 def ring_put(f, at, w, k, value):
     """Write slot k of a doubled ring of w entries at f[at:at + 2 w]: the newest w entries are then always
     one contiguous slice (oldest first), whatever k."""
