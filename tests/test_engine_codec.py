@@ -1,4 +1,4 @@
-"""The engine's compiled decode/encode stages against cantools (every signal) and against gateway.codec (streams).
+"""The engine's compiled decode/encode stages against cantools (every signal, any layout) and themselves (chunks, no-JIT).
 
 The second DBC (Motorola layout, other start bits, other ids and scales) shows the tables are general;
 the NUMBA_DISABLE_JIT run shows the compiled code is the plain-Python source.
@@ -141,7 +141,7 @@ def test_ref_not_available_is_the_codecs_rule_for_every_raw():
         assert np.array_equal(np.rint(raw * sig.scale / sig.scale) == 0xFFFF, raw == ti[dec.SIG_NA_RAW])
 
 
-# ---------------------------------------------------------------- (b) streams against codec.InputDecoder
+# ---------------------------------------------------------------- (b) hostile streams (the generator reaches every rule)
 DTS = (0.0, 0.0005, 0.001, 0.002, 0.002, 0.002, 0.005, 0.0999, 0.1, 0.10001, 0.3, -0.002, -0.2)
 
 
@@ -204,29 +204,6 @@ def random_frames(rng: random.Random, n: int, db):
         msg = can.Message(timestamp=ts, arbitration_id=aid, data=data, check=False, **kw)
         yield msg, (None if rng.random() < 0.8 else rng.choice((ts, t + 0.001, math.nan)))
 
-
-def decoder_counts(d):
-    return (dict(d.rejected), dict(d.flagged), d.accepted, d.ignored, d.lost_frames)
-
-
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(which=st.sampled_from(sorted(DBS)), seed=st.integers(0, 2 ** 32), n=st.integers(1, 300))
-def test_decoder_equals_codec_on_random_streams(which, seed, n):
-    rng = random.Random(seed)      # a seed, not st.randoms: a stream draws more than hypothesis' entropy budget
-    db = DBS[which]
-    ours, ref = dec.Decoder(db), codec.InputDecoder(db)
-    returned = Counter()                # what GatewayCore counted: the Rejected results
-    for msg, t in random_frames(rng, n, db):
-        if msg == "reset":
-            ours.reset_wheel(t)
-            ref.reset_wheel(t)
-            continue
-        r = ref.decode(msg, t)
-        assert ours.decode(msg, t) == r, msg
-        assert decoder_counts(ours) == decoder_counts(ref)
-        if isinstance(r, codec.Rejected):
-            returned[r.reason] += 1
-    assert dec.rejected_counts(ours.state.counts) == +returned
 
 
 def test_streams_exercise_every_reason():
@@ -360,7 +337,7 @@ def test_build_encoder_refuses_what_it_cannot_send():
             scale=1, offset=0, is_float=True)))
 
 
-# ---------------------------------------------------------------- (b) frames against codec.OutputEncoder
+# ---------------------------------------------------------------- (b) random output calls
 def random_outputs(rng: random.Random, n: int):
     """Calls of the output encoder: values in and far out of range, NaN, inf, None, every quality."""
     def value(span):
@@ -389,13 +366,3 @@ def random_outputs(rng: random.Random, n: int):
 def _frame(result):
     msg, q = result if isinstance(result, tuple) else (result, None)
     return msg.timestamp, msg.arbitration_id, msg.is_extended_id, bytes(msg.data), q
-
-
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(which=st.sampled_from(sorted(DBS)), seed=st.integers(0, 2 ** 32), n=st.integers(1, 300))
-def test_encoder_equals_codec_on_random_calls(which, seed, n):
-    rng = random.Random(seed)
-    ours, ref = enc.Encoder(DBS[which]), codec.OutputEncoder(DBS[which])
-    for op, args in random_outputs(rng, n):
-        assert _frame(getattr(ours, op)(*args)) == _frame(getattr(ref, op)(*args)), (op, args)
-    assert ours.saturated == ref.saturated

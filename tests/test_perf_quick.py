@@ -16,8 +16,8 @@ OFFLINE_SECONDS = 15.0      # ~43,000 frames
 REALTIME_SECONDS = 4.0      # of traffic per daemon, after the 2 s warm-up
 
 # Measured ratios (docs/performance.md) and the bounds asserted here, with room for noise:
-FAST_VS_STREAMING_CPU = 5.0      # measured ~10x on this 15 s log (fixed costs), ~45x on 10 minutes
-FAST_VS_STREAMING_WALL = 3.0
+WHOLE_VS_FRAME_BY_FRAME_CPU = 5.0   # the engine fed the whole log vs one frame per call (a daemon woken per
+WHOLE_VS_FRAME_BY_FRAME_WALL = 3.0  # frame): the per-call cost of crossing into the compiled code
 GATEWAY_VS_NAIVE_CPU = 2.5       # measured 1.5-1.8x: the full gateway (lock, diagnostics, status, fault
                                  # checks, two sensors) costs more than the naive Sin-Cos-only baseline
 
@@ -30,24 +30,25 @@ def drive_log(tmp_path_factory):
     return p
 
 
-def test_fast_replay_is_many_times_the_streaming_replay(drive_log, tmp_path):
+def test_replay_in_big_chunks_is_many_times_frame_by_frame(drive_log, tmp_path):
+    """One engine, two feeds: the whole log in 65,536-frame chunks (replay) and one frame per call - the
+    same outputs byte for byte, and the batch far cheaper per frame."""
     from gateway.config import GatewayConfig
     from gateway.replay import replay_log
     cfg = GatewayConfig()
-    replay_log(drive_log, tmp_path / "warm.log", cfg)            # imports, caches: not part of the measurement
-    info = {}
+    replay_log(drive_log, tmp_path / "warm.log", cfg)            # imports, kernels: not part of the measurement
     t0, c0 = time.perf_counter(), time.process_time()
-    fast = replay_log(drive_log, tmp_path / "fast.log", cfg, info=info)
+    whole = replay_log(drive_log, tmp_path / "whole.log", cfg)
     fw, fc = time.perf_counter() - t0, time.process_time() - c0
-    assert info["path"] == "fast", info.get("fallback_reason")
     t0, c0 = time.perf_counter(), time.process_time()
-    stream = replay_log(drive_log, tmp_path / "stream.log", cfg, streaming=True)
+    single = replay_log(drive_log, tmp_path / "single.log", cfg, chunk=1)
     sw, sc = time.perf_counter() - t0, time.process_time() - c0
-    assert fast == stream
-    assert (tmp_path / "fast.log").read_bytes() == (tmp_path / "stream.log").read_bytes()
-    print(f"fast {fc:.2f} s CPU / {fw:.2f} s wall, streaming {sc:.2f} / {sw:.2f}: x{sc / fc:.1f} CPU, x{sw / fw:.1f} wall")
-    assert sc / fc >= FAST_VS_STREAMING_CPU
-    assert sw / fw >= FAST_VS_STREAMING_WALL
+    assert whole == single
+    assert (tmp_path / "whole.log").read_bytes() == (tmp_path / "single.log").read_bytes()
+    print(f"whole {fc:.2f} s CPU / {fw:.2f} s wall, one frame per call {sc:.2f} / {sw:.2f}: x{sc / fc:.1f} CPU, "
+          f"x{sw / fw:.1f} wall")
+    assert sc / fc >= WHOLE_VS_FRAME_BY_FRAME_CPU
+    assert sw / fw >= WHOLE_VS_FRAME_BY_FRAME_WALL
 
 
 def test_fast_reader_is_many_times_python_can(drive_log):

@@ -1,4 +1,4 @@
-"""``can-gateway replay``: the gateway's pipeline over a recorded log, as fast as possible."""
+"""``can-gateway replay``: the daemon's engine over a recorded log, as fast as it goes."""
 from __future__ import annotations
 
 import json
@@ -20,14 +20,13 @@ from .common import (OutputFile, UserError, announce_wheels, config_option, dbc_
               help="calibration.toml written by 'can-gateway analyze'.")
 @click.option("--stats", type=OutputFile(),
               help="Write the gateway's counters as JSON here (and, under \"replay\", which path ran).")
-@click.option("--streaming", is_flag=True,
-              help="Force the streaming path (frame by frame through the daemon's core, the reference) instead "
-                   "of the fast whole-log path; both give the same outputs, the fast one falls back by itself "
-                   "whenever it cannot guarantee that.")
+@click.option("--chunk", type=click.IntRange(1), default=65536, show_default=True,
+              help="Frames per call into the engine. Any value gives the same outputs (the engine's chunk "
+                   "invariance); 1 feeds frame by frame, as a daemon woken per frame would.")
 @click.option("--allow-empty", is_flag=True,
               help="Write the outputs even when the log holds no usable gateway input frame (they are then all "
                    "'not available'); without it such a log is an error (exit 2).")
-def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, streaming, allow_empty):
+def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, chunk, allow_empty):
     """Replay INPUT_LOG through the gateway and write its output frames, on the input's time base."""
     cfg = make_config(config_file, wheels, dbc=dbc, calibration=calibration)
     cal = load_calibration_file(cfg.calibration) if cfg.calibration else None
@@ -36,19 +35,18 @@ def command(input_log, output_log, dbc, wheels, config_file, calibration, stats,
     from ..replay import replay_log
     info: dict = {}
     try:
-        counters = replay_log(input_log, output_log, cfg, calibration=cal, streaming=streaming, info=info,
+        counters = replay_log(input_log, output_log, cfg, calibration=cal, chunk=chunk, info=info,
                               allow_empty=allow_empty)
     except LogFormatError as exc:
         raise UserError(str(exc)) from None
     except (ValueError, OSError) as exc:
         raise click.ClickException(str(exc)) from None
     sent = sum(counters["sent"].values())
-    reason = info.get("fallback_reason")
-    path = f"{info.get('path', '?')} path" + (f": {reason}" if reason else "")
+    engine_s = (info.get("stages") or {}).get("engine", 0.0)
     click.echo(f"{counters['received']} frames in, {sent} out -> {output_log}; rejected "
-               f"{sum(counters['rejected'].values())}, lost {counters['lost_input_frames']} ({path})")
+               f"{sum(counters['rejected'].values())}, lost {counters['lost_input_frames']} "
+               f"(engine {engine_s:.2f} s)")
     if stats:
-        replay = {k: info[k] for k in ("path", "fallback_reason", "stages", "stages_cpu", "estimators", "notes")
-                  if k in info}
+        replay = {k: info[k] for k in ("path", "chunk", "frames", "outputs", "stages") if k in info}
         with open(stats, "w") as fh:
             json.dump({**counters, "replay": replay}, fh, indent=2)

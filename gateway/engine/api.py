@@ -134,6 +134,7 @@ class Engine:
         import time
         t0 = time.perf_counter()
         twin = type(self)(self.config, db=self.db)
+        twin._drain_events = lambda: twin.gi.__setitem__(R.GI_NEVENTS, 0)   # its decisions are not the gateway's
         sc = self.db.get_message_by_name("SINCOS_FL")
         frame = can.Message(timestamp=1.0, arbitration_id=sc.frame_id, is_extended_id=False, data=bytes(8))
         twin.on_frames([frame])
