@@ -341,7 +341,6 @@ class UnwrappedPhaseFit(KernelSinCos):
         self.delay_s = float(f[PF_DELAY_S])
         self.kv = f[i[PF_KV]:i[PF_KV] + self.speed_len]     # views of the kernel's constants
         self.ka = f[i[PF_KA]:i[PF_KA] + self.accel_len]
-        self._tracker = PhaseTracker(min_radius, unwrap_gain)   # parameters only (offline adapter)
 
     @property
     def warmup_samples(self) -> int:
