@@ -87,3 +87,22 @@ def test_other_log_formats_read_the_same(tmp_path, suffix):
     for k in a:
         np.testing.assert_array_equal(a[k].data, b[k].data)
         np.testing.assert_allclose(a[k].t - t0a, b[k].t - t0b, atol=2e-5)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc"])
+def test_each_frame_keeps_its_bus(tmp_path, suffix):
+    """The same id on two buses is two messages: the reader keeps the channel of every frame (candump's fast
+    array parser and python-can's readers alike)."""
+    p = tmp_path / f"two{suffix}"
+    with can.Logger(str(p)) as w:
+        for i in range(20):
+            w.on_message_received(can.Message(timestamp=1.0 + 0.01 * i, arbitration_id=0xD0, is_extended_id=False,
+                                              data=bytes([i] * 8), channel="can0" if suffix == ".log" else 0))
+            w.on_message_received(can.Message(timestamp=1.005 + 0.01 * i, arbitration_id=0xD0, is_extended_id=False,
+                                              data=bytes([i] * 6), channel="vcan12" if suffix == ".log" else 1))
+    f = read_frames(p)[0xD0]
+    names = f.buses()
+    assert len(names) == 2, names
+    first, second = (f.on_bus(b) for b in names)
+    assert set(first.dlc.tolist()) == {8} and set(second.dlc.tolist()) == {6}
+    assert len(first) == len(second) == 20

@@ -135,9 +135,20 @@ def _read_candump_numpy(raw: bytes) -> dict[int, Frames] | None:
     if np.any(buf[close + 1] != 32) or clen.min() < 1 or clen.max() > 32:
         return None
     W = int(clen.max())
-    cmat = np.where(np.arange(W)[None, :] < clen[:, None], buf[np.minimum(c0[:, None] + np.arange(W), len(buf) - 1)], 0)
-    uniq, code = np.unique(np.ascontiguousarray(cmat).view(f"V{W}").reshape(-1), return_inverse=True)
-    names = np.array([bytes(u).rstrip(b"\0").decode("ascii", "replace") for u in uniq])
+    cmat = buf[np.minimum(c0[:, None] + np.arange(W, dtype=np.int64), len(buf) - 1)]
+    cmat[np.arange(W)[None, :] >= clen[:, None]] = 0
+    if W <= 8:      # names up to 8 bytes (can0, vcan12, 1): one integer each, cheap to compare
+        key = np.zeros((n, 8), np.uint8)
+        key[:, :W] = cmat
+        key = key.view("<u8").reshape(-1)
+    else:
+        key = np.ascontiguousarray(cmat).view(f"V{W}").reshape(-1)
+    if np.all(key == key[0]):                 # one bus: the common case, no sort
+        uniq, code = key[:1], np.zeros(n, np.int64)
+    else:
+        uniq, code = np.unique(key, return_inverse=True)
+    names = np.array([bytes(np.asarray(cmat[np.flatnonzero(key == u)[0]])).rstrip(b"\0").decode("ascii", "replace")
+                      for u in uniq])
     return _group(t, ids, data, dlc, names[code.reshape(-1)])
 
 
