@@ -3,7 +3,8 @@
 ``cache=True`` keeps the machine code across starts; ``NUMBA_DISABLE_JIT=1`` runs the very same source as
 plain Python (coverage, and to check the compiled code against the interpreted one).
 
-The cache lives in one directory per version of the package's source (a hash of every ``gateway/*.py``),
+The cache lives in one directory per version of the compiled code's source (a hash of the modules that
+define kernels or the constants they use: ``KERNEL_SOURCES``),
 under ``NUMBA_CACHE_DIR`` when set (the systemd unit's CacheDirectory), else ``$XDG_CACHE_HOME/can-gateway``
 or ``~/.cache/can-gateway``. Numba checks only the file that defines a function, so a kernel whose callee
 in another file changed would otherwise run stale machine code.
@@ -17,10 +18,14 @@ import numba
 _PACKAGE = Path(__file__).resolve().parent.parent
 
 
+#: the modules whose source the machine code depends on (kernels, and the constants they read)
+KERNEL_SOURCES = ("engine/*.py", "estimators/*.py", "calibration.py", "sincos_model.py", "faults.py", "codec.py")
+
+
 def source_stamp() -> str:
-    """A short hash of the package's Python source: a new one after any edit or install of another version."""
+    """A short hash of the kernels' source: a new one after any edit of it or an install of another version."""
     h = hashlib.sha1()
-    for p in sorted(_PACKAGE.rglob("*.py")):
+    for p in sorted(q for pattern in KERNEL_SOURCES for q in _PACKAGE.glob(pattern)):
         h.update(str(p.relative_to(_PACKAGE)).encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:16]

@@ -100,7 +100,8 @@ WI_PREV_COUNT = WI_PREV_VALID + 1
 WI_LOCKED = WI_PREV_COUNT + 1
 WI_DIAG_N = WI_LOCKED + 1
 WI_DIAG_POS = WI_DIAG_N + 1
-WI_CNT = WI_DIAG_POS + 1            # counters, in the order of COUNTER_NAMES
+WI_EN_NEW = WI_DIAG_POS + 1        # the newest ENC frame brought a new estimate (a calculation frame)
+WI_CNT = WI_EN_NEW + 1            # counters, in the order of COUNTER_NAMES
 COUNTER_NAMES = ("sincos_frames", "encoder_frames", "estimates", "restarts", "bridged_gaps",
                  "implausible_encoder_frames")
 C_SINCOS_FRAMES, C_ENCODER_FRAMES, C_ESTIMATES, C_RESTARTS, C_BRIDGED, C_IMPLAUSIBLE = range(6)
@@ -267,7 +268,7 @@ def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, statu
             wi[WI_CNT + C_RESTARTS] += 1
     if wi[WI_MODE] == MODE_FUSED:
         _fused_on_sincos(wf, wi)
-    _check_agreement(wf, wi, t, False)
+    _check_agreement(wf, wi, t)
 
 
 @njit
@@ -308,6 +309,7 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     _clock_update(wf, WF_EN_OFF, t, frame_time)
     le, ft = correct_encoder(calf, cali, edge_count, last_edge_time, frame_time, wf[WF_EN_OMEGA])
     new = encoder_update(kind, enf, eni, edge_count, le, ft, est)
+    wi[WI_EN_NEW] = 1 if new else 0
     if new:
         _copy(est, wf, WF_EN_EST)
         wi[WI_EN_VALID] = 1
@@ -320,17 +322,19 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     if wi[WI_MODE] == MODE_FUSED:
         fused_on_encoder(wi[WI_FUSED:WI_FUSED + POLICY_SIZE], wf[WF_FU_EST:WF_FU_EST + EST_SIZE], new,
                          wf[WF_EN_EST:WF_EN_EST + EST_SIZE], FUSED_STALE_FRAMES)
-    _check_agreement(wf, wi, t, new)
+    _check_agreement(wf, wi, t)
 
 
 @njit
-def _check_agreement(wf, wi, t, new_encoder):
+def _check_agreement(wf, wi, t):
     if wi[WI_SC_VALID] == 0 or wi[WI_EN_VALID] == 0 or not math.isfinite(wf[WF_SC_EST + EST_SPEED]) or \
             not math.isfinite(wf[WF_EN_EST + EST_SPEED]):
         wf[WF_DIS_SINCE] = np.nan
         return
-    if wf[WF_EN_EST + EST_STALE] != 0.0:
-        return  # the tone wheel holds an old value: nothing new to compare, keep the verdict running
+    if wf[WF_EN_EST + EST_STALE] != 0.0 or wi[WI_EN_NEW] == 0:
+        # the tone wheel holds an old value, or its newest frame said nothing new (between calculations):
+        # nothing to compare, keep the verdict running
+        return
     # Compare at the encoder estimate's instant (bus clock), extrapolating the Sin-Cos value.
     t_sc = _to_bus(wf, WF_SC_OFF, wf[WF_SC_EST + EST_T]) - wf[WF_SENSOR_LAG]
     t_en = _to_bus(wf, WF_EN_OFF, wf[WF_EN_EST + EST_T])
