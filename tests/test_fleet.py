@@ -65,6 +65,19 @@ def _warm_numba_cache(tmp: Path) -> None:
     replay_log(tmp / "warm.log", tmp / "warm_out.log", cfg)
 
 
+def _warm_workers(address: str, tmp: Path) -> None:
+    """Each worker replays the warm-up log once: when numba's cache is stale (the engine's source changed
+    since it was written) the compile happens here, not inside a timed run."""
+    from distributed import Client
+
+    from gateway.config import build_config
+    from gateway.replay import replay_log
+    with Client(address, timeout="60s") as c:
+        for w in c.scheduler_info()["workers"]:
+            c.submit(replay_log, str(tmp / "warm.log"), str(tmp / f"warm_{w[-5:]}.log"), build_config(None, ()),
+                     workers=[w], pure=False).result(timeout=900)
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     logs = tmp_path_factory.mktemp("dask")
@@ -77,6 +90,7 @@ def cluster(tmp_path_factory):
     workers = [_start_worker(address, f"w{i}", logs / f"w{i}.log") for i in (1, 2)]
     try:
         _wait_workers(address, 2)
+        _warm_workers(address, logs)
         yield address
     finally:
         for p in workers + [sched]:
@@ -90,7 +104,7 @@ def fleet(tmp_path_factory):
     return root, make_fleet(root, logs_per_day=1, duration=1.5)
 
 
-def _run(args, timeout=300, **kw):
+def _run(args, timeout=900, **kw):
     return subprocess.run(CLI + args, capture_output=True, text=True, timeout=timeout, **kw)
 
 
@@ -165,7 +179,7 @@ def test_a_worker_killed_mid_run_loses_nothing(cluster, fleet, analyzed, tmp_pat
             run = subprocess.Popen(CLI + ["fleet", "analyze", str(root / "V0[23]" / "*" / "*.log"), "--out",
                                           str(tmp_path / "out"), "--scheduler", cluster],
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            busy, deadline = [], time.monotonic() + 120
+            busy, deadline = [], time.monotonic() + 600
             while time.monotonic() < deadline and run.poll() is None:
                 busy = c.processing(workers=[addr]).get(addr, [])
                 if busy and len(list((tmp_path / "out").glob("results/*/*.json"))) >= 1:
@@ -173,7 +187,7 @@ def test_a_worker_killed_mid_run_loses_nothing(cluster, fleet, analyzed, tmp_pat
                 time.sleep(0.05)
             assert busy, "the victim never had a task"
             os.kill(victim.pid, signal.SIGKILL)
-            out, err = run.communicate(timeout=300)
+            out, err = run.communicate(timeout=900)
     finally:
         _stop(victim)
     assert run.returncode == 0, err[-3000:]
@@ -189,11 +203,11 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     n = len([p for p in truth.logs + truth.corrupt if "/V03/" in p])
     run = subprocess.Popen(CLI + ["fleet", "analyze", pattern, "--out", str(out), "--scheduler", cluster],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600
     while time.monotonic() < deadline and len(list(out.glob("results/*/*.json"))) < 2 and run.poll() is None:
         time.sleep(0.02)
     run.send_signal(signal.SIGINT)
-    _, err = run.communicate(timeout=120)
+    _, err = run.communicate(timeout=900)
     first = {p: p.stat().st_mtime_ns for p in out.glob("results/*/*.json")}
     assert run.returncode == 130, err[-2000:]
     assert 2 <= len(first) < n, "the run was not interrupted mid-way"
