@@ -382,3 +382,26 @@ def test_trend_rule_drift_step_and_noise():
     assert [f["kind"] for f in drift] == ["drift"] and drift[0]["slope_per_day"] == pytest.approx(0.01)
     # an effect selected in one log only (the others found nothing larger) is no change
     assert detect(_series([None, None, 0.003, None, None])) == []
+
+
+def test_a_log_behind_an_fsspec_url_is_read_by_the_task(fleet):
+    """Logs on an object store: the task hashes and copies them through fsspec (here its in-memory
+    filesystem, in this process) and analyses the copy; the glob is expanded by fsspec too."""
+    import fsspec
+
+    from gateway.fleet.inventory import expand, from_layout
+    from gateway.fleet.tasks import analyze_task, content_hash
+    root, truth = fleet
+    src = next(p for p in truth.logs if "/V01/" in p)
+    url = "memory://fleet-test/V01/2026-11-02/080000.log"
+    with fsspec.open(url, "wb") as fh:
+        fh.write(Path(src).read_bytes())
+    found = expand(["memory://fleet-test/*/*/*.log"])          # fsspec's own spelling of the URL
+    assert len(found) == 1 and found[0].endswith("fleet-test/V01/2026-11-02/080000.log")
+    assert [(e.vehicle, e.day) for e in from_layout(found)] == [("V01", "2026-11-02")]
+    url = found[0]
+    r = analyze_task(url, set(), "test")
+    assert r["status"] == "ok", r.get("error")
+    assert r["sha256"] == content_hash(src) and r["size"] == Path(src).stat().st_size
+    assert [round(e["value"], 2) for e in r["effects"] if e["param"] == "offset_sin"] == [0.02]
+    assert analyze_task(url, {r["sha256"]}, "test")["status"] == "already_done"
