@@ -47,6 +47,7 @@ ACCEPTED_EXPOSURES = {
     "RootDirectoryOrRootImage": "runs from the host's Python installation",
     "DeviceAllow": "ProtectClock= itself adds char-rtc:r",
     "UMask": "0027 on purpose: recordings are group-readable",
+    "MemoryDenyWriteExecute": "numba's JIT (the compiled engine) needs writable-then-executable memory",
 }
 
 #: Lines of `systemd-analyze verify` stderr that are environment-only and
@@ -202,7 +203,6 @@ REQUIRED_SERVICE = {
     "ProtectHostname": "yes",
     "RestrictNamespaces": "yes",
     "LockPersonality": "yes",
-    "MemoryDenyWriteExecute": "yes",
     "RestrictRealtime": "yes",
     "RestrictSUIDSGID": "yes",
     "SystemCallArchitectures": "native",
@@ -218,6 +218,7 @@ def test_gateway_unit_contract():
         assert service.get(key) == [value], key
     assert "@system-service" in service["SystemCallFilter"]
     assert "PrivateNetwork" not in service  # would hide the CAN interface
+    assert "MemoryDenyWriteExecute" not in service  # numba's JIT: test_memory_deny_write_execute_stops_the_jit
     assert service["ExecStart"] == [
         f"{INSTALLED_BINARY} run --interface socketcan --channel %i --config /etc/can-gateway/%i.toml"
     ]
@@ -298,15 +299,16 @@ def test_vcan_adds_interface_only_if_missing(tmp_path: Path, exists: bool):
     assert calls[1:] == ([] if exists else ["link add dev vcan0 type vcan"])
 
 
-# -- MemoryDenyWriteExecute=yes with numpy/scipy --------------------------------------
+# -- the sandbox's syscall filters with numpy/scipy/numba ------------------------------
 
-# seccomp filter equivalent to the unit's MemoryDenyWriteExecute=yes (x86-64:
-# EPERM for mmap(PROT_WRITE|PROT_EXEC), mprotect/pkey_mprotect(PROT_EXEC),
-# shmat(SHM_EXEC), as systemd 252 does it) plus SystemCallFilter=~@resources
-# with SystemCallErrorNumber=EPERM.  Then import and exercise the daemon's
-# dependencies under it.
+# seccomp filter equivalent to the unit's SystemCallFilter=~@resources with
+# SystemCallErrorNumber=EPERM, and with argv[1] == "mdwe" also to
+# MemoryDenyWriteExecute=yes (x86-64: EPERM for mmap(PROT_WRITE|PROT_EXEC),
+# mprotect/pkey_mprotect(PROT_EXEC), shmat(SHM_EXEC), as systemd 252 does it).
+# Then import and exercise the daemon's dependencies under it.
 MDWE_SCRIPT = r"""
 import ctypes, mmap, struct, sys
+MDWE = sys.argv[1] == "mdwe"
 libc = ctypes.CDLL(None, use_errno=True)
 ALLOW, EPERM = 0x7FFF0000, 0x00050001
 LD, JEQ, JSET, AND, RET = 0x20, 0x15, 0x45, 0x54, 0x06
@@ -317,8 +319,9 @@ MMAP, MPROTECT, PKEY_MPROTECT, SHMAT = 9, 10, 329, 30
 RESOURCES = [141, 160, 142, 144, 203, 237, 238, 251, 256, 279, 314, 450]
 # (code, jump-if-true label, jump-if-false label, k); labels resolved below
 asm = [("arch", LD, None, None, 4), (None, JEQ, None, "allow", 0xC000003E), (None, LD, None, None, 0)]
-asm += [(None, JEQ, "mmap", None, MMAP), (None, JEQ, "mprot", None, MPROTECT),
-        (None, JEQ, "mprot", None, PKEY_MPROTECT), (None, JEQ, "shmat", None, SHMAT)]
+if MDWE:
+    asm += [(None, JEQ, "mmap", None, MMAP), (None, JEQ, "mprot", None, MPROTECT),
+            (None, JEQ, "mprot", None, PKEY_MPROTECT), (None, JEQ, "shmat", None, SHMAT)]
 asm += [(None, JEQ, "deny", None, nr) for nr in RESOURCES]
 asm += [(None, RET, None, None, ALLOW),
         ("mmap", LD, None, None, 32), (None, AND, None, None, 6), (None, JEQ, "deny", "allow", 6),
@@ -334,16 +337,17 @@ class Fprog(ctypes.Structure):
 fprog = Fprog(len(asm), ctypes.cast(buf, ctypes.c_void_p))
 if libc.prctl(38, 1, 0, 0, 0) != 0 or libc.prctl(22, 2, ctypes.byref(fprog), 0, 0) != 0:
     print("SKIP seccomp unavailable, errno", ctypes.get_errno()); sys.exit(0)
-try:
-    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
-    sys.exit("filter not active: W+X mmap allowed")
-except OSError:
-    pass
-libc.mmap.restype = ctypes.c_void_p
-libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
-page = libc.mmap(None, 4096, 3, 0x22, -1, 0)
-if libc.mprotect(ctypes.c_void_p(page), 4096, 5) == 0:
-    sys.exit("filter not active: mprotect(PROT_EXEC) allowed")
+if MDWE:
+    try:
+        mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+        sys.exit("filter not active: W+X mmap allowed")
+    except OSError:
+        pass
+    libc.mmap.restype = ctypes.c_void_p
+    libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+    page = libc.mmap(None, 4096, 3, 0x22, -1, 0)
+    if libc.mprotect(ctypes.c_void_p(page), 4096, 5) == 0:
+        sys.exit("filter not active: mprotect(PROT_EXEC) allowed")
 try:
     import os; os.sched_setaffinity(0, os.sched_getaffinity(0))
     sys.exit("filter not active: sched_setaffinity allowed")
@@ -361,23 +365,42 @@ b, c = scipy.signal.butter(4, 0.1); scipy.signal.lfilter(b, c, np.ones(1000)); s
 scipy.integrate.quad(lambda x: x * x, 0, 1); scipy.optimize.minimize(lambda x: (x ** 2).sum(), np.ones(3))
 scipy.interpolate.CubicSpline(np.arange(10), np.arange(10) ** 2)(2.5)
 assert ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int)(lambda x: x + 1)(1) == 2
-cantools.database.load_file(sys.argv[1]) if len(sys.argv) > 1 else None
+import numba
+assert numba.njit(lambda x: x + 1)(1) == 2  # a fresh JIT compile, not only the cache
+cantools.database.load_file(sys.argv[2]) if len(sys.argv) > 2 else None
 print("OK")
 """
 
 
-@pytest.mark.skipif(
+X86_64_LINUX = pytest.mark.skipif(
     not (sys.platform == "linux" and platform.machine() == "x86_64"), reason="seccomp filter written for x86-64 Linux"
 )
-def test_memory_deny_write_execute_numpy_scipy():
+
+
+def run_under_filter(mode: str) -> subprocess.CompletedProcess[str]:
     dbc = REPO / "dbc" / "wheel_gateway.dbc"
-    args = [sys.executable, "-c", MDWE_SCRIPT] + ([str(dbc)] if dbc.exists() else [])
+    args = [sys.executable, "-c", MDWE_SCRIPT, mode] + ([str(dbc)] if dbc.exists() else [])
     result = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=300)
     print(result.stdout, result.stderr)
-    if result.stdout.startswith("SKIP"):
-        pytest.skip(result.stdout.strip())
+    assert not result.stdout.startswith("SKIP"), result.stdout  # seccomp is there on any Linux the unit runs on
+    return result
+
+
+@X86_64_LINUX
+def test_resources_filter_numpy_scipy_numba():
+    """The daemon's dependencies, the compiled engine included, work under the unit's ~@resources filter."""
+    result = run_under_filter("resources")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().endswith("OK")
+
+
+@X86_64_LINUX
+def test_memory_deny_write_execute_stops_the_jit():
+    """Why the unit has no MemoryDenyWriteExecute=yes: under it the gateway cannot even be imported.
+    Should this pass one day (the JIT gone), put MemoryDenyWriteExecute=yes back in the unit."""
+    result = run_under_filter("mdwe")
+    assert result.returncode != 0
+    assert "cannot allocate executable memory" in result.stderr, result.stderr
 
 
 # -- example configuration ------------------------------------------------------------
