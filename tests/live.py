@@ -74,6 +74,10 @@ async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=N
     await asyncio.sleep(tail)
     stop.set()
     run.exit_code = await daemon
+    deadline = time.monotonic() + 5     # the monitor's reader may still hold the daemon's last outputs
+    while (sum(1 for m in run.monitor if m.arbitration_id >= 0x090) < len(run.gateway_outputs)
+           and time.monotonic() < deadline):
+        await asyncio.sleep(0.01)
     notifier.stop()
     for b in (ecu, gw, mon):
         b.shutdown()

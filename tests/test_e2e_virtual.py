@@ -43,10 +43,14 @@ async def test_outputs_track_the_truth(lock_run):
 
 
 async def test_output_rates_match_the_icd(lock_run):
-    out = decode_outputs(lock_run.monitor, DB)
+    # rates from the gateway's own stamps (each output is stamped at its tick's deciding frame, or tick + GRACE by
+    # the timer), not from when the monitor happened to receive them: a loaded machine - or the engine's first
+    # call after start-up - may send several ticks at once; that every output reached the independent node is
+    # test_every_output_is_accounted_for
+    out = decode_outputs(lock_run.gateway_outputs, DB)
     c = out["FR"]
 
-    def rate(t):   # frames per second over the run: a loaded machine may send two ticks at once, never fewer
+    def rate(t):   # frames per second over the run
         return (len(t) - 1) / (t[-1] - t[0])
     assert rate(c["t"]) == pytest.approx(100.0, rel=0.03)            # 100 Hz default
     assert rate(c["lock_t"]) == pytest.approx(10.0, rel=0.05)        # every 100 ms
