@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import uuid
 from pathlib import Path
 
 from .inventory import FleetError, LogEntry
@@ -12,8 +13,10 @@ from .store import ResultStore, result_key, safe
 from .tasks import analyze_task, gateway_version, replay_task
 
 
-def _task_key(kind: str, e: LogEntry) -> str:
-    return f"{kind}-{safe(e.vehicle)}-{hashlib.sha1(e.path.encode()).hexdigest()[:12]}"
+def _task_key(kind: str, e: LogEntry, run_token: str) -> str:
+    """Readable on the dashboard, unique per run: two runs on one scheduler (other settings, other users)
+    never share a task."""
+    return f"{kind}-{safe(e.vehicle)}-{Path(e.path).name}-{hashlib.sha1(e.path.encode()).hexdigest()[:8]}-{run_token}"
 
 
 def fleet_analyze(entries, out_dir, scheduler=None, workers=None, wheel_specs=(), dbc=None, map_file=None,
@@ -31,9 +34,11 @@ def fleet_analyze(entries, out_dir, scheduler=None, workers=None, wheel_specs=()
     def key_of(sha, vehicle):
         return result_key(sha, version, cfg)
 
+    token = uuid.uuid4().hex[:8]
+
     def submit(client, e, skip):
         return client.submit(analyze_task, e.path, skip, version, tuple(wheel_specs), dbc, map_file,
-                             key=_task_key("analyze", e), pure=False)
+                             key=_task_key("analyze", e, token), pure=False)
 
     summary = run(entries, store, submit, key_of, scheduler, workers, echo)
     report = write_analysis(out, summary, plots=plots)
@@ -105,9 +110,11 @@ def fleet_replay(entries, out_dir, config, calibration_dir=None, against=None, s
     def key_of(sha, vehicle):
         return result_key(sha, version, _config_hash(config, cals.get(vehicle)))
 
+    token = uuid.uuid4().hex[:8]
+
     def submit(client, e, skip):
         return client.submit(replay_task, e.path, skip, version, config, cals.get(e.vehicle), True,
-                             key=_task_key("replay", e), pure=False)
+                             key=_task_key("replay", e, token), pure=False)
 
     summary = run(entries, store, submit, key_of, scheduler, workers, echo)
     rows = []

@@ -28,7 +28,7 @@ def result_key(sha: str, version: str, config_hash: str | None = None) -> str:
 
 def atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".part")   # never matches *.json
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
