@@ -405,7 +405,13 @@ def test_memory_deny_write_execute_stops_the_jit():
 
 # -- example configuration ------------------------------------------------------------
 
-WHEEL_KEYS = {"sensors", "periods", "ppr", "radius", "estimator", "output-rate"}
+def _schema():
+    """The keys the gateway accepts (gateway.config), so the example cannot fall behind them."""
+    from gateway.config import BUS_KEYS, KEYS
+    return set(BUS_KEYS), set(KEYS)
+
+
+BUS_KEYS, WHEEL_KEYS = _schema()
 
 
 def test_example_toml():
@@ -413,11 +419,12 @@ def test_example_toml():
         config = tomllib.load(f)
     assert set(config) == {"bus", "wheels"}
     bus = config["bus"]
-    assert {"interface", "channel"} <= set(bus) <= {"interface", "channel", "dbc"}
+    assert {"interface", "channel"} <= set(bus) <= BUS_KEYS
     assert bus["interface"] == "socketcan" and isinstance(bus["channel"], str)
     assert set(config["wheels"]) == {"FL", "FR", "RL", "RR"}
+    assert set(config["wheels"]["FL"]) == WHEEL_KEYS     # the documented wheel sets every key
     for name, wheel in config["wheels"].items():
-        assert set(wheel) == WHEEL_KEYS, name
+        assert set(wheel) <= WHEEL_KEYS, name
         assert wheel["sensors"] in ("sincos", "encoder", "sincos+encoder")
         assert isinstance(wheel["periods"], int) and wheel["periods"] >= 1
         assert isinstance(wheel["ppr"], int) and wheel["ppr"] >= 1
@@ -429,9 +436,13 @@ def test_example_toml():
 def test_example_toml_documents_every_key():
     """Every key (commented-out dbc included) has a comment line above it in [bus]/[wheels.FL]."""
     text = EXAMPLE_TOML.read_text()
-    for key in ["interface", "channel", "dbc", *sorted(WHEEL_KEYS)]:
-        m = re.search(rf"^(#[^\n]*\n)(# )?{re.escape(key)} = ", text, re.M)
+    for key in [*sorted(BUS_KEYS), *sorted(WHEEL_KEYS)]:
+        # a comment right above it, or above the group of related keys it belongs to
+        m = re.search(rf"^#[^\n]*\n(?:[a-z-]+ = [^\n]*\n)*(# )?{re.escape(key)} = ", text, re.M)
         assert m, f"{key} has no comment"
+    from gateway.estimators import ESTIMATORS
+    for name in ESTIMATORS:
+        assert f'"{name}"' in text, f"estimator {name} not named in the example"
 
 
 def test_example_toml_accepted_by_gateway_config():
