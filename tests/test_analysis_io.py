@@ -6,7 +6,7 @@ import cantools
 import numpy as np
 import pytest
 
-from gateway.analysis.io import decode_signal, gateway_inputs, read_frames, unwrap_counter
+from gateway.analysis.io import decode_signal, gateway_inputs, read_frames
 from gateway.codec import InputDecoder, EncoderFrame, SinCosFrame, load_dbc
 from gateway.config import build_config
 from gateway.sim import generate_frames, make_scenario, write_log
@@ -38,15 +38,49 @@ BO_ 100 M: 8 X
                 np.testing.assert_allclose(decode_signal(s, data), want, rtol=0, atol=1e-9, err_msg=f"{m.name}.{s.name}")
 
 
-def test_unwrap_counter_follows_arrival_time():
-    t = np.arange(0, 2.0, 0.002)
-    true = 10 + np.arange(len(t)) * 2
-    raw = true % 256
-    np.testing.assert_array_equal(unwrap_counter(raw, t, 256, 1000.0), true)
-    # a 0.5 s silence (250 frames lost) is bridged by the arrival time
-    keep = np.ones(len(t), bool)
-    keep[300:550] = False
-    np.testing.assert_array_equal(unwrap_counter(raw[keep], t[keep], 256, 1000.0), true[keep])
+def test_inputs_keep_the_decoders_rejects_and_resyncs(tmp_path):
+    """A damaged log: a reordered pair, a duplicate and a silence longer than the resync time on SINCOS_FL are
+    taken as the gateway's decoder takes them (rejects counted, the resync opens a new gap-free segment)."""
+    cfg = build_config(None, ("FL",))
+    frames = generate_frames(make_scenario("constant", 2.0), sensors_for(cfg), seed=4)
+    fl = [i for i, m in enumerate(frames) if m.arbitration_id == load_dbc().get_message_by_name("SINCOS_FL").frame_id]
+    gone = {id(frames[i]) for i in fl[400:500]}          # 0.2 s of SINCOS_FL lost: beyond the resync time
+    frames[fl[100]], frames[fl[101]] = frames[fl[101]], frames[fl[100]]
+    frames.insert(fl[300] + 1, frames[fl[300]])
+    frames = [m for m in frames if id(m) not in gone]
+    log = tmp_path / "bad.log"
+    write_log(log, frames)
+    inp = gateway_inputs(read_frames(log))
+    dec = InputDecoder()
+    kept = [r for r in (dec.decode(m) for m in can.LogReader(str(log))) if isinstance(r, SinCosFrame) and r.wheel == "FL"]
+    s = inp.sincos["FL"]
+    np.testing.assert_array_equal(s.frame_index, [r.index for r in kept])
+    assert inp.rejected["duplicate"] == 1 and inp.rejected["reordered"] == 1
+    resync = [k for k, r in enumerate(kept) if r.resync]
+    assert resync and s.segment[2 * resync[0]] == s.segment[2 * resync[0] - 1] + 1
+
+
+def test_foreign_float_signals():
+    """A 32-bit float decodes as cantools does; a double (beyond the engine's 62-bit extraction) is named."""
+    db = cantools.database.load_string('''VERSION ""
+BS_:
+BU_: X
+BO_ 100 M: 8 X
+ SG_ F : 0|32@1- (2,1) [0|0] "" X
+ SG_ G : 39|32@0- (1,0) [0|0] "" X
+BO_ 101 D: 8 X
+ SG_ W : 0|64@1- (1,0) [0|0] "" X
+SIG_VALTYPE_ 100 F : 1;
+SIG_VALTYPE_ 100 G : 1;
+SIG_VALTYPE_ 101 W : 2;
+''', "dbc", strict=False)
+    m = db.get_message_by_name("M")
+    vals = np.random.default_rng(1).normal(0, 1e3, (50, 2)).astype(np.float32)
+    data = np.array([bytearray(m.encode({"F": 2 * float(f) + 1, "G": float(g)})) for f, g in vals], np.uint8)
+    np.testing.assert_allclose(decode_signal(m.get_signal_by_name("F"), data), 2 * vals[:, 0].astype(float) + 1)
+    np.testing.assert_array_equal(decode_signal(m.get_signal_by_name("G"), data), vals[:, 1].astype(float))
+    with pytest.raises(ValueError, match="W"):
+        decode_signal(db.get_message_by_name("D").get_signal_by_name("W"), np.zeros((3, 8), np.uint8))
 
 
 def test_bulk_inputs_equal_the_gateway_decoder(tmp_path):
