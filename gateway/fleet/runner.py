@@ -52,6 +52,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None):
             client.close()
         return
     n = workers or os.cpu_count() or 1
+    logging.getLogger("distributed").setLevel(logging.ERROR)   # its shutdown chatter would bury the summary
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, silence_logs=logging.ERROR)
     client = Client(cluster)
     try:
