@@ -23,6 +23,16 @@ def _structure_verdict(e) -> str:
     return "yes"
 
 
+def headline_metric(e) -> tuple[str, str]:
+    """(metric, unit) that judges this sensor entry: on a motion-limited Sin-Cos log speed_rms is against a
+    one-period reference that cannot follow the motion, so the tone-wheel comparison or the radius leads."""
+    if e.get("fit_mode") == "radius":
+        if "speed_rms_vs_tonewheel" in e["error_before"]:
+            return "speed_rms_vs_tonewheel", "rad/s"
+        return "radius_rms", "V"
+    return "speed_rms", "rad/s"
+
+
 def _f(v, nd=4):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
@@ -150,6 +160,29 @@ def _binned(x, y, nb=72, lo=0.0, hi=2 * np.pi):
         return c, s / cnt
 
 
+def _plain(axx):
+    """No offset on a linear axis (a '+6e1' corner label reads as a misprint); log axes keep theirs."""
+    for which in ("x", "y"):
+        try:
+            axx.ticklabel_format(axis=which, useOffset=False)
+        except AttributeError:      # a log axis has no ScalarFormatter
+            pass
+
+
+def _legend(axx, **kw):
+    """A legend only when something is labelled (matplotlib warns on the console otherwise)."""
+    if axx.get_legend_handles_labels()[0]:
+        axx.legend(**kw)
+
+
+def _series_to_draw(sel, b, a, nominal, calibrated):
+    """(series, colour, label) to draw: with nothing added the calibrated series is the nominal one and would
+    hide it, so only the nominal is drawn and the label says why."""
+    if not sel.active:
+        return ((b, "tab:red", f"{nominal} (nothing added)"),)
+    return ((b, "tab:red", nominal), (a, "tab:blue", calibrated))
+
+
 def plot_sensor(out: Path, w, kind, an, sel):
     plt = _plt()
     final, ft = sel.active, sel.fit_train
@@ -157,16 +190,18 @@ def plot_sensor(out: Path, w, kind, an, sel):
     _, a = an.metrics(final, ft, final, ft, series=True)
     files = []
     name = f"{w}_{kind}_residuals.png"
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), layout="constrained")
     if kind == "sincos":
         panels = [("radius_res", "radius residual [V]", ax[0, 0]), ("angle_res", "angle residual [rad el.]", ax[0, 1])]
         xlab = "electrical angle [rad]"
     else:
-        panels = [("angle_res", "edge-angle residual [rad]", ax[0, 0])]
+        # one residual only: it takes the whole top row instead of leaving an empty panel
+        ax[0, 0].remove()
+        ax[0, 1].remove()
+        panels = [("angle_res", "edge-angle residual [rad]", fig.add_subplot(2, 1, 1))]
         xlab = "tooth (edge count mod N)"
-        ax[0, 1].axis("off")
     for key, lab, axx in panels:
-        for ser, col, lbl in ((b, "tab:red", "nominal model"), (a, "tab:blue", "with selected effects")):
+        for ser, col, lbl in _series_to_draw(sel, b, a, "nominal model", "with selected effects"):
             if len(ser[key]) == 0:
                 continue
             x = ser["angle"] if kind == "sincos" else ser["angle"] * an.ppr / (2 * np.pi)
@@ -176,14 +211,15 @@ def plot_sensor(out: Path, w, kind, an, sel):
                 c, mval = _binned(x, ser[key])
             else:
                 c, mval = _binned(np.floor(x + 0.5) % an.ppr, ser[key], nb=an.ppr, lo=-0.5, hi=an.ppr - 0.5)
-            axx.plot(c, mval, "-" if kind == "sincos" else ".-", color=col, lw=2 if kind == "sincos" else 1,
-                     label=lbl)
+            ok = np.isfinite(mval)       # a bin without samples is skipped, not drawn as a gap in the line
+            axx.plot(c[ok], mval[ok], "-" if kind == "sincos" else ".-", color=col,
+                     lw=2 if kind == "sincos" else 1, label=lbl)
         axx.set_xlabel(xlab)
         axx.set_ylabel(lab)
-        axx.legend(fontsize=8)
+        _legend(axx, fontsize=8)
         axx.grid(alpha=0.3)
     axx = ax[1, 0]
-    for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+    for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
         if len(ser["speed_err"]):
             i = _sub(len(ser["speed_err"]), 4000)
             tt = ser["speed_t"] if "speed_t" in ser else ser["t"]
@@ -191,18 +227,19 @@ def plot_sensor(out: Path, w, kind, an, sel):
                      ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
     axx.set_xlabel("time [s] (held-out blocks)")
     axx.set_ylabel("speed error [rad/s]")
-    axx.legend(fontsize=8, markerscale=6)
+    _legend(axx, fontsize=8, markerscale=6)
     axx.grid(alpha=0.3)
     axx = ax[1, 1]
-    for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+    for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
         if len(ser["speed_err"]) and len(ser["speed"]) == len(ser["speed_err"]):
             i = _sub(len(ser["speed_err"]), 3000)
             axx.plot(ser["speed"][i], ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
     axx.set_xlabel("reference speed [rad/s]")
     axx.set_ylabel("speed error [rad/s]")
     axx.grid(alpha=0.3)
+    for axx in fig.axes:
+        _plain(axx)
     fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residuals on held-out time")
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.08, top=0.92, wspace=0.25, hspace=0.3)
     fig.savefig(out / name, dpi=90)
     plt.close(fig)
     files.append(name)
@@ -210,31 +247,35 @@ def plot_sensor(out: Path, w, kind, an, sel):
     name = f"{w}_{kind}_spectrum.png"
     max_o = 8.0 if kind == "sincos" else float(min(an.ppr // 2, 24))
     orders = np.arange(0.25, max_o + 1e-9, 0.25)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
     keys = ["radius_res", "angle_res"] if kind == "sincos" else ["angle_res"]
     for key, axx in zip(keys, ax):
-        for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+        for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
             if len(ser[key]) > 10:
                 axx.semilogy(orders, np.maximum(order_spectrum(ser["angle_u"], ser[key], orders), 1e-9), "o-",
                              ms=3, color=col, label=lbl)
         axx.set_xlabel(("electrical" if kind == "sincos" else "mechanical") + " order")
         axx.set_ylabel(f"amplitude of {key.replace('_res', '')} residual")
         axx.grid(alpha=0.3, which="both")
-        axx.legend(fontsize=8)
+        _legend(axx, fontsize=8)
     if kind != "sincos":
         axx = ax[1]
-        for ser, col, lbl in ((b, "tab:red", "nominal"), (a, "tab:blue", "calibrated")):
+        for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
             e = ser["speed_err"]
             if len(e) > 64:
                 from scipy.signal import welch
                 f, p = welch(e - e.mean(), fs=100.0, nperseg=min(512, len(e) // 2))
                 axx.semilogy(f, np.maximum(p, 1e-12), color=col, label=lbl)
+        if not axx.lines:        # say why the panel is empty rather than leave it blank
+            axx.text(0.5, 0.5, f"too few held-out speed errors for a spectrum ({len(b['speed_err'])} < 65)",
+                     ha="center", va="center", transform=axx.transAxes)
         axx.set_xlabel("frequency [Hz]")
         axx.set_ylabel("speed error PSD [(rad/s)^2/Hz]")
         axx.grid(alpha=0.3, which="both")
-        axx.legend(fontsize=8)
+        _legend(axx, fontsize=8)
+    for axx in fig.axes:
+        _plain(axx)
     fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residual spectrum in the angle domain (held-out)")
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.14, top=0.88, wspace=0.25)
     fig.savefig(out / name, dpi=90)
     plt.close(fig)
     files.append(name)
@@ -248,30 +289,31 @@ def plot_vehicle(out: Path, va, vsel):
     files = []
     name = f"{va.kind}_residuals.png"
     n = len(va.wheels)
-    fig, ax = plt.subplots(n, 1, figsize=(11, 2.0 * n + 1), sharex=True, squeeze=False)
+    fig, ax = plt.subplots(n, 1, figsize=(11, 2.0 * n + 1), sharex=True, squeeze=False, layout="constrained")
     t0 = va.data.t[0]
     for j, w in enumerate(va.wheels):
         axx = ax[j, 0]
-        for s, col, lbl in ((sb, "tab:red", "all wheels at vehicle speed"), (sa, "tab:blue", "with selected effects")):
+        for s, col, lbl in _series_to_draw(vsel, sb, sa, "all wheels at vehicle speed", "with selected effects"):
             m = s["wheel"] == j
             i = np.flatnonzero(m)[_sub(int(m.sum()), 4000)]
             axx.plot(s["t"][i] - t0, s["res"][i], ".", ms=1.5, color=col, label=lbl)
         axx.set_ylabel(f"{w} v_w - V [m/s]")
         axx.grid(alpha=0.3)
-    ax[0, 0].legend(fontsize=8, markerscale=6)
+    _legend(ax[0, 0], fontsize=8, markerscale=6)
     ax[-1, 0].set_xlabel("time [s] (held-out blocks)")
     fig.suptitle(f"wheel speed minus {va.ref_name}")
-    fig.subplots_adjust(left=0.1, right=0.98, bottom=0.08, top=0.93, hspace=0.15)
+    for axx in fig.axes:
+        _plain(axx)
     fig.savefig(out / name, dpi=90)
     plt.close(fig)
     files.append(name)
     name = f"{va.kind}_dependence.png"
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), layout="constrained")
     regs = [("V", "speed [m/s]"), ("ax", "longitudinal accel [m/s^2]")]
     if sb["yaw"] is not None:
         regs.append(("yaw", "yaw rate [rad/s]"))
     for (key, lab), axx in zip(regs, ax):
-        for s, col, lbl in ((sb, "tab:red", "nominal"), (sa, "tab:blue", "with effects")):
+        for s, col, lbl in _series_to_draw(vsel, sb, sa, "nominal", "with effects"):
             if key == "yaw" and len(va.wheels) > 1:
                 # right minus left at each instant: the cornering signature
                 nt = len(va.time_idx)
@@ -295,10 +337,12 @@ def plot_vehicle(out: Path, va, vsel):
                 axx.set_ylabel("v_w - V [m/s]")
         axx.set_xlabel(lab)
         axx.grid(alpha=0.3)
-        axx.legend(fontsize=8, markerscale=6)
+        _legend(axx, fontsize=8, markerscale=6)
     for axx in ax[len(regs):]:
-        axx.axis("off")
-    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.14, top=0.95, wspace=0.3)
+        axx.remove()        # no yaw rate in the log: no empty panel
+    fig.suptitle(f"wheel speed minus {va.ref_name} against speed, acceleration and yaw rate (held-out)")
+    for axx in fig.axes:
+        _plain(axx)
     fig.savefig(out / name, dpi=90)
     plt.close(fig)
     files.append(name)
@@ -386,6 +430,11 @@ def _foreign_checklist(result):
 def _vehicle_checks(v):
     """The vehicle analysis' judgement of its inputs: bandwidth, reference, signs/scales, implausible fits."""
     L = []
+    g = v.get("gross_slip") or {}
+    if g.get("excluded_s"):
+        L.append(f"* **Not rolling**: {g['excluded_s']:.2f} s where {', '.join(g['wheels'])} differed from V by more "
+                 f"than {g['threshold']:.0%} (locked, sliding or spinning) were left out of every fit here, "
+                 "rolling radius included: such a span says nothing about the tyre.")
     band = v.get("band") or {}
     if band.get("applied"):
         L.append(f"* **Bandwidth**: every signal (wheels, reference, yaw rate, accelerations) was low-passed "
@@ -469,16 +518,25 @@ def write_markdown(out: Path, result, plots_by_key, specs):
     L.append("")
     L.append("## Summary")
     L.append("")
-    L.append("| wheel | sensor | effects added | speed_rms before | after | unexplained structure? |")
-    L.append("|---|---|---|---|---|---|")
+    L.append("| wheel | sensor | effects added | metric (held-out) | before | after | unexplained structure? |")
+    L.append("|---|---|---|---|---|---|---|")
+    limited = []
     for w, sensors in result["wheels"].items():
         for s, e in sensors.items():
             names = ", ".join(x["name"] for x in e["effects"]) or "none"
-            unit = "rad/s"
-            L.append(f"| {w} | {s} | {names} | {_f(e['error_before'].get('speed_rms'))} {unit} | "
-                     f"{_f(e['error_after'].get('speed_rms'))} {unit} | "
+            key, unit = headline_metric(e)
+            if key != "speed_rms":
+                limited.append(f"{w} {s}")
+            L.append(f"| {w} | {s} | {names} | `{key}` | {_f(e['error_before'].get(key))} {unit} | "
+                     f"{_f(e['error_after'].get(key))} {unit} | "
                      f"{_structure_verdict(e)} |")
     L.append("")
+    if limited:
+        L.append(f"Motion-limited ({', '.join(limited)}): the wheel's motion (ABS cycling) changes faster than the "
+                 "one-period reference follows, so `speed_rms` against it measures that motion, not the sensor; "
+                 "these rows show the metric that applies (`speed_rms_vs_tonewheel`: the gateway's estimator "
+                 "against the tone wheel's edges, or `radius_rms`). See \"How it was fitted\" below.")
+        L.append("")
     for kind, v in (result.get("vehicle") or {}).items():
         L.append(f"{SENSOR_TITLE[kind]} (V = {v['reference']}): "
                  + (", ".join(f"`{e['name']}` ({e['summary']})" for e in v["effects"]) or "nothing added") + ".")

@@ -25,6 +25,7 @@ from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
 from .pair import relative_delay
 from .drift import fit_drift, remove_from_structure as remove_drift
+from .report import headline_metric
 from .revolution import fit_revolution, remove_from_structure
 from .structure import common_residual, describe, describe_common, sensor_structure, vehicle_structure
 from .selection import MIN_GAIN
@@ -381,8 +382,9 @@ def _vehicle_entry(va, sel):
 
 
 def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, blocks=None, plots=True,
-            log=None) -> dict:
-    """Analyse ``input_log``; write the report into ``report_dir``; return the report dict."""
+            log=None, detail=None) -> dict:
+    """Analyse ``input_log``; write the report into ``report_dir``; return the report dict. ``log`` gets the
+    progress lines, ``detail`` every candidate of every selection round (``analyze -v``)."""
     t_start = time.monotonic()
     say = log or (lambda *_: None)
     frames = read_frames(input_log)
@@ -456,7 +458,7 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                         say(f"{w} encoder: motion-limited log, teeth measured against the Sin-Cos motion"
                             f" (shifted by the sensors' relative delay {lag * 1e3:+.2f} ms)")
                 say(f"{w} {kind}: selecting effects")
-                analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=say)
+                analyses[(w, kind)], selections[(w, kind)] = an, select(an, effects_for(kind), log=detail)
             vetoed = []
             if (w, "sincos") in analyses and (w, "encoder") in analyses:
                 vetoed = _veto_true_motion(analyses[(w, "sincos")], selections[(w, "sincos")],
@@ -464,7 +466,7 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
             entries = {}
             for kind in ("sincos", "encoder"):
                 if (w, kind) in analyses:
-                    entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)], say)
+                    entries[kind] = _entry(analyses[(w, kind)], selections[(w, kind)], detail)
             common = None
             if len(entries) == 2:
                 enc_an, enc_sel = analyses[(w, "encoder")], selections[(w, "encoder")]
@@ -508,8 +510,9 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                         "true wheel motion, not a sensor error. " + entry["unexplained"])
                 result["wheels"].setdefault(w, {})[kind] = entry
                 sensor_ctx[(w, kind)] = (an, sel, spectra)
-                say(f"{w} {kind}: {[e['name'] for e in entry['effects']] or 'nothing added'}; speed_rms "
-                    f"{entry['error_before']['speed_rms']:.4g} -> {entry['error_after']['speed_rms']:.4g} rad/s")
+                key, unit = headline_metric(entry)
+                say(f"{w} {kind}: {[e['name'] for e in entry['effects']] or 'nothing added'}; {key} "
+                    f"{entry['error_before'][key]:.4g} -> {entry['error_after'][key]:.4g} {unit}")
             if (w, "sincos") in analyses and (w, "encoder") in analyses:
                 bs = _between_sensors(analyses[(w, "sincos")], selections[(w, "sincos")],
                                       analyses[(w, "encoder")], selections[(w, "encoder")], edges)
@@ -539,10 +542,11 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                 say(f"{va.kind}: not enough moving time for a train/held-out split")
                 continue
             say(f"{va.kind}: selecting effects (V = {va.ref_name})")
-            vsel = select(va, effects_for("vehicle"), log=say)
+            vsel = select(va, effects_for("vehicle"), log=detail)
             per_wheel, shared, vspectra = _vehicle_entry(va, vsel)
             shared["band"] = _jsonable(va.band)
             shared["input_checks"] = _jsonable(va.input_checks)
+            shared["gross_slip"] = _jsonable(va.gross_slip)
             if va.ref_check is not None:
                 shared["reference_check"] = _jsonable(va.ref_check)
             for w, e in per_wheel.items():

@@ -62,6 +62,9 @@ RATE_HZ = 10.0       # decimated rate of the vehicle analysis
 MIN_SAMPLES = 400    # a short log is decimated less
 
 
+GROSS_SLIP = 0.25   # |wheel speed / V - 1| beyond any rolling tyre (radius +-8 %, linear slip): not rolling
+
+
 def _lowpass_runs(x, fs, fc):
     """Zero-phase low-pass of the finite runs of ``x`` (NaN gaps kept; runs too short to filter -> NaN)."""
     out = np.full(len(x), np.nan)
@@ -242,6 +245,15 @@ class VehicleAnalysis:
             valid &= np.isfinite(data.yaw)
         if data.ax is not None:
             valid &= np.isfinite(data.ax)
+        # a locked, sliding or spinning wheel is not rolling: its span would be fitted as a radius or slip
+        # coefficient (a locked FL read as radius -49 %), so instants where any wheel is that far off are left out
+        with np.errstate(invalid="ignore", divide="ignore"):
+            off = (np.abs(W / Vf[:, None] - 1.0) > GROSS_SLIP) & valid[:, None]
+        gross = off.any(axis=1)
+        dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+        self.gross_slip = {"excluded_s": float(gross.sum() * dt), "threshold": GROSS_SLIP,
+                           "wheels": [w for j, w in enumerate(self.wheels) if off[:, j].any()]}
+        valid &= ~gross
         self.input_checks = self._input_checks(t, Vf, dV, valid)
         self.ax_source = "accel_long" if data.ax is not None else "d(speed)/dt"
         if any(c["input"] == "accel_long" and not c["ok"] for c in self.input_checks):

@@ -18,7 +18,8 @@ from .common import UserError, check_dbc, dbc_option, make_config, wheel_option
 @click.option("--blocks", type=click.IntRange(2, 64), help="Number of alternating train/held-out blocks (default: 4..8 by length).")
 @click.option("--no-plots", is_flag=True, help="Skip the PNG plots (faster).")
 @click.option("-q", "--quiet", is_flag=True, help="Only the summary line.")
-def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quiet):
+@click.option("-v", "--verbose", is_flag=True, help="Also every candidate of every selection round (on stderr).")
+def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quiet, verbose):
     """Analyse INPUT_LOG (any python-can format): fit the nominal model, find the effects that explain its
     residual (validated on held-out time), and write the report and a calibration."""
     if wheels:
@@ -29,9 +30,10 @@ def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quie
     from ..analysis.mapping import MapError
     from ..config import ConfigError
     say = None if quiet else (lambda m: click.echo(m, err=True))
+    detail = say if verbose else None
     try:
         res = analyze(input_log, report_dir, dbc=dbc, wheel_specs=wheels, map_file=map_file, blocks=blocks,
-                      plots=not no_plots, log=say)
+                      plots=not no_plots, log=say, detail=detail)
     except (MapError, ConfigError) as exc:
         raise UserError(str(exc)) from None
     except Exception as exc:
@@ -43,11 +45,13 @@ def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quie
         if isinstance(exc, OSError):
             raise click.ClickException(str(exc)) from None
         raise
+    from ..analysis.report import headline_metric
     for w, sensors in res["wheels"].items():
         for s, e in sensors.items():
             names = ", ".join(x["name"] for x in e["effects"]) or "nothing added"
-            click.echo(f"{w} {s}: {names}; speed_rms {e['error_before']['speed_rms']:.4g} -> "
-                       f"{e['error_after']['speed_rms']:.4g} rad/s (held-out)")
+            key, unit = headline_metric(e)      # motion-limited: the metric that applies, not speed_rms
+            click.echo(f"{w} {s}: {names}; {key} {e['error_before'][key]:.4g} -> "
+                       f"{e['error_after'][key]:.4g} {unit} (held-out)")
     click.echo(f"report -> {report_dir}/report.md ({res['elapsed_s']:.1f} s)")
 
 

@@ -31,6 +31,8 @@ def command(input_log, output_log, dbc, wheels, config_file, calibration, stats,
     cfg = make_config(config_file, wheels, dbc=dbc, calibration=calibration)
     cal = load_calibration_file(cfg.calibration) if cfg.calibration else None
     announce_wheels(cfg)
+    if cal is not None:
+        click.echo(_calibration_use(cal, cfg.wheels, cfg.calibration), err=True)
     from ..offline.frames import LogFormatError
     from ..replay import replay_log
     info: dict = {}
@@ -50,3 +52,25 @@ def command(input_log, output_log, dbc, wheels, config_file, calibration, stats,
         replay = {k: info[k] for k in ("path", "chunk", "frames", "outputs", "stages") if k in info}
         with open(stats, "w") as fh:
             json.dump({**counters, "replay": replay}, fh, indent=2)
+
+
+def _calibration_use(cal, wheels, path) -> str:
+    """One line: which calibration entries this replay applies and which it reads but does not use."""
+    import tomllib
+    applied, ignored = [], []
+    for w, c in cal.items():
+        if w not in wheels:
+            ignored.append(f"{w} (wheel not run)")
+            continue
+        if c.sincos is not None and (not c.sincos.identity or c.sincos.clock_ppm):
+            applied.append(f"{w} sincos")
+        if c.encoder is not None and not c.encoder.identity:
+            applied.append(f"{w} encoder")
+        if c.sensor_lag_s:
+            applied.append(f"{w} sensor_lag_s")
+        if c.radius_scale != 1.0:
+            ignored.append(f"{w} radius_scale")
+    with open(path, "rb") as fh:
+        ignored += [f"vehicle.{k}" for k in tomllib.load(fh).get("vehicle", {})]
+    return (f"calibration {path}: applied {', '.join(applied) or 'nothing'}; ignored (informational) "
+            f"{', '.join(ignored) or 'nothing'}")
