@@ -109,6 +109,11 @@ def test_plots_warn_nothing_and_hide_nothing(tmp_path, monkeypatch):
                 y = np.asarray(line.get_ydata(), float)
                 if line.get_linestyle() in ("-", "--") and len(y) > 1:
                     assert np.isfinite(y).all()        # no gaps in a drawn line
+        # no panel drawn over another
+        boxes = [ax.get_window_extent() for ax in fig.axes]
+        for i, a in enumerate(boxes):
+            for b in boxes[i + 1:]:
+                assert min(a.x1, b.x1) - max(a.x0, b.x0) <= 1 or min(a.y1, b.y1) - max(a.y0, b.y0) <= 1, title
         # no label outside the figure
         r = fig.canvas.get_renderer()
         W, H = fig.bbox.width, fig.bbox.height

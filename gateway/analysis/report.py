@@ -190,15 +190,15 @@ def plot_sensor(out: Path, w, kind, an, sel):
     _, a = an.metrics(final, ft, final, ft, series=True)
     files = []
     name = f"{w}_{kind}_residuals.png"
-    fig, ax = plt.subplots(2, 2, figsize=(11, 7), layout="constrained")
     if kind == "sincos":
-        panels = [("radius_res", "radius residual [V]", ax[0, 0]), ("angle_res", "angle residual [rad el.]", ax[0, 1])]
+        fig, ax = plt.subplot_mosaic([["radius", "angle"], ["time", "speed"]], figsize=(11, 7), layout="constrained")
+        panels = [("radius_res", "radius residual [V]", ax["radius"]),
+                  ("angle_res", "angle residual [rad el.]", ax["angle"])]
         xlab = "electrical angle [rad]"
     else:
         # one residual only: it takes the whole top row instead of leaving an empty panel
-        ax[0, 0].remove()
-        ax[0, 1].remove()
-        panels = [("angle_res", "edge-angle residual [rad]", fig.add_subplot(2, 1, 1))]
+        fig, ax = plt.subplot_mosaic([["angle", "angle"], ["time", "speed"]], figsize=(11, 7), layout="constrained")
+        panels = [("angle_res", "edge-angle residual [rad]", ax["angle"])]
         xlab = "tooth (edge count mod N)"
     for key, lab, axx in panels:
         for ser, col, lbl in _series_to_draw(sel, b, a, "nominal model", "with selected effects"):
@@ -218,18 +218,20 @@ def plot_sensor(out: Path, w, kind, an, sel):
         axx.set_ylabel(lab)
         _legend(axx, fontsize=8)
         axx.grid(alpha=0.3)
-    axx = ax[1, 0]
+    axx = ax["time"]
+    timed = True
     for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
         if len(ser["speed_err"]):
             i = _sub(len(ser["speed_err"]), 4000)
             tt = ser["speed_t"] if "speed_t" in ser else ser["t"]
-            axx.plot(tt[i] - an.t_bus[0] if len(tt) == len(ser["speed_err"]) else i,
-                     ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
-    axx.set_xlabel("time [s] (held-out blocks)")
+            timed = len(tt) == len(ser["speed_err"])
+            axx.plot(tt[i] - an.t_bus[0] if timed else i, ser["speed_err"][i], ".", ms=1.5, color=col, label=lbl)
+    # without the estimates' times the axis is their index, and says so
+    axx.set_xlabel("time [s] (held-out blocks)" if timed else "held-out speed estimate (index)")
     axx.set_ylabel("speed error [rad/s]")
     _legend(axx, fontsize=8, markerscale=6)
     axx.grid(alpha=0.3)
-    axx = ax[1, 1]
+    axx = ax["speed"]
     for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
         if len(ser["speed_err"]) and len(ser["speed"]) == len(ser["speed_err"]):
             i = _sub(len(ser["speed_err"]), 3000)
