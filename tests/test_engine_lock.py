@@ -67,3 +67,21 @@ def test_no_false_lock_on_rolling_encoder_only_wheels():
         assert not np.asarray(out[w]["locked"]).any(), w
         q = np.asarray(out[w]["quality"])[np.asarray(out[w]["t"]) > 0.2]
         assert (q == 0).all(), (w, np.unique(q, return_counts=True))   # steady wheels are valid, not degraded
+
+
+def test_a_lock_repeat_says_slip_not_available_when_the_speed_is_not():
+    """When the sensors fall silent the speed goes out as not available; the 10 Hz WHEEL_LOCK repeat must not
+    keep sending the last slip as if it were still measured (a short demo once ended with nan speeds and
+    slip 0)."""
+    cfg = build_config(None, ("FL", "FR", "RL", "RR"))
+    sc = make_scenario("constant", 1.0, speed=60.0)
+    frames = generate_frames(sc, sensors_for(cfg), seed=2)
+    core = GatewayCore(cfg)
+    out = core.on_table(FrameTable.from_messages(frames)) + core.on_time(frames[-1].timestamp + 0.5)
+    o = decode_outputs(out)["FL"]
+    t_stop = frames[-1].timestamp
+    late = np.asarray(o["lock_t"]) > t_stop + 0.1
+    assert late.any()
+    assert np.isnan(np.asarray(o["slip"], float)[late]).all()
+    early = (np.asarray(o["lock_t"]) > 0.3) & (np.asarray(o["lock_t"]) < t_stop - 0.05)
+    assert np.isfinite(np.asarray(o["slip"], float)[early]).all()     # while measured, it is sent

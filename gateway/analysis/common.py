@@ -56,7 +56,11 @@ def angle_knots(t: np.ndarray, angle: np.ndarray, period: float, min_dt: float, 
                 min_points: int = 6) -> np.ndarray:
     """Interior knot times at every ``period`` of angle travelled (either direction), thinned/filled in time."""
     travel = np.concatenate(([0.0], np.cumsum(np.abs(np.diff(angle)))))
-    n_per = int(travel[-1] // period)
+    n_per = int(travel[-1] // period) if np.isfinite(travel[-1]) else 0
+    if n_per > len(t):
+        # more periods than samples is no motion but a jump of the angle (a glitch, a counter resync): knots
+        # every max_dt instead of one per period (a 602 M-element target array once hung a fleet run)
+        n_per = 0
     cand = []
     if n_per >= 1:
         targets = period * np.arange(1, n_per + 1)

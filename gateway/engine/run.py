@@ -172,10 +172,13 @@ def _put(out_ts, out_id, n, stamp, arb_id):
 
 
 @njit
-def _lock_frame(gi, wf, wi, etab, es, w, t_state, stamp, out_ts, out_id, out_data, n):
+def _lock_frame(gi, wf, wi, last_out, etab, es, w, t_state, stamp, periodic, out_ts, out_id, out_data, n):
     gi[GI_SENT + 2] += 1
-    aid = E.encode_lock(etab, es, w, wi[w, W.WI_LOCKED] == 1, wf[w, W.WF_SLIP],
-                        W.locked_time_ms(wf[w], wi[w], t_state), out_data[n])
+    slip = wf[w, W.WF_SLIP]
+    if periodic and not (last_out[w, W.O_QUALITY] <= W.QUALITY_DEGRADED):
+        slip = np.nan   # the repeat of a wheel whose speed is not available now (stale, lost): nor is its slip
+    aid = E.encode_lock(etab, es, w, wi[w, W.WI_LOCKED] == 1, slip, W.locked_time_ms(wf[w], wi[w], t_state),
+                        out_data[n])
     return _put(out_ts, out_id, n, stamp, aid)
 
 
@@ -299,7 +302,7 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limi
         if best_kind == K_SPEED:
             n = _speed_frames(gi, wf, wi, last_out, etab, es, best_w, T, stamp, out_ts, out_id, out_data, n)
         elif best_kind == K_LOCK:
-            n = _lock_frame(gi, wf, wi, etab, es, best_w, T, stamp, out_ts, out_id, out_data, n)
+            n = _lock_frame(gi, wf, wi, last_out, etab, es, best_w, T, stamp, True, out_ts, out_id, out_data, n)
         elif best_kind == K_DIAG:
             n = _diag_frame(gi, wf, wi, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id, out_data, n)
         else:
@@ -415,6 +418,6 @@ def on_frame(gf, gi, wf, wi, last_out, rates, est_f, est_i, est_off,
             ref = reference_speed(gf, gi, wf, wi, t, w, o)
             if W.update_lock(wf[w], wi[w], t, ref, o):
                 _event(gi, events, t, EV_LOCK, w, wi[w, W.WI_LOCKED])
-                n_out = _lock_frame(gi, wf, wi, etab, es, w, t, t, out_ts, out_id, out_data, n_out)
+                n_out = _lock_frame(gi, wf, wi, last_out, etab, es, w, t, t, False, out_ts, out_id, out_data, n_out)
     return due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, t, -1.0,
                out_ts, out_id, out_data, n_out)

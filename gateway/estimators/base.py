@@ -38,6 +38,22 @@ class Estimate:
     stale: bool = False
 
 
+class KernelState:
+    """The state arrays of an estimator whose arithmetic is its module's njit kernel (docs/engine.md):
+    subclasses set ``kind`` (kinds.py) and ``_reset_kernel`` and adopt the (f, i) of ``build_<kind>``."""
+
+    kind: int = 0
+    _reset_kernel = None      # staticmethod(reset_<kind>)
+
+    def _adopt(self, f: np.ndarray, i: np.ndarray) -> None:
+        from .kinds import EST_SIZE
+        self._f, self._i = f, i
+        self._out = np.empty(EST_SIZE)
+
+    def reset(self) -> None:
+        self._reset_kernel(self._f, self._i)
+
+
 class SinCosEstimator(ABC):
     """Streaming estimator fed with Sin-Cos ADC samples at a fixed sample rate."""
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..engine._jit import njit_noalloc
-from .base import Estimate, SinCosEstimator
+from .base import Estimate, KernelState, SinCosEstimator
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T
 
 
@@ -27,21 +27,12 @@ def ring_put(f, at, w, k, value):
     f[at + k + w] = value
 
 
-class KernelSinCos(SinCosEstimator):
+class KernelSinCos(KernelState, SinCosEstimator):
     """Subclasses set ``kind`` (kinds.py) and the three kernels, and fill ``self._f``, ``self._i`` in
     ``__init__`` from their module's ``build_<kind>``."""
 
-    kind: int = 0
     _push_kernel = None       # staticmethod(push_<kind>)
     _estimate_kernel = None   # staticmethod(estimate_<kind>)
-    _reset_kernel = None      # staticmethod(reset_<kind>)
-
-    def _adopt(self, f: np.ndarray, i: np.ndarray) -> None:
-        self._f, self._i = f, i
-        self._out = np.empty(EST_SIZE)
-
-    def reset(self) -> None:
-        self._reset_kernel(self._f, self._i)
 
     def push(self, t: float, sin: float, cos: float) -> None:
         # floats here: one compiled signature, whatever numeric types the caller holds

@@ -57,7 +57,7 @@ import math
 import numba
 import numpy as np
 
-from .base import EncoderEstimator, Estimate
+from .base import EncoderEstimator, Estimate, KernelState
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T, K_DLMT, K_M, K_MT, K_T
 
 FRAME_PERIOD = 0.005   # s, ENC frame period of the ICD
@@ -107,23 +107,14 @@ def _fresh(f, i, out, have, last, t, speed, accel):
     return _emit(out, t, speed, accel, False)
 
 
-class KernelEncoder(EncoderEstimator):
+class KernelEncoder(KernelState, EncoderEstimator):
     """An encoder estimator whose arithmetic is its module's njit kernel (docs/engine.md).
 
     Subclasses set ``kind`` (kinds.py), ``_update_kernel`` and ``_reset_kernel`` and adopt the arrays of
     their module's ``build_<kind>``; ``update`` calls the kernel, ``batch`` the njit driver loop
     ``dispatch_encoder.encoder_batch`` over the same kernel."""
 
-    kind: int = 0
     _update_kernel = None     # staticmethod(update_<kind>)
-    _reset_kernel = None      # staticmethod(reset_<kind>)
-
-    def _adopt(self, f: np.ndarray, i: np.ndarray) -> None:
-        self._f, self._i = f, i
-        self._out = np.empty(EST_SIZE)
-
-    def reset(self) -> None:
-        self._reset_kernel(self._f, self._i)
 
     def update(self, edge_count: int, last_edge_time: float, frame_time: float) -> Estimate | None:
         # int/float here: one compiled signature, whatever numeric types the caller holds
