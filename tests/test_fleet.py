@@ -6,7 +6,6 @@ by 10 mV a day, V02's front-right tone wheel loses a tooth from day 4, V03 has o
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import os
 import re
@@ -227,14 +226,7 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     assert third.returncode == 0 and f"0 done now, {n} earlier" in third.stdout
 
 
-HAVE_MF4 = importlib.util.find_spec("asammdf") is not None
-FORMATS = [".log", ".blf", ".asc"] + ([".mf4"] if HAVE_MF4 else [])
-
-
-@pytest.mark.skipif(HAVE_MF4, reason=".mf4 is in the end-to-end format test")
-def test_mf4_needs_asammdf():
-    pytest.skip("asammdf is not installed: python-can cannot read or write .mf4 without it, so .mf4 logs are "
-                "not tested end to end")
+FORMATS = [".log", ".blf", ".asc", ".mf4"]   # .mf4 through python-can's mf4 extra, a dependency
 
 
 def test_every_log_format_end_to_end_on_the_embedded_local_cluster(tmp_path):

@@ -99,6 +99,11 @@ async def test_soak_full_load_with_random_faults():
     await asyncio.sleep(0.2)
     stop.set()
     assert await daemon == 0
+    # the daemon's last batch may still be on its way to the monitor's listener: let it arrive
+    sent = sum(core.counters()["sent"].values())
+    deadline = time.monotonic() + 5
+    while n_out[0] < sent and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
     notifier.stop()
     for b in (ecu, gw, mon):
         b.shutdown()

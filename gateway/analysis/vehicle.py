@@ -247,8 +247,22 @@ class VehicleAnalysis:
             valid &= np.isfinite(data.ax)
         # a locked, sliding or spinning wheel is not rolling: its span would be fitted as a radius or slip
         # coefficient (a locked FL read as radius -49 %), so instants where any wheel is that far off are left out
+        # judged against the other wheels (their median) where there are three or more: a wheel speed in the
+        # wrong unit moves every wheel alike and must reach the plausibility check, not vanish from the fit
         with np.errstate(invalid="ignore", divide="ignore"):
-            off = (np.abs(W / Vf[:, None] - 1.0) > GROSS_SLIP) & valid[:, None]
+            base = np.nanmedian(W, axis=1) if W.shape[1] >= 3 else Vf
+            off = (np.abs(W / base[:, None] - 1.0) > GROSS_SLIP) & valid[:, None]
+        # a wheel off by a steady ratio for most of the moving time is not slipping but scaled (a unit, a wrong
+        # radius): keep it, so that the plausibility check names the cause instead of the fit losing its data;
+        # a locked wheel's ratio is not steady (it falls to 0)
+        n_valid = max(1, int(valid.sum()))
+        for j in range(W.shape[1]):
+            if off[:, j].sum() > 0.5 * n_valid:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    ratio = (W[:, j] / base)[off[:, j]]
+                ratio = ratio[np.isfinite(ratio)]
+                if len(ratio) and abs(np.mean(ratio)) > 0.1 and np.std(ratio) < 0.05 * abs(np.mean(ratio)):
+                    off[:, j] = False
         gross = off.any(axis=1)
         dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
         self.gross_slip = {"excluded_s": float(gross.sum() * dt), "threshold": GROSS_SLIP,
