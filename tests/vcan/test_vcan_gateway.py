@@ -246,8 +246,8 @@ def test_canplayer_injection_gives_the_same_estimates_as_replay(rig, tmp_path, r
         for m in inputs:
             w.on_message_received(m)
     out = tmp_path / "replayed.log"
-    # --streaming: the reference path (the numpy fast path segfaulted once under the VM's emulated CPU)
-    subprocess.run([CLI, "replay", str(received), "--out", str(out), "--streaming", *WHEEL_ARGS], check=True,
+    # the replay runs the daemon's own engine (any --chunk gives the same outputs)
+    subprocess.run([CLI, "replay", str(received), "--out", str(out), *WHEEL_ARGS], check=True,
                    timeout=600)
     lo, hi = inputs[0].timestamp + 0.3, inputs[-1].timestamp   # past the live gateway's previous phase
     status = ID["GATEWAY_STATUS"]
