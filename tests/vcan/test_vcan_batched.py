@@ -30,7 +30,7 @@ def test_batched_reader_equals_python_can_recv(can_bus):
         sent.append(m)
         tx.send(m)
     tx.send(can.Message(arbitration_id=0x555, data=b"x"))                    # outside the filter: dropped
-    tx.send(can.Message(arbitration_id=0x081, is_remote_frame=True, dlc=8))   # remote: delivered, flagged
+    tx.send(can.Message(arbitration_id=0x081, is_remote_frame=True, dlc=8, is_extended_id=False))   # remote: delivered
     # an error frame (CAN_ERR_FLAG), as a controller reports one: delivered by python-can's error mask
     tx.socket.send(struct.pack("=IB3x8s", 0x20000000 | 0x004, 8, bytes(8)))
     want = []
