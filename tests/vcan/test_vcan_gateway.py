@@ -183,10 +183,13 @@ def test_ecus_gateway_logger_in_separate_processes(rig, vcan_report):
     rec_keys = [(m.arbitration_id, bytes(m.data)) for m in rec_out]
     dump_out = [m for m in everything if m.arbitration_id >= 0x090]
     dump_keys = [(m.arbitration_id, bytes(m.data)) for m in dump_out]
-    # where the record's first outputs are in the logger's (idle outputs repeat with the rolling counter,
-    # so the first match sent no earlier than the record's stamp, which is never after the send)
-    starts = [j for j in range(len(dump_keys) - 16) if dump_out[j].timestamp >= rec_out[0].timestamp - 0.01
-              and dump_keys[j:j + 16] == rec_keys[:16]]
+    # where the record's first outputs are in the logger's: outputs repeat with their 4-bit rolling counters,
+    # so the window matched must span a GATEWAY_STATUS frame (1 Hz, its Uptime differs every second) to be
+    # unique - a 16-frame window once matched one period early on the emulated rig, where the batched daemon
+    # sends up to a drain after the stamp it records
+    win = min(len(rec_keys), 1200)
+    starts = [j for j in range(len(dump_keys) - win + 1) if dump_out[j].timestamp >= rec_out[0].timestamp - 0.01
+              and dump_keys[j:j + win] == rec_keys[:win]]
     vcan_report(f"outputs: gateway record {len(rec_out)}, candump {len(dump_keys)} in all; kernel backlog "
                 f"drops {kernel_dropped}")
     assert starts, "the gateway's first outputs of the phase are not in the independent logger's recording"
