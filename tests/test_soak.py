@@ -92,6 +92,10 @@ async def test_soak_full_load_with_random_faults():
     sender.start()
     while sender.is_alive():
         await asyncio.sleep(1.0)
+        # python-can's virtual bus queues every frame on every other handle of the channel: the ECUs' handle
+        # is never read, so the gateway's outputs (~900/s) would pile up there and read as a leak
+        while ecu.recv(timeout=0) is not None:
+            pass
         memory.append((time.monotonic() - start, rss_mb()))
     deadline = time.monotonic() + 30
     while core.stats.received < len(frames) and time.monotonic() < deadline:
