@@ -26,6 +26,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import warnings
+
 import numpy as np
 from scipy.signal import butter, savgol_filter, sosfiltfilt
 
@@ -249,7 +251,8 @@ class VehicleAnalysis:
         # coefficient (a locked FL read as radius -49 %), so instants where any wheel is that far off are left out
         # judged against the other wheels (their median) where there are three or more: a wheel speed in the
         # wrong unit moves every wheel alike and must reach the plausibility check, not vanish from the fit
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # instants with no wheel at all: NaN, not valid
             base = np.nanmedian(W, axis=1) if W.shape[1] >= 3 else Vf
             off = (np.abs(W / base[:, None] - 1.0) > GROSS_SLIP) & valid[:, None]
         # a wheel off by a steady ratio for most of the moving time is not slipping but scaled (a unit, a wrong
