@@ -24,9 +24,8 @@ factor reported as the reference's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-
 import warnings
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.signal import butter, savgol_filter, sosfiltfilt
