@@ -21,7 +21,7 @@ def command(config_file):
         click.get_current_context().exit(2)
     try:
         cfg = load_config_file(config_file)
-    except ConfigError as exc:       # config_errors found none: a rule it does not mirror
+    except ConfigError as exc:       # a rule config_errors did not reach by fragments: the loader's own word
         raise UserError(str(exc)) from None
     click.echo(f"{config_file}: ok; bus {cfg.bus.interface}/{cfg.bus.channel}")
     for pos, s in cfg.wheels.items():
