@@ -88,7 +88,7 @@ def main():
                 r = {}
                 for label, c in (("without", None), ("with", cal)):
                     o = tmp / f"{name}_{label}.log"
-                    replay_log(log, o, cfg, calibration=c, streaming=True)
+                    replay_log(log, o, cfg, calibration=c)
                     rmse, _ = truth_rmse(o, sc, db)
                     codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(o))
                              if m.arbitration_id == diag.frame_id]

@@ -36,15 +36,13 @@ def replay_frames(core: GatewayCore, frames, sink) -> None:
 
 
 def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *, chunk: int = CHUNK,
-               info: dict | None = None, allow_empty: bool = False, streaming: bool = False) -> dict:
+               info: dict | None = None, allow_empty: bool = False) -> dict:
     """Replay ``input_log`` and write only the gateway's output frames to ``output_log``. Returns the counters.
 
-    ``chunk`` frames go to the engine per call (``streaming=True``: one, as a daemon woken per frame would);
+    ``chunk`` frames go to the engine per call (1: frame by frame, as a daemon woken per frame would);
     ``info`` (a dict) receives the frame counts and the time of each stage. A log without one usable gateway
     input frame raises ``NoGatewayInput`` (and leaves no output) unless ``allow_empty``."""
     info = {} if info is None else info
-    if streaming:
-        chunk = 1
     if int(chunk) < 1:
         raise ValueError(f"chunk must be >= 1 frame, got {chunk!r}")
     t0 = time.perf_counter()
