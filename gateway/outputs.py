@@ -74,7 +74,7 @@ def rmse_against_truth(t, value, truth_fn, delay: float, mask=None) -> float:
 
 def after_input_silence(t_out, streams, silence: float = 0.02, hold: float = 0.12) -> np.ndarray:
     """Mask of outputs (times ``t_out``) that fall in a silence of any one input stream longer than
-    ``silence`` (or before its first frame), or within ``hold`` after it: where the gateway must say STALE_INPUT (default: the 20 ms
+    ``silence`` (or before its first frame, or after its last), or within ``hold`` after it: where the gateway must say STALE_INPUT (default: the 20 ms
     stale timeout, judged per sensor) and keeps the fault for its 100 ms hold. Outputs there are rightly
     not valid. ``streams``: the arrival times of each sensor's frames (one array per sensor)."""
     t_out = np.asarray(t_out, float)
@@ -84,6 +84,7 @@ def after_input_silence(t_out, streams, silence: float = 0.02, hold: float = 0.1
         if not len(t_in):
             continue
         mask |= t_out <= t_in[0] + hold          # before its first frame a stream is silent too
+        mask |= t_out > t_in[-1] + silence       # and after its last (the sensors stopped, the gateway ticks on)
         for g in np.flatnonzero(np.diff(t_in) > silence):
             mask |= (t_out > t_in[g] + silence) & (t_out <= t_in[g + 1] + hold)
     return mask

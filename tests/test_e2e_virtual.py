@@ -95,3 +95,13 @@ async def test_every_output_is_accounted_for(lock_run):
     sent_ids = {m.arbitration_id for m in run.gateway_outputs}
     seen = [m for m in run.monitor if m.arbitration_id in sent_ids]
     assert len(seen) == len(run.gateway_outputs) == sum(c["sent"].values())
+
+
+def test_input_silence_covers_before_the_first_and_after_the_last_frame():
+    # the run's tail: the ECUs stop, the gateway ticks on, and its last outputs rightly say "not available"
+    stream = np.arange(0.0, 1.0, 0.001)
+    t_out = np.array([0.05, 0.2, 0.5, 0.999, 1.03, 1.2])
+    assert after_input_silence(t_out, [stream]).tolist() == [True, False, False, False, True, True]
+    # a gap inside the stream: silent after 20 ms, and for the 120 ms hold after it ends
+    gap = np.concatenate([stream[stream < 0.4], stream[stream > 0.6]])
+    assert after_input_silence(np.array([0.41, 0.45, 0.65, 0.75]), [gap]).tolist() == [False, True, True, False]
