@@ -208,10 +208,10 @@ class NaiveGateway:
 class FloorGateway(NaiveGateway):
     """Does nothing with a frame but count it: what the daemon shell itself costs (the receive path, the
     batch hand-off, ``serve``'s bookkeeping) - the floor under any core. It keeps the gateway's tick
-    schedule (``next_due``: 100 Hz, and the four WHEEL_DIAG grids 2-8 ms after it), passed by frames and
+    schedule (``next_due``: 100 Hz, the 10 Hz WHEEL_DIAG grid on the same ticks), passed by frames and
     the quiet-bus timer as the real core's are, so that the shell wakes exactly as often as for the gateway."""
 
-    GRIDS = ((100.0, 0.0),) + tuple((10.0, 0.002 * (1 + i)) for i in range(4))   # (rate Hz, phase s)
+    GRIDS = ((100.0, 0.0), (10.0, 0.0))   # (rate Hz, phase s): speed, and WHEEL_DIAG on the same ticks
 
     def _begin(self, t: float) -> None:
         self.start = t

@@ -496,6 +496,8 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
         res = measure(interface, order, tmp)
         second = measure(second_row, [t for t in ("gateway", "floor") if t in order], tmp) if second_row else {}
     m["loadavg_end"] = os.getloadavg()
+    if not {"gateway", "naive"} <= set(res):      # a partial run (--targets): the rows alone, no ratios
+        return {"rows": {t: _row(r) for t, r in res.items()}, "machine": m}
     g, n = res["gateway"], res["naive"]
     out = _row(g)
     out["baseline"] = _row(n)
@@ -540,6 +542,8 @@ def main(argv=None) -> None:
                     "on an AF_UNIX SEQPACKET pair, read as SocketCAN is)")
     ap.add_argument("--second-row", choices=("virtual", "socketpair", "socketcan", "none"), default="virtual",
                     help="the gateway and the floor again on this interface (default: python-can's virtual bus)")
+    ap.add_argument("--targets", default="gateway,naive,floor",
+                    help="daemons to measure, in order (default gateway,naive,floor; the goals need all three)")
     ap.add_argument("--channel")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--role", choices=("main", "ecu", "daemon"), default="main", help=argparse.SUPPRESS)
@@ -556,7 +560,7 @@ def main(argv=None) -> None:
     if not a.json:
         ap.error("--json PATH is required")
     second = None if a.second_row in ("none", a.interface) else a.second_row
-    out = run(seconds, a.interface, a.channel, a.seed, second_row=second)
+    out = run(seconds, a.interface, a.channel, a.seed, order=tuple(a.targets.split(",")), second_row=second)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(out, indent=2))
     print(f"-> {a.json}")

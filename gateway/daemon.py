@@ -40,6 +40,7 @@ from .config import GatewayConfig
 from .core import GRACE, GatewayCore
 from .sdnotify import SystemdNotifier, WatchdogPolicy
 from .socketcan import DRAIN_LIMIT, ReceiveError, frame_reader, prepare, watch
+from .timerfd import realtime_timer
 
 log = logging.getLogger("gateway.daemon")
 
@@ -47,8 +48,7 @@ EXIT_OK, EXIT_BUS_FAILURE = 0, 75   # 75 = EX_TEMPFAIL: worth a restart
 HEALTHY_INPUT_AGE = 1.0             # s: the watchdog is fed only while inputs arrived this recently
 DRAIN_PERIOD = 0.010                # s: the longest sleep while no tick is pending (the output cadence)
 HOUSEKEEPING = 0.1                  # s: watchdog, status and interface checks at least this often
-TICK_LEAD = 0.001                   # s: the loop's timer wakes this much before a tick, then sleeps to it exactly
-TICK_SETTLE = 0.0003                # s: ... and this much past it (the mean frame gap at full load, 2,900/s)
+TICK_SETTLE = 0.0003                # s: the loop wakes this much past a tick (the mean frame gap at full load, 2,900/s)
 POLL = 0.001                        # s: re-drain step for a tick waiting for its frame on a bus without a file
 POLL_SPAN = 0.005                   #    descriptor (python-can's virtual bus), for the first POLL_SPAN after it
 
@@ -155,35 +155,59 @@ class Receiver:
 
 
 class Wakeup:
-    """One awaitable wake-up of the loop: at a time-out, when the receive socket becomes readable (only
-    while ``readable`` is asked for: a level-triggered reader left registered would spin while frames wait
-    for the next drain), or when ``poke`` is called (stop)."""
+    """One awaitable wake-up of the loop: at an instant of the bus clock, when the receive socket becomes
+    readable (only while ``readable`` is asked for: a level-triggered reader left registered would spin while
+    frames wait for the next drain), or when ``poke`` is called (stop).
+
+    The instant is kept by a timerfd (``gateway.timerfd``: one wake-up, on time to the tens of microseconds)
+    registered with the loop once; where there is none, by the loop's own timer (``epoll_wait`` rounds its
+    time-out up to the next millisecond, so a tick's drain may then come up to 1 ms late)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, fd: int):
         self.loop = loop
         self.fd = fd
         self._fut: asyncio.Future | None = None
+        self.timer = realtime_timer()
+        if self.timer is not None:
+            loop.add_reader(self.timer.fileno(), self._expired)
+
+    def _expired(self) -> None:
+        self.timer.clear()
+        self.poke()
 
     def poke(self) -> None:
         if self._fut is not None and not self._fut.done():
             self._fut.set_result(None)
 
-    async def wait(self, timeout: float, readable: bool) -> None:
-        if timeout <= 0:
+    async def until(self, at: float, readable: bool) -> None:
+        """Wait until bus time ``at`` (``time.time()``'s clock), or a readable socket when ``readable``."""
+        if at <= time.time() and not readable:
             await asyncio.sleep(0)
             return
         self._fut = self.loop.create_future()
-        timer = self.loop.call_later(timeout, self.poke)
+        if self.timer is not None:
+            self.timer.arm(at)
+            handle = None
+        else:
+            handle = self.loop.call_later(max(at - time.time(), 0.0), self.poke)
         watching = readable and self.fd >= 0
         if watching:
             self.loop.add_reader(self.fd, self.poke)
         try:
             await self._fut
         finally:
-            timer.cancel()
+            if handle is not None:
+                handle.cancel()
+            elif self.timer.armed_at > time.time():
+                self.timer.disarm()          # woken early (a frame, stop): no stray wake-up later
             if watching:
                 self.loop.remove_reader(self.fd)
             self._fut = None
+
+    def close(self) -> None:
+        if self.timer is not None:
+            self.loop.remove_reader(self.timer.fileno())
+            self.timer.close()
 
 
 async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, recorder=None,
@@ -223,33 +247,28 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
 
     try:
         while not stop.is_set():
-            # ---- when to drain: at the next tick; past it, on the frame that decides it (or the timer's time)
+            # ---- when to drain: just after the next tick; past it, on the frame that decides it (or the timer's)
             now = time.time()
             due = core.next_due()
             readable = False
             if backlog:
-                timeout = 0.0
+                at = now
             elif due is None:
-                timeout = DRAIN_PERIOD
-            elif now < due - TICK_LEAD:
-                # slow output rates still drain at the cadence (locks); wake a little early: epoll rounds
-                # its time-out up to the next millisecond, which would leave the tick's frame waiting for it
-                timeout = min(due - TICK_LEAD - now, DRAIN_PERIOD)
-            elif now < due:
-                # the last fraction of a millisecond, precisely (the loop has nothing else to do), and one mean
-                # frame gap more: at full load the tick's deciding frame is then mostly there already
-                time.sleep(due - now + TICK_SETTLE)
-                timeout = 0.0
+                at = now + DRAIN_PERIOD
+            elif now < due + TICK_SETTLE:
+                # one mean frame gap past the tick: at full load the tick's deciding frame is then mostly there
+                # already; slow output rates still drain at the cadence (locks)
+                at = min(due + TICK_SETTLE, now + DRAIN_PERIOD)
             else:
                 # the tick waits for its first frame; without one the quiet-bus timer speaks at due + GRACE
-                quiet_at = due + GRACE - now
+                quiet_at = due + GRACE
                 if last_handled is not None:
-                    quiet_at = max(quiet_at, last_handled + GRACE - time.monotonic())
+                    quiet_at = max(quiet_at, now + last_handled + GRACE - time.monotonic())
                 if rx.fd >= 0 and not pause_fd:
-                    timeout, readable = max(0.001, quiet_at), True
+                    at, readable = max(now + 0.001, quiet_at), True
                 else:
-                    timeout = max(0.001, min(quiet_at, POLL if now - due < POLL_SPAN else DRAIN_PERIOD))
-            await wake.wait(min(timeout, HOUSEKEEPING), readable)
+                    at = now + max(0.001, min(quiet_at - now, POLL if now - due < POLL_SPAN else DRAIN_PERIOD))
+            await wake.until(min(at, now + HOUSEKEEPING), readable)
             if stop.is_set():
                 break
             pause_fd = False
@@ -328,6 +347,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 sd.status(status_line(core, send))
     finally:
         stop_watch.cancel()
+        wake.close()
         sd.stopping("stopping")
         if flush is not None:
             flush()

@@ -53,6 +53,7 @@ async def run_live(scenario="lock", duration=None, config=None, seed=1, frames=N
     frames = frames if frames is not None else generate_frames(sc, sensors_for(cfg, effects), seed=seed)
     channel = f"test-{os.getpid()}-{time.monotonic_ns()}"
     core = GatewayCore(cfg)
+    core.warm_up()      # as `run` does before it opens the bus: a compile must not stall the live loop
     run = LiveRun(sc, core, t_first=frames[0].timestamp, frames=frames)
     ecu = can.Bus(interface="virtual", channel=channel)
     gw = can.Bus(interface="virtual", channel=channel, can_filters=acceptance_filters(core.db))

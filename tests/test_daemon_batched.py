@@ -107,6 +107,7 @@ async def live_run(tmp_path, kind, frames, config, *, paced=True, queued=False, 
     (core, record, ECU peer or None). ``queued``: every frame is already waiting in the socket (the bus's
     queue) when the daemon starts - a burst, as after a stall of the daemon."""
     core = Counting(GatewayCore(config))
+    core.warm_up()      # as `run` does before it opens the bus: a compile must not stall the live loop
     rec = Recorder(tmp_path / "rec", "can0")
     ecu_peer = None
     if kind == "virtual":

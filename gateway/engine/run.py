@@ -30,9 +30,9 @@ LOCK_RATE = 10.0      # Hz, WHEEL_LOCK periodic repeat
 DIAG_RATE = 10.0      # Hz, WHEEL_DIAG
 STATUS_RATE = 1.0     # Hz, GATEWAY_STATUS
 STATUS_PERIOD = 1.0 / STATUS_RATE
-DIAG_PHASE = np.array([0.002 * (1 + i) for i in range(N_WHEELS)])
-                      # s: each wheel's WHEEL_DIAG ticks sit between the 100 Hz speed ticks, one wheel at a
-                      # time, so an ellipse fit never delays speed frames or another wheel's fit
+DIAG_PHASE = np.zeros(N_WHEELS)
+                      # s: each wheel's WHEEL_DIAG grid phase. On the speed ticks: the compiled ellipse fits cost
+                      # ~0.1 ms for all four, while every tick of its own costs the daemon a wake-up (~40/s)
 REF_TIMEOUT = 0.1     # s: VEHICLE_REF older than this is not used
 MAX_CATCH_UP = 10.0   # s: longer silences (a pause in a log) skip ticks instead of filling them
 #: room an output buffer must have left before the driver takes another frame: everything one frame
