@@ -46,9 +46,13 @@ bounds                  the Cramer-Rao bound for the *default's own estimator cl
                         order over the default's window, evaluated at its lag, with phase noise
                         sqrt(sigma^2 + LSB^2/12) / A (``gateway.estimators.bounds``). It is a
                         noise-only bound: on manoeuvres the RMSE also contains model bias.
-delay_table             the default at 2, 5, 10 and 20 ms: worst constant-speed RMSE against the
-                        same bound at each delay; ``sg`` with S = delay * fs side points and
+delay_table             the default at 2, 5, 10, 15, 20 and 50 ms, speed and acceleration both at
+                        that delay: worst constant-speed RMSE against the same bound at each delay,
+                        and RMSE and bias on ``abs``; ``sg`` with S = delay * fs side points and
                         ``phase-kf`` at the same delays for comparison.
+default_accel           the default as configured (its own speed and acceleration delays) beside
+                        the acceleration at the speed's delay (before issue 15): the accel-delay
+                        default's justification in docs/accuracy.md.
 lock                    the ``lock`` scenario through the real pipeline (``GatewayCore`` +
                         ``replay_frames`` on ``generate_frames``), first WHEEL_LOCK_FL with
                         Locked = 1 against ``scenario.lock_time["FL"]``.
@@ -85,7 +89,9 @@ CONST_SPEEDS_QUICK = (0.1, 1.0, 10.0, 100.0, 231.0, 400.0)
 DYNAMIC = ("linear", "parabolic", "abs", "lock", "crawl", "reverse", "highspeed")
 DELAY_FIT = ("linear", "parabolic", "abs", "lock")        # where the speed changes enough to fit a shift
 DELAY_TABLE_DURATION = {True: 4.0, False: 10.0}            # s per constant-speed point (quick, full)
-TABLE_DELAYS = (0.002, 0.005, 0.010, 0.020)
+TABLE_DELAYS = (0.002, 0.005, 0.010, 0.015, 0.020, 0.050)   # the delays a user can choose, and the default accel's
+GOAL_DELAYS = (0.002, 0.005, 0.010, 0.020)                  # the bound-ratio goal (issue 4)
+GOAL_ACCEL_RMSE = 10.0      # rad/s^2, default acceleration at constant speed, every point (issue 15)
 GOAL_SPEED_RMSE = 0.15      # rad/s, default at <= 5 ms, every constant-speed point
 GOAL_BOUND_RATIO = 1.3
 GOAL_LOCK_LATENCY = 0.020   # s
@@ -192,14 +198,16 @@ def measure_delays(cls, params, ideal) -> dict:
 def evaluate(key, name, motion, t, out, est) -> dict:
     ok = np.isfinite(out["speed"]) & np.isfinite(out["t"]) & (out["t"] >= SETTLE_S)
     te = out["t"][ok]
-    _, w, a = motion.at(te)
+    declared = float(est.delay_s)
+    declared_a = float(getattr(est, "accel_delay_s", est.delay_s))
+    _, w, _ = motion.at(te)
+    _, _, a = motion.at(te - (declared_a - declared))     # the acceleration describes its own instant
     es = out["speed"][ok] - w
     ea = out["accel"][ok] - a
     ea = ea[np.isfinite(ea)]
-    declared = float(est.delay_s)
-    declared_a = float(getattr(est, "accel_delay_s", est.delay_s))
     r = {"speed_rmse": _rms(es), "accel_rmse": _rms(ea), "delay_s": declared,
-         "bias": float(np.mean(es)) if len(es) else float("nan"), "n": int(ok.sum())}
+         "bias": float(np.mean(es)) if len(es) else float("nan"),
+         "accel_bias": float(np.mean(ea)) if len(ea) else float("nan"), "n": int(ok.sum())}
     if declared_a != declared:
         r["accel_delay_s"] = declared_a
     r["delay_fit_here_s"] = _fit_shift(t, out["speed"], lambda x: motion.at(x)[1]) if name in DELAY_FIT else None
@@ -232,11 +240,12 @@ def bound_of(est, sigma_phi) -> dict:
     """The CRB the estimator's own class attains (see the module docstring); None where it has none."""
     if hasattr(est, "speed_len"):        # polynomial phase fit
         return {"speed_rmse": polyfit_crb(est.speed_len, est.speed_order, est.lag, 1, est.dt, sigma_phi, est.periods),
-                "accel_rmse": polyfit_crb(est.accel_len, est.accel_order, est.lag, 2, est.dt, sigma_phi, est.periods),
+                "accel_rmse": polyfit_crb(est.accel_len, est.accel_order, getattr(est, "accel_lag", est.lag), 2,
+                                          est.dt, sigma_phi, est.periods),
                 "kind": "CRB, unbiased for the polynomial phase model over the window at the lag",
                 "speed_window_samples": est.speed_len, "speed_order": est.speed_order,
                 "accel_window_samples": est.accel_len, "accel_order": est.accel_order,
-                "lag_samples": est.lag}
+                "lag_samples": est.lag, "accel_lag_samples": getattr(est, "accel_lag", est.lag)}
     if hasattr(est, "gains"):            # fixed-lag Kalman: Bayesian bound of its prior
         sv, sa = kalman_bcrb(est.q * est.periods ** 2, est.lag_int, est.dt, sigma_phi, est.periods)
         return {"speed_rmse": sv, "accel_rmse": sa,
@@ -315,6 +324,7 @@ def run(quick: bool = False, include_encoder: bool = True, include_lock: bool = 
         results["bounds"][key] = dict(b_default, estimator=DEFAULT_SINCOS, delay_s=default_est.delay_s,
                                       sigma_phase_rad=sigma_phi)
     results["delay_table"] = delay_table(const_data, results, sigma_phi, quick)
+    results["default_accel"] = default_accel(results)
     if include_lock:
         results["lock"] = lock_results()
     if include_encoder:
@@ -344,7 +354,8 @@ def delay_table(const_data, results, sigma_phi, quick) -> list[dict]:
     sc_abs = None
     for d in TABLE_DELAYS:
         entry = {"delay_s": d}
-        cands = [(DEFAULT_SINCOS, DEFAULT_SINCOS, {"delay": d}), ("sg", "sg", {"side_points": int(round(d * FS))})]
+        both = ESTIMATORS[DEFAULT_SINCOS].delay_parameters(d, d, FS)   # speed and acceleration at d
+        cands = [(DEFAULT_SINCOS, DEFAULT_SINCOS, both), ("sg", "sg", {"side_points": int(round(d * FS))})]
         if "phase-kf" in ESTIMATORS and DEFAULT_SINCOS != "phase-kf":
             cands.append(("phase-kf", "phase-kf", {"delay": d}))
         if "phase-fit" in ESTIMATORS and DEFAULT_SINCOS != "phase-fit":
@@ -365,7 +376,8 @@ def delay_table(const_data, results, sigma_phi, quick) -> list[dict]:
             e = {"speed_rmse_max": max(sp), "speed_rmse_rms": _rms(np.asarray(sp)),
                  "accel_rmse_max": max(ac), "accel_rmse_rms": _rms(np.asarray(ac)),
                  "abs_speed_rmse": ra["speed_rmse"], "abs_accel_rmse": ra["accel_rmse"],
-                 "delay_s": est.delay_s}
+                 "abs_accel_bias": ra["accel_bias"], "delay_s": est.delay_s,
+                 "accel_delay_s": float(getattr(est, "accel_delay_s", est.delay_s))}
             if b is not None:
                 e.update(speed_bound=b["speed_rmse"], accel_bound=b["accel_rmse"],
                          speed_ratio=max(sp) / b["speed_rmse"], accel_ratio=max(ac) / b["accel_rmse"],
@@ -376,6 +388,24 @@ def delay_table(const_data, results, sigma_phi, quick) -> list[dict]:
             entry[label] = e
         rows.append(entry)
     return rows
+
+
+def default_accel(results) -> dict:
+    """The default as configured (its own accel-delay) against its acceleration at the speed's delay (the
+    gateway before issue 15): worst constant-speed accel RMSE, RMSE and bias on ``abs``, from the runs above."""
+    d = DEFAULT_SINCOS
+    est = ESTIMATORS[d]()
+    consts = {k: v[d] for k, v in results["scenarios"].items() if k.startswith("const-")}
+    worst = max(consts.items(), key=lambda kv: kv[1]["accel_rmse"])
+    before = next((row[d] for row in results["delay_table"] if abs(row["delay_s"] - est.delay_s) < 1e-12), {})
+    ab = results["scenarios"]["abs"][d]
+    return {"estimator": d, "delay_s": est.delay_s, "accel_delay_s": float(getattr(est, "accel_delay_s", est.delay_s)),
+            "accel_rmse_max": worst[1]["accel_rmse"], "worst_at": worst[0],
+            "accel_bound": results["bounds"][worst[0]]["accel_rmse"], "speed_rmse_max":
+            max(r["speed_rmse"] for r in consts.values()),
+            "abs_accel_rmse": ab["accel_rmse"], "abs_accel_bias": ab["accel_bias"], "abs_speed_rmse": ab["speed_rmse"],
+            "before": {"accel_delay_s": est.delay_s, "accel_rmse_max": before.get("accel_rmse_max"),
+                       "abs_accel_rmse": before.get("abs_accel_rmse"), "abs_accel_bias": before.get("abs_accel_bias")}}
 
 
 def _encoder_module():
@@ -418,8 +448,17 @@ def check_goals(results) -> list[dict]:
         goals.append({"goal": f"{mine} speed RMSE lower than {partner} on every scenario at equal delay",
                       "passed": n > 0 and not losses,
                       "detail": f"{n} scenarios; " + ("; ".join(losses) if losses else "lower on all")})
+    da = results.get("default_accel")
+    if da:
+        goals.append({"goal": f"{d} acceleration at its default delay: RMSE <= {GOAL_ACCEL_RMSE:g} rad/s^2 at every "
+                              "constant-speed point",
+                      "passed": bool(da["accel_rmse_max"] <= GOAL_ACCEL_RMSE),
+                      "detail": f"accel delay {1e3 * da['accel_delay_s']:g} ms, worst {da['accel_rmse_max']:.2f} "
+                                f"rad/s^2 at {da['worst_at']}"})
     bad = []
     for row in results.get("delay_table", []):
+        if not any(abs(row["delay_s"] - g) < 1e-12 for g in GOAL_DELAYS):
+            continue
         e = row.get(d, {})
         for q in ("speed", "accel"):
             ratio = e.get(f"{q}_ratio", math.nan)
@@ -428,7 +467,8 @@ def check_goals(results) -> list[dict]:
     goals.append({"goal": f"{d} within {GOAL_BOUND_RATIO} x the bound at 2, 5, 10, 20 ms (speed and acceleration)",
                   "passed": bool(results.get("delay_table")) and not bad,
                   "detail": "; ".join(bad) if bad else "all ratios <= %.2f" % max(
-                      [row[d][f"{q}_ratio"] for row in results.get("delay_table", []) for q in ("speed", "accel")]
+                      [row[d][f"{q}_ratio"] for row in results.get("delay_table", []) for q in ("speed", "accel")
+                       if any(abs(row["delay_s"] - g) < 1e-12 for g in GOAL_DELAYS)]
                       or [math.nan])})
     lock = results.get("lock")
     if lock:
@@ -613,6 +653,7 @@ def markdown(results: dict, json_path: str = "docs/accuracy.json") -> str:
       "error alone (the RMSE of a finite record of correlated errors). `phase-kf` keeps its prior (q) at every delay; "
       "its Bayesian bound is for motions drawn from that prior, not for constant speed, where it does better.")
     a("")
+    choose_delays_section(a, results)
     a("## Declared and measured delays")
     a("")
     a("Measured = the time shift minimising the squared error against the truth: speed on the `linear` ramp and "
@@ -714,6 +755,52 @@ def markdown(results: dict, json_path: str = "docs/accuracy.json") -> str:
           "![fig6](img/encoder_fig6.png)")
     a("")
     return "\n".join(L)
+
+
+def choose_delays_section(a, results) -> None:
+    """The user's trade-off (``delay``, ``accel-delay`` per wheel) and the accel-delay default, from the numbers."""
+    d = results["settings"]["default"]
+    rows = results.get("delay_table", [])
+    da = results.get("default_accel")
+    if not rows or not da:
+        return
+    a("## Choosing the delays: `delay` and `accel-delay`")
+    a("")
+    a(f"Each wheel's `delay` (speed) and `accel-delay` (acceleration) are the user's choice (`--wheel "
+      f"FL:delay=10ms,accel-delay=20ms`, or `[wheels.FL]`); {d} fits both from the same phases in one pass, each "
+      f"over its own window. {d} with both delays at each value (worst of the constant-speed points, 6 mV on 4.5 V; "
+      "bound = Cramer-Rao bound of that window and lag; `abs` = the paper's ABS manoeuvre, acceleration steps of "
+      "about 2000 rad/s^2, where a longer window smooths the steps: bias = mean error):")
+    a("")
+    a("| delay | speed RMSE [rad/s] | bound | accel RMSE [rad/s^2] | bound | abs speed RMSE | abs accel RMSE | "
+      "abs accel bias |")
+    a("|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        e = row[d]
+        a(f"| {1e3 * row['delay_s']:g} ms | {_f(e['speed_rmse_max'], '{:.4f}')} | {_f(e.get('speed_bound'), '{:.4f}')}"
+          f" | {_f(e['accel_rmse_max'], '{:.2f}')} | {_f(e.get('accel_bound'), '{:.2f}')} | "
+          f"{_f(e['abs_speed_rmse'])} | {_f(e['abs_accel_rmse'], '{:.0f}')} | {_f(e.get('abs_accel_bias'), '{:+.1f}')} |")
+    a("")
+    b = da["before"]
+    ok = da["accel_rmse_max"] <= GOAL_ACCEL_RMSE
+    shorter = [row for row in rows if row["delay_s"] < da["accel_delay_s"] - 1e-12]
+    why_not_shorter = (f"; the next shorter delay in the table, {1e3 * shorter[-1]['delay_s']:g} ms, gives "
+                       f"{shorter[-1][d]['accel_rmse_max']:.1f}" if shorter else "")
+    a(f"**Default `accel-delay` = {1e3 * da['accel_delay_s']:g} ms** (speed `delay` stays "
+      f"{1e3 * da['delay_s']:g} ms: its noise, {da['speed_rmse_max']:.3f} rad/s at worst, already meets its goal, and "
+      f"a longer one only adds delay to lock detection). A braking controller's wheel-deceleration threshold (about "
+      f"-50 rad/s^2 for a 0.30 m wheel at -1.6 g) needs an acceleration whose noise is a small part of it: the goal "
+      f"is at most {GOAL_ACCEL_RMSE:g} rad/s^2 RMS at constant speed. Measured at the default: "
+      f"{da['accel_rmse_max']:.2f} rad/s^2 at worst ({da['worst_at']}; bound {da['accel_bound']:.2f})"
+      f"{why_not_shorter}; {'goal met' if ok else '**goal NOT met**'}. It is the shortest such delay with margin "
+      f"for the bound's own sampling error. Its price on the ABS manoeuvre: accel RMSE {da['abs_accel_rmse']:.0f} "
+      f"rad/s^2, bias {da['abs_accel_bias']:+.1f} rad/s^2 (mean error: the window's smoothing of the steps is "
+      f"symmetric, so it averages out). Before (acceleration at the speed's {1e3 * b['accel_delay_s']:g} ms): "
+      f"{_f(b.get('accel_rmse_max'), '{:.1f}')} rad/s^2 at constant speed, {_f(b.get('abs_accel_rmse'), '{:.0f}')} "
+      f"on `abs` (bias {_f(b.get('abs_accel_bias'), '{:+.1f}')}). Longer delays are quieter and slower: each doubling "
+      "of the acceleration's window divides its noise by about 5.7 (2^2.5) and doubles the time a step takes to "
+      "pass through it.")
+    a("")
 
 
 # ----------------------------------------------------------------------------- figures
@@ -843,10 +930,10 @@ def plots(results, series, img_dir: Path) -> list[Path]:
     if rows:
         sigma = results["settings"]["sigma_phase_rad"]
         cls = ESTIMATORS[d]
-        grid = np.linspace(0.0015, 0.025, 60)
+        grid = np.geomspace(0.0015, 0.055, 60)
         bv, ba = [], []
         for g in grid:
-            b = bound_of(cls(delay=float(g)), sigma)
+            b = bound_of(cls(**cls.delay_parameters(float(g), float(g), FS)), sigma)
             bv.append(b["speed_rmse"] if b else np.nan)
             ba.append(b["accel_rmse"] if b else np.nan)
         fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))

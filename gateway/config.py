@@ -1,7 +1,7 @@
 """Gateway configuration: per-wheel specs from the command line and a TOML file, validated up front.
 
 A wheel SPEC is ``POS[:key=value,...]``, POS one of FL FR RL RR, e.g.
-``FL:sensors=sincos+encoder,periods=1,ppr=48,radius=0.30,estimator=sg,output-rate=100``.
+``FL:sensors=sincos+encoder,periods=1,ppr=48,radius=0.30,estimator=sg,output-rate=100,delay=5ms``.
 The TOML file has ``[bus]`` (interface, channel, dbc) and ``[wheels.FL]`` ...
 tables with the same keys; the command line overrides the file key by key.
 Every error names the key, the value and what was expected.
@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from .estimators import DEFAULT_ENCODER, DEFAULT_SINCOS, ESTIMATORS, sensor_of
+from .estimators.phase import MAX_DELAY   # the longest delay any estimator gives (phase-fit)
 from .lock import LockThresholds
 
 WHEELS = ("FL", "FR", "RL", "RR")
@@ -36,6 +37,8 @@ class WheelSpec:
     release_speed: float = 0.6
     moving_speed: float = 2.0
     stale_timeout: float = 0.02   # s without input before the output is invalid (10 Sin-Cos frames)
+    delay: float | None = None        # s, the speed's delay; None: the estimator's own (5 ms for phase-fit)
+    accel_delay: float | None = None  # s, the acceleration's; None: the estimator's own (15 ms for phase-fit)
 
     @property
     def has_sincos(self) -> bool:
@@ -50,6 +53,19 @@ class WheelSpec:
         if self.estimator:
             return self.estimator
         return DEFAULT_SINCOS if self.has_sincos else DEFAULT_ENCODER
+
+    @property
+    def delay_estimator(self) -> str:
+        """The estimator that ``delay`` and ``accel-delay`` set: the primary one (fused: its Sin-Cos part);
+        a one-sensor primary's cross-check on the other sensor keeps its own delays."""
+        return DEFAULT_SINCOS if sensor_of(self.primary) == "both" else self.primary
+
+    def delays_for(self, name: str) -> dict:
+        """``make_estimator`` keywords for the estimator ``name`` of this wheel: the chosen delays if it is
+        the ``delay_estimator``, else none."""
+        if name != self.delay_estimator:
+            return {}
+        return {k: v for k, v in (("delay", self.delay), ("accel_delay", self.accel_delay)) if v is not None}
 
     @property
     def lock_thresholds(self) -> LockThresholds:
@@ -79,6 +95,23 @@ def _float_range(lo, hi, lo_open=True):
     return p
 
 
+_TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
+
+
+def _delay(v):
+    """Seconds: a number, or a string with a unit (``5ms``, ``0.005 s``, ``5000us``), 0 to MAX_DELAY."""
+    if isinstance(v, bool):
+        raise ValueError
+    if isinstance(v, str):
+        text = v.strip().lower()
+        unit = next((u for u in ("ms", "us", "s") if text.endswith(u)), None)
+        v = float(text[:-len(unit)].strip()) * _TIME_UNITS[unit] if unit else float(text)
+    f = float(v)
+    if not 0.0 <= f <= MAX_DELAY:     # NaN fails too
+        raise ValueError
+    return f
+
+
 def _sensors(v):
     if v not in SENSORS:
         raise ValueError
@@ -102,6 +135,8 @@ KEYS = {
     "release-speed": ("release_speed", _float_range(0.0, 20.0), "a speed in m/s, 0 < v <= 20"),
     "moving-speed": ("moving_speed", _float_range(0.5, 50.0), "a speed in m/s, 0.5 < v <= 50"),
     "stale-timeout": ("stale_timeout", _float_range(0.002, 10.0), "a time in s, 0.002 < t <= 10"),
+    "delay": ("delay", _delay, "the speed's delay in s or with a unit (0.005, 5ms, 5000us), 0 to 0.5 s"),
+    "accel-delay": ("accel_delay", _delay, "the acceleration's delay in s or with a unit (0.015, 15ms), 0 to 0.5 s"),
 }
 
 
@@ -127,6 +162,12 @@ def _check(spec: WheelSpec, where: str) -> WheelSpec:
                 s == "both" and spec.sensors != "sincos+encoder":
             raise ConfigError(f"{where}: estimator = {spec.estimator!r} needs a {s} sensor but sensors = "
                               f"{spec.sensors!r}")
+    if spec.delay is not None or spec.accel_delay is not None:
+        # the estimator's own rules: each maps the delays onto its window or bandwidth, or says what it can give
+        try:
+            ESTIMATORS[spec.delay_estimator].delay_parameters(spec.delay, spec.accel_delay)   # at the ICD's 1 kHz
+        except ValueError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
     if spec.release_speed <= spec.lock_speed:
         raise ConfigError(f"{where}: release-speed = {spec.release_speed} must be above lock-speed = "
                           f"{spec.lock_speed}")

@@ -1,5 +1,6 @@
 """The --quick accuracy benchmark, asserting the issue's goals with a margin (benchmarks/accuracy.py)."""
 import json
+import math
 import sys
 import types
 from pathlib import Path
@@ -54,9 +55,12 @@ def test_goal_beats_sg_and_pll_at_equal_delay(results):
 def test_goal_delay_table_within_bound(results):
     d = results["settings"]["default"]
     delays = [row["delay_s"] for row in results["delay_table"]]
-    assert delays == [0.002, 0.005, 0.010, 0.020]
+    assert delays == [0.002, 0.005, 0.010, 0.015, 0.020, 0.050]
     for row in results["delay_table"]:
         e = row[d]
+        assert e["delay_s"] == e["accel_delay_s"] == row["delay_s"]     # both at the table's delay
+        if row["delay_s"] not in accuracy.GOAL_DELAYS:
+            continue
         assert e["speed_ratio"] <= MARGIN * accuracy.GOAL_BOUND_RATIO, row["delay_s"]
         assert e["accel_ratio"] <= MARGIN * accuracy.GOAL_BOUND_RATIO, row["delay_s"]
         assert e["speed_ratio"] > 0.9 and e["accel_ratio"] > 0.9     # a bound: not beaten by more than noise
@@ -99,3 +103,17 @@ def test_markdown_round_trip_and_encoder_merge(results, tmp_path, monkeypatch):
     assert accuracy.main(["--from-json", str(p), "--md", str(md)]) == 0
     text = md.read_text()
     assert "## Delay / accuracy" in text and "enc60-constant" in text and "NOT MET" not in text
+
+
+def test_goal_default_acceleration_for_braking_control(results):
+    """The accel-delay default: at most 10 rad/s^2 RMS at every constant-speed point (6 mV on 4.5 V), where the
+    acceleration at the speed's delay is several times that (issue 15)."""
+    da = results["default_accel"]
+    assert da["accel_delay_s"] > da["delay_s"]
+    assert da["accel_rmse_max"] <= MARGIN * accuracy.GOAL_ACCEL_RMSE
+    assert da["before"]["accel_rmse_max"] > 3 * accuracy.GOAL_ACCEL_RMSE
+    assert da["accel_rmse_max"] > 0.9 * da["accel_bound"]           # noise, at its bound: not an artefact
+    for key, rows in results["scenarios"].items():
+        if key.startswith("const-"):
+            assert rows[results["settings"]["default"]]["accel_rmse"] <= accuracy.GOAL_ACCEL_RMSE, key
+    assert math.isfinite(da["abs_accel_bias"]) and math.isfinite(da["abs_accel_rmse"])

@@ -152,12 +152,12 @@ def test_the_command_says_which_wheels_it_runs(tmp_path):
     cli("simulate", "--scenario", "constant", "--duration", 0.3, "--out", tmp_path / "in.log")
     p = cli("replay", tmp_path / "in.log", "--out", tmp_path / "out.log", "--wheel", "FL:estimator=mt")
     lines = [x for x in p.stderr.splitlines() if x.startswith("wheels:")]
-    assert lines == ["wheels: FL (sincos+encoder, mt); not run: FR, RL, RR (each needs its own --wheel)"]
+    assert lines == ["wheels: FL (sincos+encoder, mt: speed 5 ms, accel 10 ms); not run: FR, RL, RR (each needs its own --wheel)"]
     assert set(decode_outputs(can.LogReader(str(tmp_path / "out.log")), DB)) == {"FL"}
     p = cli("replay", tmp_path / "in.log", "--out", tmp_path / "out4.log")
-    assert "wheels: FL, FR, RL, RR (sincos+encoder, phase-fit)" in p.stderr.splitlines()
+    assert "wheels: FL, FR, RL, RR (sincos+encoder, phase-fit: speed 5 ms, accel 15 ms)" in p.stderr.splitlines()
     p = cli("demo", "--duration", 0.3, "--wheel", "RR:sensors=encoder", "--out", tmp_path / "demo.log")
-    assert "wheels: RR (encoder, mt); not run: FL, FR, RL (each needs its own --wheel)" in p.stderr.splitlines()
+    assert "wheels: RR (encoder, mt: speed 5 ms, accel 10 ms); not run: FL, FR, RL (each needs its own --wheel)" in p.stderr.splitlines()
 
 
 def test_allow_empty_replays_a_log_without_gateway_input(tmp_path):

@@ -93,7 +93,9 @@ def test_phase_estimators_exact_on_constant_acceleration(name, w0, alpha):
     ok = np.isfinite(out["speed"])
     assert ok.sum() > 500
     np.testing.assert_allclose(out["speed"][ok], w(out["t"][ok]), atol=2e-6)
-    np.testing.assert_allclose(out["accel"][ok], alpha, atol=2e-3)
+    oka = np.isfinite(out["accel"])          # phase-fit: from its own (longer) window on
+    assert oka.sum() > 500 and not (oka & ~ok).any()
+    np.testing.assert_allclose(out["accel"][oka], alpha, atol=2e-3)
     np.testing.assert_allclose(out["radius"][ok], A, rtol=1e-12)
     np.testing.assert_allclose(out["t"][ok], t[ok] - 0.005, atol=1e-15)
 
@@ -109,7 +111,9 @@ def test_phase_fit_any_delay_is_unbiased_for_constant_acceleration(delay):
         ok = np.isfinite(out["speed"])
         np.testing.assert_allclose(out["t"][ok], t[ok] - delay, atol=1e-12)
         np.testing.assert_allclose(out["speed"][ok], w(out["t"][ok]), atol=1e-5)
-        np.testing.assert_allclose(out["accel"][ok], -150.0, atol=5e-3)
+        oka = np.isfinite(out["accel"])      # phase-fit: from its own (longer) window on
+        assert oka.sum() > 300
+        np.testing.assert_allclose(out["accel"][oka], -150.0, atol=5e-3)
 
 
 def test_phase_fit_high_electrical_speed_unwraps_where_plain_unwrap_cannot():

@@ -94,7 +94,12 @@ def test_streaming_equals_batch_with_resets_and_dropouts(name, params, data):
         want[a:b] = rows_of(cls.batch(t[a:b], s[a:b], c[a:b], **params))
     np.testing.assert_array_equal(got, want)
     if name.startswith("phase"):      # the phase methods coast through dropouts: never NaN once warm
-        assert np.isfinite(want[~np.isnan(want[:, 0])]).all()
+        est = cls(**params)
+        accel_from = max(getattr(est, "accel_len", 0), est.warmup_samples)   # phase-fit: its own, longer window
+        for a, b in zip([0, *resets], [*resets, n]):
+            seg = want[a:b]
+            assert np.isfinite(seg[~np.isnan(seg[:, 0])][:, [0, 1, 3]]).all()
+            assert np.isfinite(seg[accel_from:, 2]).all()
 
 
 @pytest.mark.parametrize("name,params", KERNELS)
@@ -119,8 +124,8 @@ def test_engine_dispatchers_step_the_same_state(name, params):
         ok = sincos_estimate(kind, f, i, out)
         assert ok == (e is not None)
         if ok:
-            assert tuple(out[:4]) == (e.t, e.speed, e.accel, e.radius)
-    assert est.estimate() == ref.estimate()      # the class sees what the dispatchers did
+            np.testing.assert_array_equal(out[:4], (e.t, e.speed, e.accel, e.radius))   # NaN accel while it warms
+    assert str(est.estimate()) == str(ref.estimate())      # the class sees what the dispatchers did
     with pytest.raises(TypeError):
         sincos_kernel_state(object())
 

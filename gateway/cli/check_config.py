@@ -24,9 +24,11 @@ def command(config_file):
     except ConfigError as exc:       # a rule config_errors did not reach by fragments: the loader's own word
         raise UserError(str(exc)) from None
     click.echo(f"{config_file}: ok; bus {cfg.bus.interface}/{cfg.bus.channel}")
+    from .common import _ms, wheel_delays
     for pos, s in cfg.wheels.items():
+        d, da = wheel_delays(s)
         click.echo(f"  {pos}: sensors={s.sensors} estimator={s.primary} periods={s.periods} ppr={s.ppr} "
-                   f"radius={s.radius} output-rate={s.output_rate:g}")
+                   f"radius={s.radius} output-rate={s.output_rate:g} delay={_ms(d)} accel-delay={_ms(da)}")
 
 
 def config_errors(path) -> list[str]:
@@ -75,7 +77,7 @@ def config_errors(path) -> list[str]:
                     except ConfigError as exc:
                         errors.append(str(exc))
                         ok = False
-                if ok:       # the rules between keys (estimator vs sensors, release above lock speed)
+                if ok:       # the rules between keys (estimator vs sensors and delays, release above lock speed)
                     try:
                         _check(spec, f"{where}: [wheels.{pos}]")
                     except ConfigError as exc:

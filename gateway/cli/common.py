@@ -15,8 +15,9 @@ wheel_option = click.option(
     "--wheel", "wheels", multiple=True, metavar="SPEC",
     help="Per-wheel settings POS[:key=value,...], POS in FL FR RL RR; keys sensors (sincos, encoder, "
          "sincos+encoder), periods, ppr, radius, estimator, output-rate, lock-speed, release-speed, "
-         "moving-speed, stale-timeout. Repeat per wheel: only the wheels given run (each --wheel adds one). "
-         "Default: all four wheels, both sensors.")
+         "moving-speed, stale-timeout, delay and accel-delay (the speed's and the acceleration's delay, "
+         "e.g. FL:delay=10ms,accel-delay=20ms). Repeat per wheel: only the wheels given run (each --wheel "
+         "adds one). Default: all four wheels, both sensors.")
 config_option = click.option("--config", "config_file", type=click.Path(dir_okay=False),
                              help="TOML file with [bus] and [wheels.<POS>] tables; the command line overrides it.")
 dbc_option = click.option("--dbc", type=click.Path(dir_okay=False), help="DBC file (default: the gateway's own).")
@@ -150,13 +151,38 @@ def load_calibration_file(path):
         raise UserError(str(exc)) from None
 
 
-def announce_wheels(cfg) -> None:
-    """One line on stderr: which wheels this command runs (given --wheel options replace the default four)."""
+def delay_estimator_of(spec):
+    """The estimator instance a wheel's ``delay``/``accel-delay`` set, built as the engine builds it."""
+    from ..estimators import make_estimator
+    return make_estimator(spec.delay_estimator, sample_rate=1000.0, periods=spec.periods, ppr=spec.ppr,
+                          **spec.delays_for(spec.delay_estimator))
+
+
+def wheel_delays(spec) -> tuple[float, float]:
+    """(speed delay, acceleration delay) in s of a wheel's outputs: what its delay estimator declares."""
+    from ..estimators import declared_delays
+    return declared_delays(delay_estimator_of(spec))
+
+
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:.3g} ms"
+
+
+def wheels_summary(cfg) -> str:
+    """Which wheels run, with sensors, estimator and the delays of speed and acceleration, e.g.
+    ``FL, FR (sincos+encoder, phase-fit: speed 5 ms, accel 15 ms); not run: RL, RR (...)``."""
     from ..config import WHEELS
     groups: dict[tuple, list] = {}
     for w, s in cfg.wheels.items():
-        groups.setdefault((s.sensors, s.primary), []).append(w)
-    runs = "; ".join(f"{', '.join(ws)} ({sensors}, {primary})" for (sensors, primary), ws in groups.items())
+        d, da = wheel_delays(s)
+        groups.setdefault((s.sensors, s.primary, d, da), []).append(w)
+    runs = "; ".join(f"{', '.join(ws)} ({sensors}, {primary}: speed {_ms(d)}, accel {_ms(da)})"
+                     for (sensors, primary, d, da), ws in groups.items())
     rest = [w for w in WHEELS if w not in cfg.wheels]
-    click.echo(f"wheels: {runs or 'none'}" + (f"; not run: {', '.join(rest)} (each needs its own --wheel)"
-                                              if rest else ""), err=True)
+    return f"{runs or 'none'}" + (f"; not run: {', '.join(rest)} (each needs its own --wheel)" if rest else "")
+
+
+def announce_wheels(cfg) -> None:
+    """One line on stderr: which wheels this command runs (given --wheel options replace the default four),
+    each with its estimator and the delays of its speed and acceleration."""
+    click.echo(f"wheels: {wheels_summary(cfg)}", err=True)

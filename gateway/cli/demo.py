@@ -68,14 +68,15 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     stop = asyncio.Event()
     gw = asyncio.create_task(serve(core, gw_bus, stop))
     tty = sys.stdout.isatty()
+    note = delay_note(cfg)
     click.echo(f"demo: scenario '{scenario}', {sc.duration:g} s, {len(frames)} sensor frames on virtual channel {channel}")
     start = time.monotonic()
     ecus = asyncio.create_task(send_frames_async(ecu_bus, frames))
     while not ecus.done():
         await asyncio.sleep(0.25 if tty else 0.5)
-        _table(sc, latest, time.monotonic() - start, cfg, tty)
+        _table(sc, latest, time.monotonic() - start, cfg, tty, note)
     await asyncio.sleep(0.02)
-    _table(sc, latest, sc.duration, cfg, False)
+    _table(sc, latest, sc.duration, cfg, False, note)
     stop.set()
     code = await gw
     mon.stop()
@@ -91,7 +92,27 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     return code == 0
 
 
-def _table(sc, latest, t, cfg, redraw):
+def delay_note(cfg) -> str:
+    """One line for under the table: each wheel's acceleration delay and its expected noise at constant
+    speed (the estimator's white-noise figure at the ICD's 6 mV on 4.5 V), and how to trade them."""
+    from ..estimators.bounds import phase_noise_sigma
+    from .common import _ms, delay_estimator_of
+    from ..estimators import declared_delays
+    parts: dict[str, list] = {}
+    for w, spec in cfg.wheels.items():
+        est = delay_estimator_of(spec)
+        d, da = declared_delays(est)
+        noise = getattr(est, "white_noise_rms", None)
+        text = f"accel {_ms(da)} behind (speed {_ms(d)})"
+        if noise is not None:
+            text += f", noise ~{noise(phase_noise_sigma())[1]:.0f} rad/s^2 RMS at 6 mV"
+        parts.setdefault(f"{spec.delay_estimator} " + text, []).append(w)
+    first = next(iter(cfg.wheels))
+    return ("; ".join(f"{', '.join(ws)}: {t}" for t, ws in parts.items()) +
+            f"; longer is quieter and slower: --wheel {first}:accel-delay=30ms")
+
+
+def _table(sc, latest, t, cfg, redraw, note=""):
     t = min(t, sc.duration)
     lines = [f"t = {t:5.2f} s   vehicle {float(sc.vehicle_speed_at(t)):5.1f} m/s",
              "wheel  speed rad/s (truth)   accel rad/s^2 (truth)   Q  locked  slip %"]
@@ -105,5 +126,7 @@ def _table(sc, latest, t, cfg, redraw):
         lines.append(f"{w:5}  {sp:8.2f} ({float(wt):8.2f})   {a.get('Accel', math.nan):9.1f} ({float(at):9.1f})"
                      f"   {int(s['Quality']) if 'Quality' in s else '-'}  {'LOCK' if lk.get('Locked') else '  - '}   "
                      f"{'n/a' if math.isnan(slip) else int(slip)}")
+    if note:
+        lines.append(note)
     text = "\n".join(lines)
     click.echo(("\x1b[H\x1b[2J" + text) if redraw else text + "\n")

@@ -10,7 +10,7 @@ import threading
 import click
 
 from .common import (FiniteFloatRange, check_interface, config_option, dbc_option, load_calibration_file,
-                     make_config, scenario_type, wheel_option)
+                     make_config, scenario_type, wheel_option, wheels_summary)
 
 log = logging.getLogger("gateway")
 
@@ -61,8 +61,7 @@ def command(interface, channel, dbc, wheels, config_file, calibration, record_di
         bus = open_bus(cfg, can_filters=filters)
     except Exception as exc:  # python-can raises many kinds here; all mean "cannot open"
         raise click.ClickException(f"cannot open {cfg.bus.interface} channel {cfg.bus.channel}: {exc}") from None
-    log.info("gateway on %s/%s, wheels %s", cfg.bus.interface, cfg.bus.channel,
-             ", ".join(f"{w}({s.sensors},{s.primary})" for w, s in cfg.wheels.items()))
+    log.info("gateway on %s/%s, wheels: %s", cfg.bus.interface, cfg.bus.channel, wheels_summary(cfg))
     ecu_stop = threading.Event()
     ecu_thread = _start_simulated_ecus(cfg, scenario, seed, ecu_stop) if scenario else None
 

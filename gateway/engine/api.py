@@ -96,13 +96,13 @@ class Engine:
             k[W.WI_HAS_SC], k[W.WI_HAS_EN], k[W.WI_MODE], k[W.WI_PPR] = spec.has_sincos, spec.has_encoder, mode, spec.ppr
             if spec.has_sincos:
                 kind, f, i = sincos_kernel_state(make_estimator(sc_name, sample_rate=W.SINCOS_RATE,
-                                                                periods=spec.periods))
+                                                                periods=spec.periods, **spec.delays_for(sc_name)))
                 k[W.WI_SC_KIND] = kind
                 add(f, i, w, 0)
             else:
                 add(np.zeros(0), np.zeros(0, np.int64), w, 0)
             if spec.has_encoder:
-                kind, f, i = encoder_kernel_state(make_estimator(en_name, ppr=spec.ppr))
+                kind, f, i = encoder_kernel_state(make_estimator(en_name, ppr=spec.ppr, **spec.delays_for(en_name)))
                 k[W.WI_EN_KIND] = kind
                 add(f, i, w, 4)
             else:

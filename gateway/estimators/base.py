@@ -38,6 +38,29 @@ class Estimate:
     stale: bool = False
 
 
+def ms(seconds: float) -> str:
+    """A delay as the user writes it: ``5 ms``, ``2.5 ms``."""
+    return f"{seconds * 1e3:.6g} ms"
+
+
+def no_choosable_delay(name: str, why: str, delay, accel_delay) -> dict:
+    """``delay_parameters`` of an estimator whose delay is not a parameter: {} when none is asked for."""
+    for key, value in (("delay", delay), ("accel-delay", accel_delay)):
+        if value is not None:
+            raise ValueError(f"estimator {name}: {key} = {ms(value)} cannot be given; {why}")
+    return {}
+
+
+def one_delay_for_both(name: str, delay, accel_delay, gives) -> float | None:
+    """The one delay of an estimator that gives speed and acceleration at the same instant: ``delay``, or
+    ``accel_delay`` when only that is given; an error when both are given and differ (beyond 1 ns)."""
+    if delay is not None and accel_delay is not None and abs(delay - accel_delay) > 1e-9:
+        raise ValueError(f"estimator {name}: accel-delay = {ms(accel_delay)} cannot differ from delay = "
+                         f"{ms(delay)}; {name} gives speed and acceleration from one {gives} "
+                         f"(accel-delay = delay)")
+    return delay if delay is not None else accel_delay
+
+
 class KernelState:
     """The state arrays of an estimator whose arithmetic is its module's njit kernel (docs/engine.md):
     subclasses set ``kind`` (kinds.py) and ``_reset_kernel`` and adopt the (f, i) of ``build_<kind>``."""
@@ -74,6 +97,14 @@ class SinCosEstimator(ABC):
     def warmup_samples(self) -> int:
         """Samples needed after a reset before the first estimate."""
         return 1
+
+    @classmethod
+    def delay_parameters(cls, delay: float | None, accel_delay: float | None,
+                         sample_rate: float = 1000.0) -> dict:
+        """Constructor parameters that give speed ``delay`` and acceleration ``accel_delay`` (s; None: the
+        estimator's own); ValueError naming the estimator, the value and what it can give. Subclasses with
+        a window or a bandwidth map the delays onto it."""
+        return no_choosable_delay(cls.name, "its delay is not a parameter", delay, accel_delay)
 
     @abstractmethod
     def reset(self) -> None:
@@ -114,6 +145,18 @@ class EncoderEstimator(ABC):
     def nominal_delay_s(self) -> float:
         """Typical delay of the estimate; for edge-based methods it depends on speed (see each class)."""
         return 0.0
+
+    @property
+    def nominal_accel_delay_s(self) -> float:
+        """Typical delay of the acceleration (the speed's unless a method says otherwise)."""
+        return self.nominal_delay_s
+
+    @classmethod
+    def delay_parameters(cls, delay: float | None, accel_delay: float | None,
+                         sample_rate: float = 1000.0) -> dict:
+        """As ``SinCosEstimator.delay_parameters``."""
+        return no_choosable_delay(cls.name, "its delay is set by the edge times, not by a parameter", delay,
+                                  accel_delay)
 
     @abstractmethod
     def reset(self) -> None:

@@ -132,7 +132,15 @@ class FusedSinCosEncoder:
             raise ValueError(f"stale_frames must be >= 1, got {stale_frames!r}")
         self.stale_frames = int(stale_frames)
         self.delay_s = self.sc.delay_s
+        self.accel_delay_s = getattr(self.sc, "accel_delay_s", self.sc.delay_s)
         self.reset()
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0, sincos: str | None = None) -> dict:
+        """The delays are its Sin-Cos estimator's (the primary); the tone-wheel fallback keeps its own."""
+        from . import DEFAULT_SINCOS, ESTIMATORS
+        inner = ESTIMATORS[sincos or DEFAULT_SINCOS].delay_parameters(delay, accel_delay, sample_rate)
+        return {"sincos_params": inner} if inner else {}
 
     @property
     def warmup_samples(self) -> int:

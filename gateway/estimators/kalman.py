@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..engine._jit import njit_noalloc as njit
+from .base import ms, one_delay_for_both
 from .bounds import phase_noise_sigma, polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_KF
 from .phase import TR_F, TR_GAIN, TR_I, TR_MIN_RADIUS, remainder_2pi, tracker_push, tracker_reset
@@ -308,3 +309,13 @@ class FixedLagKalman(KernelSinCos):
     @property
     def warmup_samples(self) -> int:
         return self.init_samples + self.lag_int
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        """The fixed lag, 0 to 500 ms (speed at the fractional lag, acceleration at the whole lag: one state)."""
+        d = one_delay_for_both(cls.name, delay, accel_delay, "smoothed state")
+        if d is None:
+            return {}
+        if not 0.0 <= d <= 0.5:
+            raise ValueError(f"estimator {cls.name}: delay = {ms(d)} cannot be given; it gives 0 to 500 ms")
+        return {"delay": float(d)}

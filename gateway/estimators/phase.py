@@ -16,11 +16,12 @@ time derivatives are taken by a least-squares polynomial fit *of the phase*
 
     speed  = (1/P) sum_k g1_k phi_(n-k)        accel = (1/P) sum_k g2_k phi_(n-k)
 
-with g1 = 1st-derivative kernel of an order-``speed_order`` fit over ``speed_window``
-and g2 = 2nd-derivative kernel of an order-``accel_order`` fit over ``accel_window``,
-both evaluated ``delay`` before the newest sample (``gateway.estimators.bounds.
-polyfit_kernel``; not necessarily the window centre, and not necessarily a whole
-number of samples). P = electrical periods per revolution.
+with g1 = 1st-derivative kernel of an order-``speed_order`` fit over ``speed_window``,
+evaluated ``delay`` before the newest sample, and g2 = 2nd-derivative kernel of an
+order-``accel_order`` fit over ``accel_window``, evaluated ``accel_delay`` before it
+(``gateway.estimators.bounds.polyfit_kernel``; not necessarily the window centre, and
+not necessarily a whole number of samples). Both come from the same ring of phases in
+one pass: two delays, one estimator. P = electrical periods per revolution.
 
 Properties that follow:
 
@@ -37,7 +38,10 @@ Properties that follow:
 
 Default windows for a delay budget d (``speed_window``/``accel_window`` = None):
 speed over max(2 d, 10 ms) (centred when d >= 5 ms: at the centre order 1 and 2 are
-the same fit), acceleration over max(2 d, d + 11 ms) with a cubic. They were chosen
+the same fit), acceleration over max(2 d_a, d_a + 11 ms) with a cubic, d_a =
+``accel_delay``. Its default, 15 ms, is the shortest with at most 10 rad/s^2 RMS noise
+at constant speed (6 mV on 4.5 V): a wheel-deceleration threshold of an ABS logic
+(about -50 rad/s^2) needs it; 5 ms gives ~70 rad/s^2 (``docs/accuracy.md``). They were chosen
 on the paper's ABS manoeuvre (steps of 2000 rad/s^2, the hardest case for any
 fixed-delay linear estimator) against the constant-speed noise; see
 ``docs/accuracy.md`` for the trade-off. Longer windows lower the constant-speed noise
@@ -63,6 +67,7 @@ import math
 import numpy as np
 
 from ..engine._jit import njit_noalloc as njit
+from .base import ms
 from .bounds import polyfit_kernel
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PHASE_FIT
 from .sincos_wrapper import KernelSinCos, check_rate_and_periods, ring_put
@@ -182,27 +187,36 @@ def unwrap_phase(sin, cos, min_radius: float = 0.2, gain: float = 0.25) -> tuple
     return ph, r
 
 
-def _windows(sample_rate, delay, speed_window, accel_window, speed_order, accel_order):
-    """Lag (samples, may be fractional) and window lengths (samples) for parameters given in s.
+#: s, the acceleration's default delay (module docstring)
+ACCEL_DELAY = 0.015
+#: s, the longest delay (either) a user may ask for: a 1 s window of 1000 samples per fit
+MAX_DELAY = 0.5
+
+
+def _windows(sample_rate, delay, accel_delay, speed_window, accel_window, speed_order, accel_order):
+    """Lags (samples, may be fractional) and window lengths (samples) for parameters given in s:
+    (speed lag, accel lag, speed window, accel window).
 
     A window of span W s holds round(W fs) + 1 samples; it is enlarged if needed so that it contains
     the evaluation instant and at least order + 1 samples."""
-    if not delay >= 0.0:
-        raise ValueError(f"delay must be >= 0 s, got {delay!r}")
+    for key, d in (("delay", delay), ("accel_delay", accel_delay)):
+        if not 0.0 <= d <= MAX_DELAY:
+            raise ValueError(f"{key} must be 0 to {MAX_DELAY} s, got {d!r}")
     if int(speed_order) < 1:
         raise ValueError(f"speed_order must be >= 1, got {speed_order!r}")
     if int(accel_order) < 2:
         raise ValueError(f"accel_order must be >= 2, got {accel_order!r}")
     lag = delay * sample_rate
+    lag_a = accel_delay * sample_rate
     if speed_window is None:
         speed_window = max(2.0 * delay, 0.010)
     if accel_window is None:
-        accel_window = max(2.0 * delay, delay + 0.011)
+        accel_window = max(2.0 * accel_delay, accel_delay + 0.011)
     lv = int(round(speed_window * sample_rate)) + 1
     la = int(round(accel_window * sample_rate)) + 1
     lv = max(lv, int(math.ceil(lag - 1e-9)) + 1, int(speed_order) + 1)
-    la = max(la, int(math.ceil(lag - 1e-9)) + 1, int(accel_order) + 1)
-    return lag, lv, la
+    la = max(la, int(math.ceil(lag_a - 1e-9)) + 1, int(accel_order) + 1)
+    return lag, lag_a, lv, la
 
 
 # ---------------------------------------------------------------- phase-fit kernel
@@ -227,15 +241,16 @@ PF_I = TR_I + 9
 def build_phase_fit(sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005,
                     speed_window: float | None = None, accel_window: float | None = None,
                     speed_order: int = 2, accel_order: int = 3, min_radius: float = 0.2,
-                    unwrap_gain: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+                    unwrap_gain: float = 0.25, accel_delay: float = ACCEL_DELAY) -> tuple[np.ndarray, np.ndarray]:
     """State arrays of ``phase-fit`` (parameters as ``UnwrappedPhaseFit``), reset."""
     sample_rate, periods = check_rate_and_periods(sample_rate, periods)
     dt = 1.0 / float(sample_rate)
-    lag, lv, la = _windows(float(sample_rate), float(delay), speed_window, accel_window, speed_order,
-                           accel_order)
-    # the coefficient kernels are computed here, at build time, in numpy (bounds.polyfit_kernel)
+    lag, lag_a, lv, la = _windows(float(sample_rate), float(delay), float(accel_delay), speed_window,
+                                  accel_window, speed_order, accel_order)
+    # the coefficient kernels are computed here, at build time, in numpy (bounds.polyfit_kernel); each
+    # kernel applies to the newest lv (la) phases, so its lag counts from the newest sample
     kv = polyfit_kernel(lv, int(speed_order), lag, 1, dt) / int(periods)
-    ka = polyfit_kernel(la, int(accel_order), lag, 2, dt) / int(periods)
+    ka = polyfit_kernel(la, int(accel_order), lag_a, 2, dt) / int(periods)
     w = max(lv, la)
     kv_at = PF_F
     ka_at = kv_at + lv
@@ -278,23 +293,26 @@ def push_phase_fit(f, i, t, sin, cos):
 
 @njit
 def estimate_phase_fit(f, i, out):
-    """speed = sum_k kv_k phi_(n-k), accel = sum_k ka_k phi_(n-k) (module docstring), at t - delay."""
+    """speed = sum_k kv_k phi_(n-k) at t - delay, accel = sum_k ka_k phi_(n-k) at t - accel_delay (module
+    docstring); the speed from its own window's worth of samples, the acceleration NaN until its window fills."""
     n = i[PF_N]
     w = i[PF_W]
-    if n < w:
+    lv = i[PF_LV]
+    if n < lv:
         return False
     end = i[PF_PH] + n % w + w       # one past the newest phase in the doubled ring
     ref = f[end - 1]                 # kernels sum to zero: subtract a reference for precision
-    lv = i[PF_LV]
     kv = i[PF_KV]
     speed = 0.0
     for k in range(lv):
         speed += f[kv + k] * (f[end - lv + k] - ref)
     la = i[PF_LA]
     ka = i[PF_KA]
-    accel = 0.0
-    for k in range(la):
-        accel += f[ka + k] * (f[end - la + k] - ref)
+    accel = math.nan
+    if n >= la:
+        accel = 0.0
+        for k in range(la):
+            accel += f[ka + k] * (f[end - la + k] - ref)
     # radius interpolated lag samples before the newest one
     rn = i[PF_R] + n % w + w - 1 - i[PF_LAG_INT]
     radius = f[rn]
@@ -313,9 +331,11 @@ class UnwrappedPhaseFit(KernelSinCos):
     """Least-squares fit of the unwrapped electrical phase, evaluated ``delay`` s before the newest
     sample (``phase-fit``); see the module docstring. A wrapper of the kernel ``*_phase_fit``.
 
-    delay         s, the declared delay: ``Estimate.t`` = sample time - delay (any value >= 0)
+    delay         s, the speed's delay: ``Estimate.t`` = sample time - delay (0 to 0.5 s)
+    accel_delay   s, the acceleration's delay: it describes sample time - accel_delay (0 to 0.5 s)
     speed_window  s, span of the speed fit (None: max(2 delay, 10 ms)); speed_order its order
-    accel_window  s, span of the acceleration fit (None: max(2 delay, delay + 11 ms)); accel_order
+    accel_window  s, span of the acceleration fit (None: max(2 accel_delay, accel_delay + 11 ms));
+                  accel_order its order
     min_radius    V, samples below it carry no phase (the tracker coasts)
     unwrap_gain   gain of the per-sample increment tracker used to predict the next phase
     """
@@ -329,19 +349,39 @@ class UnwrappedPhaseFit(KernelSinCos):
     def __init__(self, sample_rate: float = 1000.0, periods: int = 1, delay: float = 0.005,
                  speed_window: float | None = None, accel_window: float | None = None,
                  speed_order: int = 2, accel_order: int = 3, min_radius: float = 0.2,
-                 unwrap_gain: float = 0.25):
+                 unwrap_gain: float = 0.25, accel_delay: float = ACCEL_DELAY):
         super().__init__(sample_rate, periods)
         self._adopt(*build_phase_fit(sample_rate, periods, delay, speed_window, accel_window, speed_order,
-                                     accel_order, min_radius, unwrap_gain))
+                                     accel_order, min_radius, unwrap_gain, accel_delay))
         f, i = self._f, self._i
-        self.delay = float(delay)
+        self.delay, self.accel_delay = float(delay), float(accel_delay)
         self.speed_order, self.accel_order = int(speed_order), int(accel_order)
         self.lag = self.delay * self.sample_rate
+        self.accel_lag = self.accel_delay * self.sample_rate
         self.speed_len, self.accel_len, self.window = int(i[PF_LV]), int(i[PF_LA]), int(i[PF_W])
         self.delay_s = float(f[PF_DELAY_S])
+        self.accel_delay_s = self.accel_lag * self.dt
         self.kv = f[i[PF_KV]:i[PF_KV] + self.speed_len]     # views of the kernel's constants
         self.ka = f[i[PF_KA]:i[PF_KA] + self.accel_len]
 
     @property
     def warmup_samples(self) -> int:
-        return self.window
+        return self.speed_len       # the acceleration is NaN until accel_len samples
+
+    def white_noise_rms(self, sigma_phi: float) -> tuple[float, float]:
+        """(speed, acceleration) RMS for white electrical-phase noise ``sigma_phi`` rad at constant speed:
+        sigma ||kernel||, which is the Cramer-Rao bound of the fit's window at its lag (``bounds.polyfit_crb``)."""
+        return float(sigma_phi * np.linalg.norm(self.kv)), float(sigma_phi * np.linalg.norm(self.ka))
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        """Any delays from 0 to ``MAX_DELAY``, fractional samples included: the fits are evaluated there."""
+        params = {}
+        for key, name, value in (("delay", "delay", delay), ("accel-delay", "accel_delay", accel_delay)):
+            if value is None:
+                continue
+            if not 0.0 <= value <= MAX_DELAY:
+                raise ValueError(f"estimator {cls.name}: {key} = {ms(value)} cannot be given; it gives 0 to "
+                                 f"{ms(MAX_DELAY)}")
+            params[name] = float(value)
+        return params

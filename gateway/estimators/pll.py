@@ -39,6 +39,10 @@ Interpretation choices (each changes the numbers, so each is a parameter):
   ``warmup_samples`` (until the linearised loops' fast modes have decayed to 1 %)
   return None.
 
+Chosen delays (``delay_parameters``): the speed's delay sets Kp1 (its bandwidth), the
+acceleration's sets Kp2 (loop 2's bandwidth, tau kept), each found by root-finding on the
+linearised delays below; the integral gains stay the paper's.
+
 Delays: loop 1 makes w a low-pass-filtered derivative, lagging the true speed by
 about 1/(Kp1 A) - dt/2 = 3.2 ms; loop 2 adds about 1/Kp2 minus a discretisation
 sample, so the acceleration lags by about 5 ms. ``delay_s`` (speed, used for
@@ -55,6 +59,7 @@ import numpy as np
 
 from ..engine._jit import njit_noalloc as njit
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_PLL
+from .base import ms
 from .phase import remainder_2pi
 from .sincos_wrapper import KernelSinCos, check_rate_and_periods
 
@@ -205,3 +210,36 @@ class DualPLL(KernelSinCos):
     @property
     def warmup_samples(self) -> int:
         return self._warmup
+
+    #: gain ranges searched by ``delay_parameters`` (loop 1 is unstable above Kp1 A dt = 2)
+    KP1_RANGE = (3.0, 400.0)
+    KP2_RANGE = (20.0, 3000.0)
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0, amplitude: float = 4.5) -> dict:
+        """Kp1 for the speed's ``delay`` and Kp2 for ``accel_delay`` (module docstring), at the declared
+        amplitude; ValueError with the range these gains give."""
+        from scipy.optimize import brentq   # here: only a chosen PLL delay needs it
+        dt = 1.0 / float(sample_rate)
+        base = dict(kp1=60.0, ki1=0.1, kp2=400.0, ki2=0.1, tau=0.005)
+
+        def delays(**kw):
+            p = dict(base, **kw)
+            return pll_delays(p["kp1"], p["ki1"], p["kp2"], p["ki2"], p["tau"], dt, float(amplitude))
+
+        params = {}
+        if delay is not None:
+            lo, hi = (delays(kp1=k)[0] for k in cls.KP1_RANGE[::-1])
+            if not lo <= delay <= hi:
+                raise ValueError(f"estimator {cls.name}: delay = {ms(delay)} cannot be given; it gives "
+                                 f"{ms(round(lo, 6))} to {ms(round(hi, 4))} (Kp1 {cls.KP1_RANGE[1]:g} to "
+                                 f"{cls.KP1_RANGE[0]:g} at {amplitude:g} V)")
+            params["kp1"] = base["kp1"] = brentq(lambda k: delays(kp1=k)[0] - delay, *cls.KP1_RANGE, xtol=1e-9)
+        if accel_delay is not None:
+            lo, hi = (delays(kp2=k)[1] for k in cls.KP2_RANGE[::-1])
+            if not lo <= accel_delay <= hi:
+                raise ValueError(f"estimator {cls.name}: accel-delay = {ms(accel_delay)} cannot be given with "
+                                 f"a speed delay of {ms(round(delays()[0], 6))}; it gives {ms(round(lo, 5))} "
+                                 f"to {ms(round(hi, 4))} (Kp2 {cls.KP2_RANGE[1]:g} to {cls.KP2_RANGE[0]:g})")
+            params["kp2"] = brentq(lambda k: delays(kp2=k)[1] - accel_delay, *cls.KP2_RANGE, xtol=1e-9)
+        return params

@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from ..engine._jit import njit_noalloc as njit
+from .base import ms, one_delay_for_both
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SPEED, EST_STALE, EST_T, K_SG
 from .sincos_wrapper import KernelSinCos, check_rate_and_periods, ring_put
 
@@ -154,3 +155,24 @@ class SavitzkyGolaySinCos(KernelSinCos):
     @property
     def warmup_samples(self) -> int:
         return self.window
+
+    def white_noise_rms(self, sigma_phi: float) -> tuple[float, float]:
+        """(speed, acceleration) RMS for white phase noise ``sigma_phi`` rad (channel noise / amplitude) at
+        low speed, to first order in the noise: eqs. 7-8 pass it through the derivative kernels."""
+        k = np.linalg.norm(self.kernels[1:], axis=1) * sigma_phi / self.periods
+        return float(k[0]), float(k[1])
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        """The delay is the side points S (eqs. 9-11 at the window centre): a whole number of samples,
+        2 to 500 (a cubic needs 2 S + 1 > 4 samples); speed and acceleration share the window."""
+        d = one_delay_for_both(cls.name, delay, accel_delay, "window centre")
+        if d is None:
+            return {}
+        side = d * sample_rate
+        whole = round(side)
+        if abs(side - whole) > 1e-6 or not 2 <= whole <= 500:
+            dt = 1.0 / sample_rate
+            raise ValueError(f"estimator {cls.name}: delay = {ms(d)} cannot be given; it gives a whole number of "
+                             f"samples (side points) from {ms(2 * dt)} to {ms(500 * dt)} in steps of {ms(dt)}")
+        return {"side_points": int(whole)}

@@ -57,7 +57,7 @@ import math
 import numba
 import numpy as np
 
-from .base import EncoderEstimator, Estimate, KernelState
+from .base import EncoderEstimator, Estimate, KernelState, ms, no_choosable_delay
 from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T, K_DLMT, K_M, K_MT, K_T
 
 FRAME_PERIOD = 0.005   # s, ENC frame period of the ICD
@@ -252,6 +252,32 @@ class MTMethod(KernelEncoder):
         # speed that is about half a calculation period (5 ms at 100 Hz).
         return 0.5 * self.calc_frames * FRAME_PERIOD
 
+    @property
+    def nominal_accel_delay_s(self) -> float:
+        # eq. 12 differences two speeds one calculation period apart: half a period older than either
+        return self.calc_frames * FRAME_PERIOD
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        """The calculation period: ``calc_frames`` ENC frames give a speed delay of half of it and an
+        acceleration delay of all of it (speed 2.5 ms steps, acceleration = 2 x speed)."""
+        half = 0.5 * FRAME_PERIOD
+        n_speed = None if delay is None else delay / half
+        n_accel = None if accel_delay is None else accel_delay / FRAME_PERIOD
+        n = n_speed if n_speed is not None else n_accel
+        if n is None:
+            return {}
+        given = ("delay", delay) if n_speed is not None else ("accel-delay", accel_delay)
+        if abs(n - round(n)) > 1e-6 or not 1 <= round(n) <= 200:
+            raise ValueError(f"estimator {cls.name}: {given[0]} = {ms(given[1])} cannot be given; it gives a "
+                             f"speed delay of half its calculation period, {ms(half)} to {ms(200 * half)} in steps "
+                             f"of {ms(half)}, and an acceleration delay of twice that")
+        if n_speed is not None and n_accel is not None and abs(n_speed - n_accel) > 1e-6:
+            raise ValueError(f"estimator {cls.name}: accel-delay = {ms(accel_delay)} cannot be given with "
+                             f"delay = {ms(delay)}; its acceleration delay is twice the speed's "
+                             f"({ms(2 * delay)})")
+        return {"calc_frames": int(round(n))}
+
 
 class DLMTMethod(MTMethod):
     """Divisionless MT method (``dlmt``): MT's x and T_MT, no division by T_MT.
@@ -350,6 +376,10 @@ class MMethod(KernelEncoder):
     def nominal_delay_s(self) -> float:
         # Middle of the period, measured from the frame time that closes it.
         return 0.5 * self.calc_frames * FRAME_PERIOD
+
+    # the same calculation period as MT sets both delays
+    nominal_accel_delay_s = MTMethod.nominal_accel_delay_s
+    delay_parameters = classmethod(MTMethod.delay_parameters.__func__)
 
 
 # ----------------------------------------------------------------------------- t
@@ -452,3 +482,13 @@ class TMethod(KernelEncoder):
         # Middle of T_T, which at speed spans the last frame of the period (half a frame
         # before its last edge); at low speed it spans up to the whole period.
         return 0.5 * FRAME_PERIOD
+
+    @property
+    def nominal_accel_delay_s(self) -> float:
+        # eq. 12 over two speeds one calculation period apart
+        return 0.5 * FRAME_PERIOD + 0.5 * self.calc_frames * FRAME_PERIOD
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        return no_choosable_delay(cls.name, "its speed describes the last pulse period (half a frame, "
+                                  f"{ms(0.5 * FRAME_PERIOD)}) whatever its calculation period", delay, accel_delay)

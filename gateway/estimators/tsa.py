@@ -52,6 +52,7 @@ import math
 
 import numpy as np
 
+from .base import no_choosable_delay
 from .kinds import K_NOTCH, K_TSA, K_TSA_NRLS
 from .tonewheel import KernelEncoder, _check_ppr, _fresh, _held, njit
 
@@ -313,6 +314,11 @@ class TSA(KernelEncoder):
         # The value describes the newest event itself (no filter delay); its age at
         # the frame is the time since the newest edge, speed-dependent.
         return 0.0
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        return no_choosable_delay(cls.name, "its fit over the last edge times describes the newest edge (no "
+                                  "filter delay; the age of that edge depends on the speed)", delay, accel_delay)
 
 
 # ----------------------------------------------------------------------------- tsa-nrls, Fig. 4
@@ -719,3 +725,8 @@ class TSANotch(TSA):
     @property
     def nominal_delay_s(self) -> float:
         return float(self._f[F_DELAY])
+
+    @classmethod
+    def delay_parameters(cls, delay, accel_delay, sample_rate: float = 1000.0) -> dict:
+        return no_choosable_delay(cls.name, "the notch's delay is 2 damping / (revolution frequency), set by the "
+                                  "wheel's speed (10-15 ms)", delay, accel_delay)
