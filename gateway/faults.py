@@ -26,6 +26,8 @@ class Fault(IntEnum):
     ESTIMATOR_DIVERGENCE = 8  # non-finite or |speed| > 500 rad/s or |accel| > 20000 rad/s^2
     SENSOR_DISAGREEMENT = 9   # Sin-Cos and encoder differ by > max(2 rad/s, 10 %) for 50 ms (compared
                               # only while the encoder updates within 20 ms, i.e. above ~7 rad/s at 48 ppr)
+    SENSOR_CHANGED = 10       # the online Sin-Cos calibration saw its learned parameters jump beyond their
+                              # uncertainty (sensor replaced, magnet moved): re-learning (gateway.engine.learn)
 
 
 #: faults that make the output invalid (Quality 2); every other active fault degrades it (Quality 1)
@@ -33,7 +35,7 @@ INVALIDATING = {Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.ESTIMATOR_DIVERGE
 #: severity order for the single FaultCode of WHEEL_DIAG (most severe first)
 SEVERITY = [Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.ESTIMATOR_DIVERGENCE, Fault.SUPPLY_FAULT,
             Fault.CLIPPING, Fault.IMPLAUSIBLE_ENCODER, Fault.DEGRADED_SIGNAL, Fault.SENSOR_DISAGREEMENT,
-            Fault.COUNTER_GAP]
+            Fault.COUNTER_GAP, Fault.SENSOR_CHANGED]
 
 HOLD_S = 0.1
 

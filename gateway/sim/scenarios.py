@@ -167,6 +167,16 @@ def _highspeed(t, r, speed):
     return _same(w), w * r, {}
 
 
+def _torsional(t, r, speed):
+    """Constant speed (``speed``, default 60 rad/s) with a true 14 Hz torsional oscillation of 3 rad/s
+    amplitude (driveline/tyre mode): real wheel motion that both sensors see and nothing may learn."""
+    w = (60.0 if speed is None else float(speed)) + TORSIONAL_AMPLITUDE * np.sin(2 * np.pi * TORSIONAL_HZ * t)
+    return _same(w), np.abs(w) * r, {}
+
+
+TORSIONAL_HZ, TORSIONAL_AMPLITUDE = 14.0, 3.0
+
+
 def _first_zero(t, omega, v):
     idx = np.nonzero((omega <= 0.0) & (v > 0.5))[0]
     return float(t[idx[0]]) if len(idx) else float("nan")
@@ -181,4 +191,5 @@ SCENARIOS = {
     "crawl": (10.0, _crawl),
     "reverse": (8.0, _reverse),
     "highspeed": (2.0, _highspeed),
+    "torsional": (4.0, _torsional),
 }

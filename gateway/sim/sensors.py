@@ -30,6 +30,9 @@ class SinCosSensor:
     quadrature: float = 0.0        # rad, phase error of the cosine channel
     channel_delay: float = 0.0     # s, cosine sampled this long after the sine
     harmonic3: float = 0.0         # relative amplitude of a 3rd electrical harmonic in both channels
+    step_at: float = float("inf")  # s from the run's start: the step_* changes apply from then on (a sensor
+    step_offset_sin: float = 0.0   # replaced, a magnet moved): V added to the offsets
+    step_offset_cos: float = 0.0
 
     def sample(self, motion, t: np.ndarray, rng: np.random.Generator):
         """ADC raw codes (int) of sine and cosine at true times ``t``, and the over-range flag per sample."""
@@ -39,6 +42,10 @@ class SinCosSensor:
         s = a * self.gain_sin * (np.sin(th_s) + self.harmonic3 * np.sin(3 * th_s)) + self.offset_sin
         c = a * self.gain_cos * (np.cos(th_c + self.quadrature) + self.harmonic3 * np.cos(3 * th_c)) \
             + self.offset_cos
+        if self.step_offset_sin or self.step_offset_cos:
+            after = np.asarray(t) >= self.step_at
+            s = s + self.step_offset_sin * after
+            c = c + self.step_offset_cos * after
         if self.noise:
             s = s + rng.normal(0.0, self.noise, s.shape)
             c = c + rng.normal(0.0, self.noise, c.shape)

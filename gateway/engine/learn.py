@@ -1,0 +1,501 @@
+"""Online Sin-Cos calibration: offset, gain and quadrature per channel learned from the samples while driving.
+
+Model (the same as ``gateway.sincos_model``, Alcazar Vargas et al. 2021, Fig. 13, plus quadrature):
+``Sin = A(1+g_s) sin(th) + o_s``, ``Cos = A(1+g_c) cos(th + q) + o_c``: the samples lie on an ellipse
+whatever the wheel does. The tracker fits that ellipse as the conic ``a x^2 + b xy + c y^2 + d x + e y = 1``
+(x = Cos, y = Sin, scaled by the nominal 4.5 V) by least squares with exponential forgetting *per electrical
+revolution*: the normal equations of each complete revolution are summed first (the batch), and a batch that
+passed the gates is folded in as ``N = lambda N + N_batch``. This is recursive least squares with forgetting
+(RLS), batched so that every accepted piece of data covers the whole circle: a sample-wise RLS forgets the
+far side of the circle while the wheel creeps and becomes ill-posed exactly then.
+
+Why wheel motion is not learned: the ellipse is a property of the sensor, not of the motion - a torsional
+oscillation, ABS cycling or any speed profile moves the samples *along* the ellipse, never off it. Only the
+coverage can suffer (a revolution swept non-uniformly weighs arcs unequally, which leaves an unbiased fit
+unbiased), and the gates keep that in hand:
+
+- a batch is one electrical revolution, unwrapped angle swept by 2 pi, in 1/300 .. 5 s (electrical speed
+  about 1.3 .. 300 rad/s; above it too few samples per revolution and the channel delay looks like quadrature);
+- no engine fault active at any sample of it (other than this module's own SENSOR_CHANGED), contiguous
+  samples (a gap or an ECU restart drops the batch).
+
+Uncertainty: ``cov(x) ~ s^2 N^-1`` with ``s^2`` the weighted residual variance of the conic (conservative
+under forgetting: the weights are <= 1), propagated to each physical parameter with a finite-difference
+Jacobian of the conic -> (offsets, gains, quadrature) conversion (the conversion ``ellipse_fit_ring`` also
+does for WHEEL_DIAG). A parameter is applied only when it is significant, ``|p| > K_SIG sigma``, and only
+after ``MIN_REVS`` accepted revolutions; the applied correction moves to a new value over about half an
+electrical revolution (a step of the corrected angle would be a speed spike in the estimator).
+
+Safety (each rule has a test, tests/test_learning_safety.py):
+
+- *beside*: the uncorrected samples (the calibrated ones, what the gateway uses without learning) and the
+  corrected ones run through the same short-window speed estimate (angle difference over ``SPEED_WINDOW``
+  samples); per revolution their disagreement with the tone wheel's speed (mean square, at each new
+  tone-wheel estimate) decides, or, without a usable tone wheel, the radius residual (variance of the radius
+  over the revolution). A correction that is worse than no correction by ``WORSE_MARGIN`` for ``WORSE_REVS``
+  revolutions in a row is withdrawn at once (counter ``withdrawn``), learning restarts, and no correction is
+  applied for ``HOLDOFF_REVS`` revolutions.
+- *sudden change*: each revolution is also fitted alone; when any parameter of two consecutive revolutions
+  differs from the learned one by more than ``K_JUMP`` combined sigmas (plus a floor for what the model does
+  not describe), the sensor has changed (replaced, magnet moved, connector): learning restarts from the
+  newest revolution (counter ``restarts``) and the wheel step raises SENSOR_CHANGED until ``MIN_REVS``
+  revolutions have been learned again. A single outlying revolution is dropped, not learned.
+
+State: the wheel's ``wf[WF_LEARN:]`` (``LF_*`` slots) and ``wi[WI_LEARN:]`` (``LI_*``), so the engine's state
+arrays hold it (and ``gateway.learning_state`` saves the ``LF_SAVED``/``LI_SAVED`` slots). Allocation-free.
+Not learned yet: the 3rd harmonic and the channel acquisition delay (``calibration.toml`` still corrects
+both, before this stage).
+"""
+from __future__ import annotations
+
+import math
+
+from ._jit import njit_noalloc as njit
+
+SCALE = 4.5                 # V, the nominal amplitude: conic coordinates are samples / SCALE (conditioning)
+DT = 1e-3                   # s between samples
+TWO_PI = 2.0 * math.pi
+MIN_REV_TIME = TWO_PI / 300.0   # s: electrical revolutions faster than 300 rad/s are not used
+MAX_REV_TIME = 5.0          # s: slower ones neither (and a creeping wheel restarts its batch)
+MIN_REV_SAMPLES = 16
+LAMBDA = 0.9                # forgetting per revolution: the learned model is about the last 10 revolutions
+K_SIG = 3.0                 # a parameter is applied when |p| > K_SIG sigma
+MIN_REVS = 2                # revolutions learned before anything is applied
+K_JUMP = 6.0                # combined sigmas between one revolution's fit and the learned model: a change
+JUMP_FLOOR = (0.004, 0.004, 0.003, 0.003, 0.003)   # V, V, 1, 1, rad: model error, not noise
+JUMP_REVS = 2               # consecutive outlying revolutions that mean a changed sensor
+WORSE_MARGIN = 0.05         # relative: a correction this much worse than none counts as worse
+WORSE_REVS = 2
+HOLDOFF_REVS = 10
+SPEED_WINDOW = 10           # samples (10 ms) of the short-window speeds compared with the tone wheel
+MIN_EN_COMPARISONS = 4      # tone-wheel estimates per revolution for the tone-wheel verdict
+CONVERGED_SIGMA = (0.002, 0.002, 0.001, 0.001, 0.001)   # V, V, 1, 1, rad: state CONVERGED below these
+
+STATE_LEARNING, STATE_CONVERGED, STATE_WITHDRAWN = 0, 1, 2
+STATE_NAMES = ("learning", "converged", "withdrawn")
+PARAM_NAMES = ("offset_sin", "offset_cos", "gain_sin", "gain_cos", "quadrature")   # V, V, relative, rad
+
+# ---------------------------------------------------------------- float slots (wf[WF_LEARN + LF_*])
+LF_N = 0                    # 25: forgetting-weighted normal matrix of the conic (row-major)
+LF_R = 25                   # 5: its right-hand side
+LF_W = 30                   # weighted sample count
+LF_P = 31                   # 6: learned offset_sin, offset_cos, gain_sin, gain_cos, quadrature, amplitude
+LF_PS = 37                  # 5: their standard deviations (NaN: none yet)
+LF_TARGET = 42              # 6: correction to apply: o_s, o_c, k_s, k_c, sin q, cos q
+LF_SAVED_END = 48           # slots 0 .. LF_SAVED_END are the learned state (persisted)
+LF_APPLIED = 48             # 6: the correction in use, moving towards LF_TARGET
+LF_BN = 54                  # 25 + 5 + 1: the current revolution's normal equations and count
+LF_BR = 79
+LF_BW = 84
+LF_B_T0 = 85                # sensor time the batch started
+LF_B_A0 = 86                # unwrapped raw angle at its start
+LF_B_RAW_R, LF_B_RAW_R2, LF_B_COR_R, LF_B_COR_R2 = 87, 88, 89, 90   # radius sums, raw and corrected
+LF_B_RAW_E2, LF_B_COR_E2, LF_B_EN_N = 91, 92, 93                    # tone-wheel disagreement sums, count
+LF_B_RAW_W, LF_B_EN_W = 94, 95                                      # sum |raw speed|, sum tone-wheel speed
+LF_PREV_T = 96              # sensor time of the previous sample (NaN: none)
+LF_PREV_A = 97              # raw angle of the previous sample, and its unwrapped sum
+LF_UNW = 98
+LF_CPREV_A = 99             # the same for the corrected samples
+LF_CUNW = 100
+LF_EN_T = 101               # instant of the last tone-wheel estimate compared
+LF_PERIODS = 102            # electrical periods per revolution (configuration)
+LF_RING_RAW = 103           # SPEED_WINDOW: unwrapped raw angles of the last samples
+LF_RING_COR = LF_RING_RAW + SPEED_WINDOW
+LF_X = LF_RING_COR + SPEED_WINDOW      # 5: conic solution
+LF_PB = LF_X + 5                       # 6: a revolution's own parameters
+LF_PBS = LF_PB + 6                     # 5: and their sigmas
+LF_TMP = LF_PBS + 5                    # 6: conversion scratch
+LF_XT = LF_TMP + 6                     # 5: perturbed solution (Jacobian)
+LF_J = LF_XT + 5                       # 30: Jacobian (6 x 5)
+LF_INV = LF_J + 30                     # 25: inverse of the normal matrix
+LF_AUG = LF_INV + 25                   # 50: Gauss-Jordan work
+LF_K_JUMP = LF_AUG + 50                # the rules' thresholds, K_JUMP and WORSE_MARGIN (inf: the rule is off,
+LF_WORSE_MARGIN = LF_K_JUMP + 1        # which only the tests do, to show what each rule prevents)
+LF_SIZE = LF_WORSE_MARGIN + 1
+
+# ---------------------------------------------------------------- int slots (wi[WI_LEARN + LI_*])
+LI_ENABLED = 0
+LI_STATE = 1                # STATE_*
+LI_REVS = 2                 # revolutions learned since the last restart
+LI_SAVED_END = 3            # slots 0 .. LI_SAVED_END: persisted
+LI_B_BAD = 3                # the current batch saw a fault
+LI_RING_POS, LI_RING_N = 4, 5
+LI_APPLYING = 6             # 1 while a correction is applied or being faded in/out
+LI_WORSE = 7                # consecutive revolutions the correction was worse
+LI_JUMP = 8                 # consecutive outlying revolutions
+LI_HOLDOFF = 9              # revolutions before a correction may be applied again after a withdrawal
+LI_ALARM = 10               # 1 from a sensor change until re-learned: SENSOR_CHANGED
+LI_CNT = 11                 # counters, in the order of COUNTER_NAMES
+COUNTER_NAMES = ("revolutions_learned", "revolutions_rejected", "compared", "compared_tone_wheel", "withdrawn",
+                 "restarts")
+C_LEARNED, C_REJECTED, C_COMPARED, C_COMPARED_EN, C_WITHDRAWN, C_RESTARTS = range(6)
+LI_SIZE = LI_CNT + len(COUNTER_NAMES)
+
+
+@njit
+def learn_init(lf, li):
+    """The reset state, learning on, P = 1: everything forgotten (the wheel's builder, --reset-learning)."""
+    for k in range(lf.shape[0]):
+        lf[k] = 0.0
+    for k in range(li.shape[0]):
+        li[k] = 0
+    li[LI_ENABLED] = 1
+    lf[LF_PERIODS] = 1.0
+    lf[LF_K_JUMP], lf[LF_WORSE_MARGIN] = K_JUMP, WORSE_MARGIN
+    learn_restart(lf, li)
+    _identity(lf, LF_APPLIED)
+    lf[LF_PREV_T] = math.nan
+
+
+@njit
+def _identity(lf, base):
+    lf[base + 0], lf[base + 1], lf[base + 2], lf[base + 3], lf[base + 4], lf[base + 5] = 0.0, 0.0, 1.0, 1.0, 0.0, 1.0
+
+
+@njit
+def learn_restart(lf, li):
+    """Forget the learned model (not the configuration, counters or the correction being faded out)."""
+    for k in range(LF_N, LF_W + 1):
+        lf[k] = 0.0
+    for k in range(6):
+        lf[LF_P + k] = math.nan
+    for k in range(5):
+        lf[LF_PS + k] = math.nan
+    _identity(lf, LF_TARGET)
+    li[LI_REVS] = 0
+    li[LI_STATE] = STATE_LEARNING
+    li[LI_WORSE] = 0
+    li[LI_JUMP] = 0
+    _batch_restart(lf, li)
+
+
+@njit
+def _batch_restart(lf, li):
+    for k in range(LF_BN, LF_B_EN_W + 1):
+        lf[k] = 0.0
+    lf[LF_B_T0] = math.nan
+    lf[LF_B_A0] = lf[LF_UNW]
+    li[LI_B_BAD] = 0
+
+
+@njit
+def _wrap(d):
+    if d > math.pi:
+        return d - TWO_PI
+    if d < -math.pi:
+        return d + TWO_PI
+    return d
+
+
+@njit
+def _invert5(lf, src):
+    """lf[LF_INV] = inverse of the 5x5 lf[src:src+25] by Gauss-Jordan with partial pivoting; False if singular."""
+    a = LF_AUG
+    for r in range(5):
+        for q in range(5):
+            lf[a + 10 * r + q] = lf[src + 5 * r + q]
+            lf[a + 10 * r + 5 + q] = 1.0 if r == q else 0.0
+    for col in range(5):
+        piv = col
+        for r in range(col + 1, 5):
+            if abs(lf[a + 10 * r + col]) > abs(lf[a + 10 * piv + col]):
+                piv = r
+        p = lf[a + 10 * piv + col]
+        if p == 0.0 or not math.isfinite(p):
+            return False
+        if piv != col:
+            for q in range(10):
+                lf[a + 10 * col + q], lf[a + 10 * piv + q] = lf[a + 10 * piv + q], lf[a + 10 * col + q]
+        for q in range(10):
+            lf[a + 10 * col + q] /= p
+        for r in range(5):
+            if r != col:
+                m = lf[a + 10 * r + col]
+                if m != 0.0:
+                    for q in range(10):
+                        lf[a + 10 * r + q] -= m * lf[a + 10 * col + q]
+    for r in range(5):
+        for q in range(5):
+            lf[LF_INV + 5 * r + q] = lf[a + 10 * r + 5 + q]
+    return True
+
+
+@njit
+def _physical(lf, x, out) -> bool:
+    """Conic lf[x:x+5] -> offset_sin, offset_cos, gain_sin, gain_cos, quadrature, amplitude into lf[out:out+6]."""
+    a, b, c, d, e = lf[x], lf[x + 1], lf[x + 2], lf[x + 3], lf[x + 4]
+    det = 4.0 * a * c - b * b
+    if not (det > 0.0 and a > 0.0 and c > 0.0):
+        return False
+    xc = (b * e - 2.0 * c * d) / det
+    yc = (b * d - 2.0 * a * e) / det
+    f = 1.0 + a * xc * xc + b * xc * yc + c * yc * yc   # right-hand side after centring
+    sin_q = b / (2.0 * math.sqrt(a * c))
+    if not (f > 0.0 and abs(sin_q) < 1.0):
+        return False
+    cos2 = 1.0 - sin_q * sin_q
+    amp_c = math.sqrt(f / (a * cos2)) * SCALE
+    amp_s = math.sqrt(f / (c * cos2)) * SCALE
+    amp = 0.5 * (amp_c + amp_s)
+    lf[out], lf[out + 1] = yc * SCALE, xc * SCALE
+    lf[out + 2], lf[out + 3] = amp_s / amp - 1.0, amp_c / amp - 1.0
+    lf[out + 4], lf[out + 5] = math.asin(sin_q), amp
+    return True
+
+
+@njit
+def _fit(lf, n, r, w, out, out_sigma) -> bool:
+    """Solve the normal equations lf[n], lf[r] (weight sum lf[w]) and write the parameters and their sigmas."""
+    if lf[w] < MIN_REV_SAMPLES or not _invert5(lf, n):
+        return False
+    for p in range(5):
+        acc = 0.0
+        for q in range(5):
+            acc += lf[LF_INV + 5 * p + q] * lf[r + q]
+        lf[LF_X + p] = acc
+    # weighted residual sum of squares of the conic: sum (1 - z.x)^2 = W - 2 x.r + x' N x
+    ss = lf[w]
+    for p in range(5):
+        ss -= 2.0 * lf[LF_X + p] * lf[r + p]
+        for q in range(5):
+            ss += lf[LF_X + p] * lf[n + 5 * p + q] * lf[LF_X + q]
+    s2 = max(ss, 0.0) / max(lf[w] - 5.0, 1.0)
+    if not _physical(lf, LF_X, out):
+        return False
+    # Jacobian of the conversion by forward differences (step well above rounding, well below curvature)
+    for k in range(5):
+        for q in range(5):
+            lf[LF_XT + q] = lf[LF_X + q]
+        h = 1e-7 * max(1.0, abs(lf[LF_X + k]))
+        lf[LF_XT + k] += h
+        if not _physical(lf, LF_XT, LF_TMP):
+            return False
+        for j in range(5):
+            lf[LF_J + 5 * j + k] = (lf[LF_TMP + j] - lf[out + j]) / h
+    for j in range(5):
+        v = 0.0
+        for p in range(5):
+            for q in range(5):
+                v += lf[LF_J + 5 * j + p] * lf[LF_INV + 5 * p + q] * lf[LF_J + 5 * j + q]
+        lf[out_sigma + j] = math.sqrt(max(v * s2, 0.0))
+    return True
+
+
+@njit
+def _set_target(lf, li):
+    """The significant learned parameters as the correction kernel's form (identity for the others)."""
+    _identity(lf, LF_TARGET)
+    if li[LI_REVS] < MIN_REVS or li[LI_HOLDOFF] > 0 or li[LI_STATE] == STATE_WITHDRAWN:
+        return
+    amp = lf[LF_P + 5]
+    for j in range(2):
+        if abs(lf[LF_P + j]) > K_SIG * lf[LF_PS + j]:
+            lf[LF_TARGET + j] = lf[LF_P + j]
+    for j in range(2, 4):
+        if abs(lf[LF_P + j]) > K_SIG * lf[LF_PS + j]:
+            lf[LF_TARGET + j] = 1.0 / (1.0 + lf[LF_P + j])
+    if abs(lf[LF_P + 4]) > K_SIG * lf[LF_PS + 4]:
+        lf[LF_TARGET + 4], lf[LF_TARGET + 5] = math.sin(lf[LF_P + 4]), math.cos(lf[LF_P + 4])
+    if not math.isfinite(amp):
+        _identity(lf, LF_TARGET)
+
+
+@njit
+def _withdraw(lf, li):
+    _identity(lf, LF_APPLIED)      # at once: the output goes back to what it is without learning
+    li[LI_CNT + C_WITHDRAWN] += 1
+    learn_restart(lf, li)
+    li[LI_STATE] = STATE_WITHDRAWN
+    li[LI_HOLDOFF] = HOLDOFF_REVS
+
+
+@njit
+def _end_revolution(lf, li, t) -> None:
+    """A complete electrical revolution: safety verdict on it, then learn from it (or not)."""
+    for p in range(5):
+        for q in range(p):
+            lf[LF_BN + 5 * p + q] = lf[LF_BN + 5 * q + p]   # the samples summed the upper triangle only
+    dur = t - lf[LF_B_T0]
+    if li[LI_B_BAD] != 0 or not (MIN_REV_TIME <= dur <= MAX_REV_TIME) or lf[LF_BW] < MIN_REV_SAMPLES:
+        li[LI_CNT + C_REJECTED] += 1
+        return
+    if li[LI_APPLYING] != 0:
+        n_en = lf[LF_B_EN_N]
+        ratio = lf[LF_B_RAW_W] / lf[LF_B_EN_W] if lf[LF_B_EN_W] > 0.0 else 0.0
+        if n_en >= MIN_EN_COMPARISONS and 0.8 < ratio < 1.25:
+            raw, cor = lf[LF_B_RAW_E2] / n_en, lf[LF_B_COR_E2] / n_en
+            li[LI_CNT + C_COMPARED_EN] += 1
+        else:
+            m = lf[LF_BW]
+            raw = lf[LF_B_RAW_R2] / m - (lf[LF_B_RAW_R] / m) ** 2
+            cor = lf[LF_B_COR_R2] / m - (lf[LF_B_COR_R] / m) ** 2
+        li[LI_CNT + C_COMPARED] += 1
+        if cor > raw * (1.0 + lf[LF_WORSE_MARGIN]) + 1e-12:
+            li[LI_WORSE] += 1
+            if li[LI_WORSE] >= WORSE_REVS:
+                _withdraw(lf, li)
+                return
+        else:
+            li[LI_WORSE] = 0
+    if li[LI_HOLDOFF] > 0:
+        li[LI_HOLDOFF] -= 1
+    if not _fit(lf, LF_BN, LF_BR, LF_BW, LF_PB, LF_PBS):
+        li[LI_CNT + C_REJECTED] += 1
+        return
+    outlier = False
+    if li[LI_REVS] >= MIN_REVS:
+        for j in range(5):
+            lim = lf[LF_K_JUMP] * math.sqrt(lf[LF_PBS + j] ** 2 + lf[LF_PS + j] ** 2) + JUMP_FLOOR[j]
+            if abs(lf[LF_PB + j] - lf[LF_P + j]) > lim:
+                outlier = True
+    if outlier:
+        li[LI_JUMP] += 1
+        if li[LI_JUMP] < JUMP_REVS:
+            return                 # one odd revolution: not learned from
+        # the sensor changed: start again from this revolution alone
+        learn_restart(lf, li)
+        li[LI_CNT + C_RESTARTS] += 1
+        li[LI_ALARM] = 1
+        lam = 0.0
+    else:
+        li[LI_JUMP] = 0
+        lam = LAMBDA
+    for k in range(25):
+        lf[LF_N + k] = lam * lf[LF_N + k] + lf[LF_BN + k]
+    for k in range(5):
+        lf[LF_R + k] = lam * lf[LF_R + k] + lf[LF_BR + k]
+    lf[LF_W] = lam * lf[LF_W] + lf[LF_BW]
+    li[LI_REVS] += 1
+    li[LI_CNT + C_LEARNED] += 1
+    if not _fit(lf, LF_N, LF_R, LF_W, LF_P, LF_PS):
+        return
+    if li[LI_REVS] >= MIN_REVS:
+        li[LI_ALARM] = 0
+        if li[LI_STATE] == STATE_WITHDRAWN and li[LI_HOLDOFF] == 0:
+            li[LI_STATE] = STATE_LEARNING
+        if li[LI_STATE] != STATE_WITHDRAWN:
+            converged = True
+            for j in range(5):
+                if not lf[LF_PS + j] < CONVERGED_SIGMA[j]:
+                    converged = False
+            li[LI_STATE] = STATE_CONVERGED if converged else STATE_LEARNING
+    _set_target(lf, li)
+
+
+@njit
+def _one_sample(lf, li, t, s, c, blocked, en_speed, en_t):
+    if not (lf[LF_PREV_T] == lf[LF_PREV_T]) or abs(t - lf[LF_PREV_T] - DT) > 0.5 * DT:
+        _batch_restart(lf, li)          # not contiguous (gap, ECU restart, start): the angle track is lost
+        lf[LF_B_T0] = t
+        li[LI_RING_N] = 0
+        lf[LF_PREV_A] = math.atan2(s, c)
+        lf[LF_CPREV_A] = lf[LF_PREV_A]
+    lf[LF_PREV_T] = t
+    a = math.atan2(s, c)
+    d = _wrap(a - lf[LF_PREV_A])
+    lf[LF_PREV_A] = a
+    lf[LF_UNW] += d
+    # the correction in use moves towards its target over about half an electrical revolution
+    if li[LI_APPLYING] != 0:
+        g = min(1.0, abs(d) / math.pi)
+        moving = False
+        for k in range(6):
+            step = lf[LF_TARGET + k] - lf[LF_APPLIED + k]
+            if step != 0.0:
+                if abs(step) < 1e-12:
+                    lf[LF_APPLIED + k] = lf[LF_TARGET + k]
+                else:
+                    lf[LF_APPLIED + k] += g * step
+                    moving = True
+        ap = LF_APPLIED
+        ident = lf[ap] == 0.0 and lf[ap + 1] == 0.0 and lf[ap + 2] == 1.0 and lf[ap + 3] == 1.0 and lf[ap + 4] == 0.0
+        if ident and not moving:
+            li[LI_APPLYING] = 0
+    sc, cc = s, c
+    if li[LI_APPLYING] != 0:
+        ap = LF_APPLIED
+        sc = (s - lf[ap]) * lf[ap + 2]
+        cc = ((c - lf[ap + 1]) * lf[ap + 3] + sc * lf[ap + 4]) / lf[ap + 5]
+    # this revolution's normal equations, from the samples without learned correction
+    if blocked:
+        li[LI_B_BAD] = 1
+    x, y = c / SCALE, s / SCALE
+    z0, z1, z2, z3, z4 = x * x, x * y, y * y, x, y
+    b = LF_BN
+    lf[b + 0] += z0 * z0
+    lf[b + 1] += z0 * z1
+    lf[b + 2] += z0 * z2
+    lf[b + 3] += z0 * z3
+    lf[b + 4] += z0 * z4
+    lf[b + 6] += z1 * z1
+    lf[b + 7] += z1 * z2
+    lf[b + 8] += z1 * z3
+    lf[b + 9] += z1 * z4
+    lf[b + 12] += z2 * z2
+    lf[b + 13] += z2 * z3
+    lf[b + 14] += z2 * z4
+    lf[b + 18] += z3 * z3
+    lf[b + 19] += z3 * z4
+    lf[b + 24] += z4 * z4
+    lf[LF_BR + 0] += z0
+    lf[LF_BR + 1] += z1
+    lf[LF_BR + 2] += z2
+    lf[LF_BR + 3] += z3
+    lf[LF_BR + 4] += z4
+    lf[LF_BW] += 1.0
+    # the two streams side by side: radius spread, and short-window speeds against the tone wheel
+    if li[LI_APPLYING] != 0:
+        rr = math.sqrt(s * s + c * c)
+        rc = math.sqrt(sc * sc + cc * cc)
+        lf[LF_B_RAW_R] += rr
+        lf[LF_B_RAW_R2] += rr * rr
+        lf[LF_B_COR_R] += rc
+        lf[LF_B_COR_R2] += rc * rc
+        ca = math.atan2(sc, cc)
+        lf[LF_CUNW] += _wrap(ca - lf[LF_CPREV_A])
+        lf[LF_CPREV_A] = ca
+    else:
+        lf[LF_CUNW] = lf[LF_UNW]
+        lf[LF_CPREV_A] = a
+    pos = li[LI_RING_POS]
+    if li[LI_RING_N] == SPEED_WINDOW and li[LI_APPLYING] != 0 and math.isfinite(en_speed) and \
+            en_t != lf[LF_EN_T]:
+        k = SPEED_WINDOW * DT * lf[LF_PERIODS]
+        w_raw = abs(lf[LF_UNW] - lf[LF_RING_RAW + pos]) / k
+        w_cor = abs(lf[LF_CUNW] - lf[LF_RING_COR + pos]) / k
+        lf[LF_B_RAW_E2] += (w_raw - en_speed) ** 2
+        lf[LF_B_COR_E2] += (w_cor - en_speed) ** 2
+        lf[LF_B_EN_N] += 1.0
+        lf[LF_B_RAW_W] += w_raw
+        lf[LF_B_EN_W] += en_speed
+    lf[LF_EN_T] = en_t
+    lf[LF_RING_RAW + pos] = lf[LF_UNW]
+    lf[LF_RING_COR + pos] = lf[LF_CUNW]
+    li[LI_RING_POS] = (pos + 1) % SPEED_WINDOW
+    li[LI_RING_N] = min(SPEED_WINDOW, li[LI_RING_N] + 1)
+    if abs(lf[LF_UNW] - lf[LF_B_A0]) >= TWO_PI:
+        _end_revolution(lf, li, t)
+        _batch_restart(lf, li)
+        lf[LF_B_T0] = t
+    elif t - lf[LF_B_T0] > MAX_REV_TIME:
+        li[LI_CNT + C_REJECTED] += 1
+        _batch_restart(lf, li)
+        lf[LF_B_T0] = t
+    if li[LI_APPLYING] == 0:
+        for k in range(5):
+            if lf[LF_TARGET + k] != lf[LF_APPLIED + k]:
+                li[LI_APPLYING] = 1
+    return sc, cc
+
+
+@njit
+def learn_sincos(lf, li, t0, s0, c0, s1, c1, blocked, en_speed, en_t):
+    """One SINCOS frame's two (calibrated) samples at sensor times t0, t0 + DT: learn from them and return
+    them corrected by what has been learned (unchanged when learning is off). ``blocked``: a fault is
+    active; ``en_speed``: the tone wheel's newest speed (rad/s, NaN: none) and ``en_t`` its instant.
+    Returns (s0, c0, s1, c1, alarm) with ``alarm`` = the sensor changed and is being re-learned."""
+    if li[LI_ENABLED] == 0:
+        return s0, c0, s1, c1, False
+    s0, c0 = _one_sample(lf, li, t0, s0, c0, blocked, en_speed, en_t)
+    s1, c1 = _one_sample(lf, li, t0 + DT, s1, c1, blocked, en_speed, en_t)
+    return s0, c0, s1, c1, li[LI_ALARM] != 0

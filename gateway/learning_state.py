@@ -1,0 +1,206 @@
+"""The online Sin-Cos calibration's switches, report and state files (the kernels: ``gateway.engine.learn``).
+
+Learning is on by default, with its safety rules (README, "Online calibration"). ``LearningStore`` attaches to
+an engine right after it is built (before any frame):
+
+- ``enabled=False`` (``run --no-learning``) switches the kernels off: the samples pass unchanged;
+- ``load()`` puts back each wheel's learned state from ``learning-<POS>.json`` in the state directory when the
+  file matches the configuration (wheel, sensors, periods, and the ``--calibration`` correction the samples
+  get before learning: the learned parameters are relative to it); a file that does not match, or that cannot
+  be read, is left alone and named in the log - learning starts from nothing;
+- ``reset()`` (``run --reset-learning``) deletes the files and forgets;
+- ``save()`` writes every wheel's file atomically (a temporary file in the same directory, fsync, rename):
+  a crash leaves the old file or the new one, never half of one. The daemon saves on stop and every minute.
+
+The directory: ``$STATE_DIRECTORY`` (systemd's ``StateDirectory=``, /var/lib/can-gateway/<interface> for the
+unit) else ``$XDG_STATE_HOME/can-gateway/<channel>`` (``~/.local/state/...``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .codec import WHEELS
+from .engine import learn as L
+from .engine import wheel as W
+
+log = logging.getLogger("gateway")
+FORMAT = 1
+SAVE_PERIOD_S = 60.0
+
+
+def default_directory(channel: str) -> Path:
+    state = os.environ.get("STATE_DIRECTORY")
+    if state:
+        return Path(state.split(":")[0])
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return Path(base) / "can-gateway" / channel
+
+
+def wheel_arrays(engine, pos: str):
+    """(lf, li): views of the wheel's learning slots in the engine's state arrays."""
+    w = WHEELS.index(pos)
+    return engine.wf[w, W.WF_LEARN:W.WF_LEARN + L.LF_SIZE], engine.wi[w, W.WI_LEARN:W.WI_LEARN + L.LI_SIZE]
+
+
+def wheel_report(engine, pos: str) -> dict:
+    """State, learned parameters (V, %, deg) with their sigmas, what is applied, and the counters of one wheel."""
+    lf, li = wheel_arrays(engine, pos)
+    p, s = lf[L.LF_P:L.LF_P + 6].tolist(), lf[L.LF_PS:L.LF_PS + 5].tolist()
+    unit = (1.0, 1.0, 100.0, 100.0, math.degrees(1.0))
+    tgt = lf[L.LF_TARGET:L.LF_TARGET + 6]
+    applied = [tgt[0] != 0.0, tgt[1] != 0.0, tgt[2] != 1.0, tgt[3] != 1.0, tgt[4] != 0.0]
+    return {
+        "enabled": bool(li[L.LI_ENABLED]), "state": L.STATE_NAMES[int(li[L.LI_STATE])],
+        "revolutions": int(li[L.LI_REVS]),
+        "learned": {n: p[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
+        "sigma": {n: s[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
+        "applied": [n for j, n in enumerate(L.PARAM_NAMES) if applied[j]],
+        "counters": {n: int(li[L.LI_CNT + j]) for j, n in enumerate(L.COUNTER_NAMES)},
+    }
+
+
+class LearningStore:
+    """Switches and state files of one engine's online calibration (module docstring)."""
+
+    def __init__(self, engine, directory, enabled: bool = True):
+        self.engine = engine
+        self.directory = Path(directory)
+        self.enabled = enabled
+        self.positions = [pos for pos, spec in engine.specs.items() if spec.has_sincos]
+        self._last_save = None
+        self._withdrawn = {pos: 0 for pos in self.positions}
+        self.fingerprints = {pos: self._fingerprint(pos) for pos in self.positions}
+        for pos in self.positions:
+            lf, li = wheel_arrays(engine, pos)
+            lf[L.LF_PERIODS] = float(engine.specs[pos].periods)
+            li[L.LI_ENABLED] = 1 if enabled else 0
+
+    def _fingerprint(self, pos: str) -> dict:
+        """What the learned state is valid for: the wheel's configuration and its starting correction."""
+        e, w, spec = self.engine, WHEELS.index(pos), self.engine.specs[pos]
+        off = e.est_off[w]
+        h = hashlib.sha1(e.est_f[off[8]:off[9]].tobytes() + e.est_i[off[10]:off[11]].tobytes()).hexdigest()[:16]
+        return {"wheel": pos, "sensors": spec.sensors, "periods": int(spec.periods), "calibration": h,
+                "slots": [L.LF_SAVED_END, L.LI_SAVED_END]}
+
+    def path(self, pos: str) -> Path:
+        return self.directory / f"learning-{pos}.json"
+
+    # ------------------------------------------------------------ start
+    def load(self) -> list[str]:
+        """Put back the matching state files; returns the wheels loaded."""
+        if not self.enabled:
+            return []
+        loaded = []
+        for pos in self.positions:
+            p = self.path(pos)
+            if not p.exists():
+                continue
+            try:
+                doc = json.loads(p.read_text())
+                lf_saved = np.asarray(doc["lf"], float)
+                li_saved = np.asarray(doc["li"], np.int64)
+                fp = doc["fingerprint"]
+                if doc.get("format") != FORMAT or len(lf_saved) != L.LF_SAVED_END or len(li_saved) != L.LI_SAVED_END:
+                    raise ValueError("format or size differs")
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.warning("%s: learned calibration not loaded (%s); learning from nothing", p, exc)
+                continue
+            if fp != self.fingerprints[pos]:
+                diff = ", ".join(k for k in self.fingerprints[pos] if fp.get(k) != self.fingerprints[pos][k])
+                log.warning("%s: learned calibration not loaded: made for another configuration (%s differs); "
+                            "learning from nothing", p, diff)
+                continue
+            lf, li = wheel_arrays(self.engine, pos)
+            lf[:L.LF_SAVED_END] = lf_saved
+            li[:L.LI_SAVED_END] = li_saved
+            li[L.LI_ENABLED] = 1
+            lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]   # in use from the first sample
+            li[L.LI_APPLYING] = 1
+            loaded.append(pos)
+            r = wheel_report(self.engine, pos)
+            log.info("%s learned calibration loaded from %s: %s after %d revolutions, applied: %s", pos, p,
+                     r["state"], r["revolutions"], ", ".join(r["applied"]) or "nothing")
+        return loaded
+
+    def reset(self) -> None:
+        """Forget everything learned, files included (``--reset-learning``)."""
+        for pos in self.positions:
+            lf, li = wheel_arrays(self.engine, pos)
+            periods, enabled = lf[L.LF_PERIODS], li[L.LI_ENABLED]
+            L.learn_init(lf, li)
+            lf[L.LF_PERIODS], li[L.LI_ENABLED] = periods, enabled
+            try:
+                self.path(pos).unlink()
+                log.info("%s learned calibration reset (%s deleted)", pos, self.path(pos))
+            except FileNotFoundError:
+                pass
+
+    # ------------------------------------------------------------ running
+    def save(self) -> None:
+        """Every wheel's state file, atomically. A failure is logged (the gateway keeps running)."""
+        if not self.enabled:
+            return
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            log.warning("learned calibration not saved: cannot create %s (%s)", self.directory, exc)
+            return
+        for pos in self.positions:
+            lf, li = wheel_arrays(self.engine, pos)
+            doc = {"format": FORMAT, "fingerprint": self.fingerprints[pos],
+                   "lf": lf[:L.LF_SAVED_END].tolist(), "li": li[:L.LI_SAVED_END].tolist(),
+                   "report": wheel_report(self.engine, pos)}
+            text = json.dumps(doc, allow_nan=True)
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".learning-{pos}.", dir=self.directory)
+                try:
+                    with os.fdopen(fd, "w") as fh:
+                        fh.write(text)
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                    os.replace(tmp, self.path(pos))
+                except BaseException:
+                    os.unlink(tmp)
+                    raise
+            except OSError as exc:
+                log.warning("%s learned calibration not saved to %s (%s)", pos, self.path(pos), exc)
+        try:
+            dfd = os.open(self.directory, os.O_RDONLY)
+            try:
+                os.fsync(dfd)      # the renames themselves survive a power cut
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass
+
+    def maybe_save(self, now: float) -> bool:
+        """Save when SAVE_PERIOD_S has passed since the last save (``now``: any monotonic clock, s)."""
+        if self._last_save is None:
+            self._last_save = now
+        if now - self._last_save < SAVE_PERIOD_S:
+            return False
+        self._last_save = now
+        self.save()
+        return True
+
+    def log_withdrawals(self) -> int:
+        """Log each wheel's corrections withdrawn since the last call (a correction that made it worse)."""
+        n = 0
+        for pos in self.positions:
+            lf, li = wheel_arrays(self.engine, pos)
+            k = int(li[L.LI_CNT + L.C_WITHDRAWN])
+            if k > self._withdrawn[pos]:
+                log.warning("%s learned Sin-Cos correction withdrawn (worse than none against the %s); %d so far",
+                            pos, "tone wheel" if self.engine.specs[pos].has_encoder else "radius", k)
+                n += k - self._withdrawn[pos]
+                self._withdrawn[pos] = k
+        return n

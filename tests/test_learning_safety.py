@@ -1,0 +1,151 @@
+"""The online calibration's safety rules (gateway/engine/learn.py), each shown failing with the rule off.
+
+- a correction that is worse than none (against the tone wheel, or the radius without one) is withdrawn;
+- a sudden change of the learned parameters restarts learning and raises SENSOR_CHANGED;
+- real wheel motion (a 14 Hz torsional oscillation, ABS cycling) is not learned, and raises nothing."""
+import math
+
+import numpy as np
+import pytest
+
+from gateway.config import GatewayConfig, WheelSpec
+from gateway.core import GatewayCore
+from gateway.engine import learn as L
+from gateway.faults import Fault
+from gateway.learning_state import LearningStore, wheel_arrays, wheel_report
+from gateway.outputs import decode_outputs
+from gateway.sim import generate_frames, make_scenario
+from gateway.sim.ecu import sensors_for
+
+EFFECTS = {"sincos.offset_sin": 0.08, "sincos.gain_sin": 1.03, "sincos.quadrature": math.radians(2.0)}
+SPEED = 30.0
+REV = 2 * math.pi / SPEED   # s per revolution
+
+
+def engine(sensors="sincos+encoder"):
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL", sensors=sensors)})
+    core = GatewayCore(cfg)
+    LearningStore(core, "/nonexistent-learning-dir")
+    return cfg, core
+
+
+def frames_for(cfg, duration, effects=None, seed=4, scenario="constant"):
+    return generate_frames(make_scenario(scenario, duration, speed=SPEED), sensors_for(cfg, effects or {}), seed=seed)
+
+
+def speed_rmse(outs, t0, t1, start):
+    c = decode_outputs(outs)["FL"]
+    t = c["t"] - start
+    m = (t >= t0) & (t < t1) & np.isfinite(c["speed"])
+    return math.sqrt(float(np.mean((c["speed"][m] - SPEED) ** 2)))
+
+
+# ---------------------------------------------------------------- withdrawal
+def wrong_learned_state(sensors):
+    """A learned state for a sensor with a 0.08 V offset, 1000 times as heavy as a real one (slow to forget):
+    a state file from before the sensor was repaired, say."""
+    cfg, core = engine(sensors)
+    core.on_frames(frames_for(cfg, 2.0, EFFECTS))
+    lf, li = wheel_arrays(core, "FL")
+    assert "offset_sin" in wheel_report(core, "FL")["applied"]
+    return lf[:L.LF_SAVED_END].copy() * np.where(np.arange(L.LF_SAVED_END) <= L.LF_W, 1000.0, 1.0), \
+        li[:L.LI_SAVED_END].copy()
+
+
+@pytest.mark.parametrize("sensors,verdict", [("sincos+encoder", "compared_tone_wheel"), ("sincos", "compared")])
+def test_a_correction_worse_than_none_is_withdrawn(sensors, verdict):
+    saved_f, saved_i = wrong_learned_state(sensors)
+    results = {}
+    for rule in (True, False):
+        cfg, core = engine(sensors)
+        lf, li = wheel_arrays(core, "FL")
+        lf[:L.LF_SAVED_END], li[:L.LI_SAVED_END] = saved_f, saved_i
+        lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]
+        li[L.LI_APPLYING] = 1
+        lf[L.LF_K_JUMP] = math.inf            # this test is about the other rule
+        if not rule:
+            lf[L.LF_WORSE_MARGIN] = math.inf
+        f = frames_for(cfg, 2.0)              # the sensor is clean now
+        outs = core.on_frames(f)
+        results[rule] = (wheel_report(core, "FL"), speed_rmse(outs, 6 * REV, 2.0, f[0].timestamp))
+    (with_rule, rmse_with), (without, rmse_without) = results[True], results[False]
+    assert with_rule["counters"]["withdrawn"] == 1 and with_rule["counters"][verdict] >= 2
+    assert with_rule["applied"] == [] and with_rule["state"] == "withdrawn"
+    assert without["counters"]["withdrawn"] == 0 and "offset_sin" in without["applied"]
+    assert rmse_without > 2 * rmse_with, (rmse_with, rmse_without)
+
+
+def test_a_good_correction_is_kept():
+    cfg, core = engine()
+    core.on_frames(frames_for(cfg, 4.0, EFFECTS))
+    r = wheel_report(core, "FL")["counters"]
+    assert r["compared_tone_wheel"] >= 10 and r["withdrawn"] == 0
+
+
+# ---------------------------------------------------------------- sudden change
+STEP_AT = 2.0
+
+
+@pytest.mark.parametrize("rule", [True, False])
+def test_a_sensor_change_restarts_learning_and_raises_a_fault(rule):
+    cfg, core = engine()
+    if not rule:
+        wheel_arrays(core, "FL")[0][L.LF_K_JUMP] = math.inf
+    f = frames_for(cfg, 4.0, {**EFFECTS, "sincos.step_at": STEP_AT, "sincos.step_offset_sin": 0.05})
+    outs = core.on_frames(f)
+    r = wheel_report(core, "FL")
+    raised = core.wheels["FL"].faults.raised[Fault.SENSOR_CHANGED]
+    c = decode_outputs(outs)["FL"]
+    after = c["diag_t"] - f[0].timestamp > STEP_AT
+    if rule:
+        assert r["counters"]["restarts"] == 1 and raised == 1
+        assert Fault.SENSOR_CHANGED in set(c["fault"][after].astype(int))
+        assert np.all(c["fault"][c["diag_t"] - f[0].timestamp < STEP_AT] == 0)
+        assert abs(r["learned"]["offset_sin"] - 0.13) < 0.002    # re-learned from the new sensor alone
+    else:
+        assert r["counters"]["restarts"] == 0 and raised == 0 and np.all(c["fault"] == 0)
+
+
+def test_no_false_sensor_change_on_a_long_steady_run():
+    cfg, core = engine()
+    core.on_frames(frames_for(cfg, 6.0, EFFECTS, seed=11))
+    r = wheel_report(core, "FL")["counters"]
+    assert r["restarts"] == 0 and r["revolutions_learned"] >= 25
+    assert core.wheels["FL"].faults.raised[Fault.SENSOR_CHANGED] == 0
+
+
+# ---------------------------------------------------------------- motion is not learned
+def test_a_torsional_oscillation_is_not_learned():
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL")})
+    sc = make_scenario("torsional", 3.0)
+    rmse = {}
+    for learning in (True, False):
+        for name, eff in (("clean", {}), ("effects", EFFECTS)):
+            core = GatewayCore(cfg)
+            LearningStore(core, "/nonexistent-learning-dir", enabled=learning)
+            f = generate_frames(sc, sensors_for(cfg, eff), seed=6)
+            outs = core.on_frames(f)
+            c = decode_outputs(outs)["FL"]
+            t = c["t"] - f[0].timestamp
+            m = (t > 0.5) & np.isfinite(c["speed"])
+            # the value describes about 5.2 ms before its frame (estimator delay + transport)
+            rmse[learning, name] = math.sqrt(float(np.mean((c["speed"][m] - sc.wheels["FL"].at(t[m] - 0.0052)[1]) ** 2)))
+            r = wheel_report(core, "FL")
+            if learning and name == "clean":
+                assert r["applied"] == [] and r["counters"]["restarts"] == 0
+            if learning and name == "effects":
+                assert abs(r["learned"]["offset_sin"] - 0.08) < 0.002 and abs(r["learned"]["quadrature"] - 2.0) < 0.1
+    assert abs(rmse[True, "clean"] / rmse[False, "clean"] - 1) < 0.02, rmse
+    assert rmse[True, "effects"] < 0.5 * rmse[False, "effects"], rmse
+
+
+def test_abs_cycling_raises_nothing_on_clean_sensors():
+    cfg = GatewayConfig()
+    core = GatewayCore(cfg)
+    LearningStore(core, "/nonexistent-learning-dir")
+    f = generate_frames(make_scenario("abs"), sensors_for(cfg), seed=1)
+    core.on_frames(f)
+    for pos in ("FL", "FR", "RL", "RR"):
+        r = wheel_report(core, pos)["counters"]
+        assert r["restarts"] == 0 and r["withdrawn"] == 0, (pos, r)
+        assert core.wheels[pos].faults.raised[Fault.SENSOR_CHANGED] == 0
