@@ -35,6 +35,22 @@ reported edge time to the instant the wheel passed the ideal tooth angle,
 rescales the ECU's 1 MHz time base. The table is aligned to the edge count of one power-up of the
 sensor ECU: after an ECU restart it must be re-identified (see docs/analysis.md).
 
+Time-dependent and expected-radius tables of ``[wheels.POS.sincos]`` (the kernel is handed each sample's
+ECU time, ``correct_sincos_at``; ``correct_sincos`` assumes consecutive samples):
+
+* ``[wheels.POS.sincos.offset_drift]`` (``t_ref_s``, ``offset_sin_v``, ``offset_cos_v``, ``rate_sin_v_per_s``,
+  ``rate_cos_v_per_s``): step 1 subtracts ``offset + rate (t - t_ref_s)`` instead of a constant offset, t = the
+  time since the first sample this correction saw (the analysis: since the log's first sample; the gateway:
+  since its start). It holds for the analysed run only (a thermal history); an ECU restart (its time running
+  back) keeps t running from where it was, without the restart's downtime.
+* ``[wheels.POS.sincos.radius_revolution]`` (``amplitude`` V, ``periods``, ``cos``, ``sin``): an amplitude
+  varying once per mechanical revolution (eccentric magnet), expected radius ``r_exp = amplitude g``,
+  ``g = 1 + cos cos(phi / P) + sin sin(phi / P)``, phi = the corrected electrical angle unwrapped since the
+  first sample. Both channels are divided by g after steps 1-4: the angle is untouched and every radius the
+  estimators report - the one the health checks (LOSS_OF_SIGNAL, DEGRADED_SIGNAL) and the fused policy judge -
+  is r / g. For P > 1 a break in the samples (a gap, an ECU restart, a radius below the loss-of-signal level)
+  loses the mechanical phase: g = 1 from then on (P = 1 needs no phase count and re-anchors at once).
+
 Sin-Cos ECU clock error (``[wheels.POS.sincos] clock_ppm``): speed and acceleration are
 scaled by ``k = 1 + clock_ppm 1e-6`` (k and k^2), the factor ``f[SC_CLOCK]`` of the correction's
 state, applied by the kernel ``scale_sincos_estimate`` (the engine's wheel step, ``gateway/engine/wheel.py``;
@@ -57,6 +73,7 @@ import numpy as np
 
 from .engine._jit import njit_noalloc
 from .estimators.kinds import EST_ACCEL, EST_SIZE, EST_SPEED
+from .faults import LOS_RADIUS
 
 WHEELS = ("FL", "FR", "RL", "RR")
 MAX_OMEGA_E = 3000.0       # rad/s electrical: clamp of the tracked speed (a gap or a glitch cannot blow it up)
@@ -80,8 +97,17 @@ SC_SAMPLE_DT = 8                      # s
 SC_CLOCK = 9                          # 1 + clock_ppm 1e-6: speed x k, acceleration x k^2
 SC_PREV = 10                          # state: corrected angle of the previous sample (NaN: none)
 SC_OMEGA = 11                         # state: tracked electrical speed, rad/s
-SC_F = 12
-SC_NHARM, SC_HARM, SC_ORDERS = 0, 1, 2
+SC_RATE_SIN, SC_RATE_COS = 12, 13     # V/s: offset drift (offset_drift)
+SC_T_REF = 14                         # s since the first sample at which the offsets are offset_sin/cos
+SC_T_BASE = 15                        # state: ECU time of elapsed time 0 (NaN: no sample yet)
+SC_T_LAST = 16                        # state: ECU time of the previous sample
+SC_REV_COS, SC_REV_SIN = 17, 18       # radius_revolution: g = 1 + cos cos(phi / P) + sin sin(phi / P)
+SC_REV_PERIODS = 19                   # P
+SC_REV_PHASE = 20                     # state: corrected electrical angle unwrapped since the first sample (NaN)
+SC_REV_LOST = 21                      # state: 1 once the mechanical phase is lost (P > 1 after a break)
+SC_F = 22
+SC_NHARM, SC_HARM, SC_FLAGS, SC_ORDERS = 0, 1, 2, 3
+FLAG_DRIFT, FLAG_REVOLUTION = 1, 2
 TWO_PI = 2.0 * math.pi
 
 
@@ -96,6 +122,13 @@ class SinCosCorrection:
     harmonics: list[tuple[int, float, float]] = field(default_factory=list)  # (order, re, im)
     clock_ppm: float = 0.0
     sample_dt: float = SINCOS_DT
+    rate_sin: float = 0.0              # V/s: offsets drifting linearly, offset + rate (t - t_ref) (this run only)
+    rate_cos: float = 0.0
+    t_ref: float = 0.0                 # s since the first sample at which offset_sin/offset_cos hold
+    revolution_cos: float = 0.0        # expected radius amplitude x g (module docstring), relative to amplitude
+    revolution_sin: float = 0.0
+    revolution_periods: int = 1
+    revolution_amplitude: float = math.nan   # V, the fitted r0 (informational: the checks judge r / g)
 
     def __post_init__(self):
         self._gs = 1.0 / math.sqrt(self.gain_ratio)
@@ -108,7 +141,8 @@ class SinCosCorrection:
     @property
     def identity(self) -> bool:
         return not (self.offset_sin or self.offset_cos or self.gain_ratio != 1.0 or self.quadrature
-                    or self.channel_delay or self._harm)
+                    or self.channel_delay or self._harm or self.rate_sin or self.rate_cos
+                    or self.revolution_cos or self.revolution_sin)
 
     def reset(self) -> None:
         """Forget the delay correction's speed tracker (a gap the sample stream cannot bridge)."""
@@ -125,18 +159,22 @@ class SinCosCorrection:
         return s0, c0, s1, c1
 
     # -- whole records (the analysis): the same kernel in an njit loop
-    def apply_arrays(self, sin: np.ndarray, cos: np.ndarray, segment: np.ndarray | None = None):
+    def apply_arrays(self, sin: np.ndarray, cos: np.ndarray, segment: np.ndarray | None = None,
+                     t: np.ndarray | None = None):
         """Correct whole arrays of samples from a fresh tracker; equal to calling ``apply`` sample by sample
         (the delay correction's speed tracker restarts at each new ``segment`` id, where the streaming
-        form cannot know of the gap)."""
+        form cannot know of the gap). ``t``: the samples' ECU times (s) for the time-dependent tables
+        (None: consecutive samples ``sample_dt`` apart)."""
         f, i = build_sincos_correction(self)
         s = np.ascontiguousarray(sin, dtype=float)
         c = np.ascontiguousarray(cos, dtype=float)
         seg = np.zeros(len(s), np.int64) if segment is None else np.ascontiguousarray(segment, dtype=np.int64)
-        if not len(s) == len(c) == len(seg):
-            raise ValueError(f"sin, cos and segment must have the same length, got {len(s)}, {len(c)}, {len(seg)}")
+        tt = np.arange(len(s)) * self.sample_dt if t is None else np.ascontiguousarray(t, dtype=float)
+        if not len(s) == len(c) == len(seg) == len(tt):
+            raise ValueError(f"sin, cos, segment and t must have the same length, got {len(s)}, {len(c)}, "
+                             f"{len(seg)}, {len(tt)}")
         out_s, out_c = np.empty(len(s)), np.empty(len(s))
-        _correct_sincos_arrays(f, i, s, c, seg, out_s, out_c)
+        _correct_sincos_arrays(f, i, tt, s, c, seg, out_s, out_c)
         return out_s, out_c
 
 
@@ -153,18 +191,30 @@ def build_sincos_correction(corr: SinCosCorrection | None) -> tuple[np.ndarray, 
     f[SC_CHANNEL_DELAY] = corr.channel_delay
     f[SC_SAMPLE_DT] = corr.sample_dt
     f[SC_CLOCK] = 1.0 + corr.clock_ppm * 1e-6
+    f[SC_RATE_SIN], f[SC_RATE_COS], f[SC_T_REF] = corr.rate_sin, corr.rate_cos, corr.t_ref
+    f[SC_REV_COS], f[SC_REV_SIN] = corr.revolution_cos, corr.revolution_sin
+    f[SC_REV_PERIODS] = corr.revolution_periods
     i[SC_NHARM], i[SC_HARM] = len(harm), SC_F
+    i[SC_FLAGS] = (FLAG_DRIFT if corr.rate_sin or corr.rate_cos else 0) | \
+        (FLAG_REVOLUTION if corr.revolution_cos or corr.revolution_sin else 0)
     for k, (m, hr, hi) in enumerate(harm):
         i[SC_ORDERS + k] = m
         f[SC_F + 2 * k], f[SC_F + 2 * k + 1] = hr, hi
     reset_sincos_correction(f, i)
+    _reset_time(f)
     return f, i
 
 
 @njit_noalloc
 def reset_sincos_correction(f, i):
+    """Restart the delay correction's speed tracker (the elapsed time and the mechanical phase run on)."""
     f[SC_PREV] = math.nan
     f[SC_OMEGA] = 0.0
+
+
+def _reset_time(f):
+    f[SC_T_BASE] = f[SC_T_LAST] = f[SC_REV_PHASE] = math.nan
+    f[SC_REV_LOST] = 0.0
 
 
 @njit_noalloc
@@ -199,10 +249,75 @@ def _remove_harmonics(f, i, s, c):
 
 @njit_noalloc
 def correct_sincos(f, i, s, c):
-    """One Sin-Cos sample corrected (module docstring, steps 1-4); stateful when there is a channel delay
-    (its electrical-speed tracker). Returns (sin, cos)."""
-    s = (s - f[SC_OFFSET_SIN]) * f[SC_GAIN_SIN]
-    c = (c - f[SC_OFFSET_COS]) * f[SC_GAIN_COS]
+    """One Sin-Cos sample, the one after the previous (``sample_dt`` later), corrected: ``correct_sincos_at``."""
+    t = f[SC_T_LAST]
+    return correct_sincos_at(f, i, t + f[SC_SAMPLE_DT] if t == t else 0.0, s, c)
+
+
+@njit_noalloc
+def _elapsed(f, t):
+    """Time since the first sample (s) for a sample at ECU time ``t``, and whether it breaks the sequence
+    (not one sample after the previous: a gap, or the ECU's time running back after a restart)."""
+    base = f[SC_T_BASE]
+    if not (base == base):
+        f[SC_T_BASE] = base = t
+        broken = False
+    else:
+        d = t - f[SC_T_LAST]
+        broken = abs(d - f[SC_SAMPLE_DT]) > 0.5 * f[SC_SAMPLE_DT]
+        if d <= 0.0:
+            # a restarted ECU's new time base: keep counting from the previous sample, downtime unknown
+            f[SC_T_BASE] = base = t - (f[SC_T_LAST] - base) - f[SC_SAMPLE_DT]
+    f[SC_T_LAST] = t
+    return t - base, broken
+
+
+@njit_noalloc
+def _expected_radius_factor(f, s, c, broken):
+    """g of the module docstring for the corrected sample (s, c); 1.0 when the mechanical phase is unknown."""
+    if f[SC_REV_LOST] != 0.0:
+        return 1.0
+    p = f[SC_REV_PERIODS]
+    phi = math.atan2(s, c)
+    u = f[SC_REV_PHASE]
+    if broken or s * s + c * c < LOS_RADIUS * LOS_RADIUS:
+        if p != 1.0:
+            f[SC_REV_LOST] = 1.0    # revolutions may have passed unseen (or the angle is noise): phase lost
+            return 1.0
+        u = math.nan                # P = 1: the electrical angle is the mechanical one, re-anchor
+    if u == u:
+        d = phi - u
+        u += d - TWO_PI * np.rint(d / TWO_PI)
+    else:
+        u = phi
+    f[SC_REV_PHASE] = u
+    th = u / p
+    return 1.0 + f[SC_REV_COS] * math.cos(th) + f[SC_REV_SIN] * math.sin(th)
+
+
+@njit_noalloc
+def correct_sincos_at(f, i, t, s, c):
+    """One Sin-Cos sample at ECU time ``t`` (s) corrected (module docstring: steps 1-4, then the expected
+    radius); stateful (the electrical-speed tracker of a channel delay, the elapsed time, the mechanical
+    phase). Returns (sin, cos)."""
+    elapsed, broken = _elapsed(f, t)
+    flags = i[SC_FLAGS]
+    o_s, o_c = f[SC_OFFSET_SIN], f[SC_OFFSET_COS]
+    if flags & FLAG_DRIFT:
+        o_s += f[SC_RATE_SIN] * (elapsed - f[SC_T_REF])
+        o_c += f[SC_RATE_COS] * (elapsed - f[SC_T_REF])
+    s = (s - o_s) * f[SC_GAIN_SIN]
+    c = (c - o_c) * f[SC_GAIN_COS]
+    s, c = _static_and_dynamic(f, i, s, c)
+    if flags & FLAG_REVOLUTION:
+        g = _expected_radius_factor(f, s, c, broken)
+        s, c = s / g, c / g        # both channels alike: the angle is untouched, the radius becomes r / g
+    return s, c
+
+
+@njit_noalloc
+def _static_and_dynamic(f, i, s, c):
+    """Steps 3-4 of the module docstring on offset- and gain-corrected channels."""
     nh = i[SC_NHARM]
     if f[SC_CHANNEL_DELAY] != 0.0:
         # electrical speed from the statically corrected angle (the delay part changes it only slightly)
@@ -228,11 +343,11 @@ def correct_sincos(f, i, s, c):
 
 
 @njit_noalloc
-def _correct_sincos_arrays(f, i, s, c, segment, out_s, out_c):
+def _correct_sincos_arrays(f, i, t, s, c, segment, out_s, out_c):
     for k in range(len(s)):
         if k > 0 and segment[k] != segment[k - 1]:
             reset_sincos_correction(f, i)
-        out_s[k], out_c[k] = correct_sincos(f, i, s[k], c[k])
+        out_s[k], out_c[k] = correct_sincos_at(f, i, t[k], s[k], c[k])
 
 
 @njit_noalloc
@@ -403,6 +518,14 @@ class WheelCalibration:
 SINCOS_KEYS = {"offset_sin": (-5.0, 5.0), "offset_cos": (-5.0, 5.0), "gain_ratio": (0.5, 2.0),
                "quadrature": (-0.5, 0.5), "channel_delay": (-1e-3, 1e-3), "amplitude": (0.1, 10.0),
                "clock_ppm": (-1e5, 1e5)}
+# [wheels.POS.sincos.offset_drift]: key -> (SinCosCorrection field, range); the units are in the names
+OFFSET_DRIFT_KEYS = {"t_ref_s": ("t_ref", (0.0, 1e6)), "offset_sin_v": ("offset_sin", (-5.0, 5.0)),
+                     "offset_cos_v": ("offset_cos", (-5.0, 5.0)), "rate_sin_v_per_s": ("rate_sin", (-0.2, 0.2)),
+                     "rate_cos_v_per_s": ("rate_cos", (-0.2, 0.2))}
+# [wheels.POS.sincos.radius_revolution]: amplitude (V), periods, cos and sin relative to the amplitude
+REVOLUTION_KEYS = {"amplitude": ("revolution_amplitude", (0.1, 10.0)), "cos": ("revolution_cos", (-0.5, 0.5)),
+                   "sin": ("revolution_sin", (-0.5, 0.5))}
+MAX_REVOLUTION_DEPTH = 0.5      # hypot(cos, sin): a deeper modulation is a failing signal, not a magnet
 ENCODER_KEYS = {"ppr", "tooth_error", "clock_ppm"}
 WHEEL_KEYS = {"sincos", "encoder", "radius_scale", "sensor_lag_s", "note"}
 
@@ -462,11 +585,19 @@ def calibration_from_dict(data: dict, where: str = "calibration") -> dict[str, W
                         hs.append((o, _num(h.get("re", 0.0), f"{wh} re", -0.5, 0.5),
                                    _num(h.get("im", 0.0), f"{wh} im", -0.5, 0.5)))
                     kw["harmonics"] = hs
+                elif k == "offset_drift":
+                    kw.update(_offset_drift(v, f"{where}: [wheels.{pos}.sincos.offset_drift]"))
+                elif k == "radius_revolution":
+                    kw.update(_radius_revolution(v, f"{where}: [wheels.{pos}.sincos.radius_revolution]"))
                 elif k in SINCOS_KEYS:
                     kw[k] = _num(v, f"{ws} {k}", *SINCOS_KEYS[k])
                 else:
                     raise CalibrationError(f"{ws}: unknown key {k!r}; expected one of "
-                                           f"{', '.join(sorted([*SINCOS_KEYS, 'harmonic']))}")
+                                           f"{', '.join(sorted([*SINCOS_KEYS, 'harmonic', 'offset_drift', 'radius_revolution']))}")
+            for k in ("offset_sin", "offset_cos"):
+                if k in t and isinstance(t.get("offset_drift"), dict) and f"{k}_v" in t["offset_drift"]:
+                    raise CalibrationError(f"{ws}: {k} is given twice, here and as {k}_v in "
+                                           f"[wheels.{pos}.sincos.offset_drift]; expected one of them")
             cal.sincos = SinCosCorrection(**kw)
         if "encoder" in table:
             t = table["encoder"]
@@ -490,6 +621,37 @@ def calibration_from_dict(data: dict, where: str = "calibration") -> dict[str, W
             cal.encoder = EncoderCorrection(ppr, te, clock)
         out[pos] = cal
     return out
+
+
+def _offset_drift(t, where) -> dict:
+    """SinCosCorrection fields of an ``offset_drift`` table (offset + rate (t - t_ref_s), this run only)."""
+    if not isinstance(t, dict):
+        raise CalibrationError(f"{where} must be a table with {', '.join(OFFSET_DRIFT_KEYS)}")
+    bad = set(t) - set(OFFSET_DRIFT_KEYS)
+    if bad:
+        raise CalibrationError(f"{where}: unknown key {sorted(bad)[0]!r}; expected one of "
+                               f"{', '.join(OFFSET_DRIFT_KEYS)}")
+    return {field_: _num(t[k], f"{where} {k}", *rng) for k, (field_, rng) in OFFSET_DRIFT_KEYS.items() if k in t}
+
+
+def _radius_revolution(t, where) -> dict:
+    """SinCosCorrection fields of a ``radius_revolution`` table (expected radius amplitude x g)."""
+    if not isinstance(t, dict):
+        raise CalibrationError(f"{where} must be a table with amplitude, periods, cos, sin")
+    bad = set(t) - {*REVOLUTION_KEYS, "periods"}
+    if bad:
+        raise CalibrationError(f"{where}: unknown key {sorted(bad)[0]!r}; expected amplitude, periods, cos, sin")
+    kw = {field_: _num(t[k], f"{where} {k}", *rng) for k, (field_, rng) in REVOLUTION_KEYS.items() if k in t}
+    p = t.get("periods", 1)
+    if isinstance(p, bool) or not isinstance(p, int) or not 1 <= p <= 1000:
+        raise CalibrationError(f"{where} periods = {p!r} is not valid; expected an integer from 1 to 1000 "
+                               f"(electrical periods per revolution)")
+    kw["revolution_periods"] = p
+    depth = math.hypot(kw.get("revolution_cos", 0.0), kw.get("revolution_sin", 0.0))
+    if depth > MAX_REVOLUTION_DEPTH:
+        raise CalibrationError(f"{where}: depth hypot(cos, sin) = {depth:.3g} is not valid; expected at most "
+                               f"{MAX_REVOLUTION_DEPTH:g}")
+    return kw
 
 
 def load_calibration(path: str | Path) -> dict[str, WheelCalibration]:

@@ -46,7 +46,8 @@ def test_linear_offset_drift_is_a_time_dependent_effect(tmp_path):
     assert after * 3 < before, (before, after)
     assert e["unexplained"].startswith("Nothing left to explain"), e["unexplained"]
     cal = (tmp_path / "rep" / "calibration.toml").read_text()
-    assert "# [wheels.FL.sincos.offset_drift]" in cal and "rate_sin" in cal
-    load_calibration(tmp_path / "rep" / "calibration.toml")           # still loadable as it is
+    assert "[wheels.FL.sincos.offset_drift]" in cal and "rate_sin_v_per_s" in cal
+    sc = load_calibration(tmp_path / "rep" / "calibration.toml")["FL"].sincos    # read, not commented out
+    assert sc.rate_sin == d["raw"]["rate_sin"] and sc.t_ref == d["t_ref_s"], sc
     report = (tmp_path / "rep" / "report.md").read_text()
     assert "this run only" in report

@@ -70,7 +70,8 @@ def test_amplitude_modulation_is_catalogued_not_taken_for_an_offset(tmp_path, pe
     """Its radius looks like an offset's at P = 1, but correcting it as one would put an error into the angle
     (measured before the guard: speed error 0.14 -> 0.85 rad/s); the angle must not get worse. It is the
     catalogued once-per-revolution amplitude (issue 11 point 10), fitted on the radius: depth 3 %, and the
-    expected radius it gives for the health checks is in calibration.toml (commented: not read yet)."""
+    expected radius it gives for the health checks is in calibration.toml (radius_revolution, read by the
+    gateway: tests/test_calibration_time.py)."""
     e = run(tmp_path, AmplitudeModulated, periods)["wheels"]["FL"]["sincos"]
     assert [x["name"] for x in e["effects"]] == ["sincos_amplitude_revolution"], e["effects"]
     p = e["effects"][0]["params"]
@@ -80,9 +81,10 @@ def test_amplitude_modulation_is_catalogued_not_taken_for_an_offset(tmp_path, pe
     assert after * 3 < before, (before, after)
     assert e["unexplained"].startswith("Nothing left to explain"), e["unexplained"]
     cal = (tmp_path / "rep" / "calibration.toml").read_text()
-    assert "# [wheels.FL.sincos.radius_revolution]" in cal
+    assert "[wheels.FL.sincos.radius_revolution]" in cal
     from gateway.calibration import load_calibration
-    load_calibration(tmp_path / "rep" / "calibration.toml")        # still loadable
+    sc = load_calibration(tmp_path / "rep" / "calibration.toml")["FL"].sincos     # read by the gateway
+    assert (sc.revolution_cos, sc.revolution_sin, sc.revolution_periods) == (p["amp_cos"], p["amp_sin"], periods)
 
 
 def test_sample_timing_jitter_is_named_with_its_size(tmp_path):

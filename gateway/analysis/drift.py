@@ -7,7 +7,9 @@ a straight line in ECU time is fitted to the training chunks' offsets (weighted 
 the held-out blocks judge it, with the line fixed, on the radius of the samples corrected by it (the radius
 needs no motion reference). It is a catalogued effect like the others (gain >= 2 %, z >= 3, Wald), and
 the gateway's own estimator measures its effect on the speed. The line holds for this run only: it is a
-function of the time since the ECU's first sample; a live tracker would need the offsets re-estimated
+function of the time since the ECU's first sample, written as ``[wheels.W.sincos.offset_drift]`` and applied
+by ``--calibration`` as the same function of the time since the gateway's first sample (the correction
+kernel, ``gateway.calibration.correct_sincos_at``); a live tracker would need the offsets re-estimated
 online (the gateway's online ellipse fit, ``sincos_model.py``, with a forgetting factor).
 """
 from __future__ import annotations
@@ -35,8 +37,8 @@ class OffsetDrift(SinCosEffect):
                  "radius line at electrical order 1 growing towards the ends of the log")
     params = ("rate_sin", "rate_cos")
     units = {"rate_sin": "V/s", "rate_cos": "V/s"}
-    action = ("offset_sin/offset_cos as a function of the time since the ECU's first sample (this run only; "
-              "commented in calibration.toml until the gateway reads it)")
+    action = ("offset_sin/offset_cos as a function of the time since the first sample, applied by --calibration "
+              "(offset_drift in calibration.toml; this run only)")
 
     def applicable(self, analysis) -> bool:
         return False       # fitted after the constant effects (fit_drift), not in the selection loop
@@ -122,6 +124,18 @@ def _speed_rms(an, corr, line, part="test"):
     return rms(np.concatenate(errs)) if errs else math.nan
 
 
+def _raw_offsets(corr, at_ref, rate) -> dict:
+    """Offsets at t_ref and rates in raw ADC volts from the residual line of the corrected channels."""
+    rg, sq, cq = math.sqrt(corr.gain_ratio), math.sin(corr.quadrature), math.cos(corr.quadrature)
+
+    def raw(a_s, a_c):
+        return a_s * rg, (a_c * cq - a_s * sq) / rg
+
+    (ds, dc), (rs, rc) = raw(*at_ref), raw(*rate)
+    return {"offset_sin": float(corr.offset_sin + ds), "offset_cos": float(corr.offset_cos + dc),
+            "rate_sin": float(rs), "rate_cos": float(rc)}
+
+
 def fit_drift(an, sel, log=None) -> dict | None:
     """Fit and judge a linear drift of the offsets left after the selected correction."""
     sc_eff = [e for e in sel.active if isinstance(e, SinCosEffect)]
@@ -150,11 +164,9 @@ def fit_drift(an, sel, log=None) -> dict | None:
             "action": OFFSET_DRIFT.action, "summary": OFFSET_DRIFT.summary(p_all, sig),
             # offset(t) = offset_<ch> + rate_<ch> x (t - t_ref_s), t = ECU time since the ECU's first sample
             "t_ref_s": t_ref - float(an.t_ecu[0]),
-            # in raw ADC volts: the correction scales the sine by 1/sqrt(g) and the cosine by sqrt(g)
-            "raw": {"offset_sin": float(corr.offset_sin + as2 * math.sqrt(corr.gain_ratio)),
-                    "offset_cos": float(corr.offset_cos + ac2 / math.sqrt(corr.gain_ratio)),
-                    "rate_sin": float(bs2 * math.sqrt(corr.gain_ratio)),
-                    "rate_cos": float(bc2 / math.sqrt(corr.gain_ratio))},
+            # in raw ADC volts: the residual (a_s, a_c) of the corrected channels through the inverse of the
+            # correction's linear part, s' = (s - o_s) / sqrt(g), c' = ((c - o_c) sqrt(g) + s' sin q) / cos q
+            "raw": _raw_offsets(corr, (as2, ac2), (bs2, bc2)),
             "line_train": [as_, bs, ac, bc, t_ref]}
     if eligible:
         item["speed_rms_heldout"] = [_speed_rms(an, corr, (None, line)), _speed_rms(an, corr, (line, line))]

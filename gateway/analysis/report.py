@@ -70,6 +70,20 @@ def calibration_dict(result, sensor_ctx, vctx):
         cal["wheels"].setdefault(w, {})[kind] = sec
         comments[f"wheels.{w}.{kind}"] = f"{w} {SENSOR_TITLE[kind]}: " + ", ".join(e.name for e in sel.active
                                                                                    if e.corrects)
+    for w, d in offset_drift_entries(result).items():
+        sec = cal["wheels"].setdefault(w, {}).setdefault("sincos", {})
+        for k in ("offset_sin", "offset_cos"):
+            sec.pop(k, None)            # the drift table's offsets replace the constant ones (they include them)
+        sec["offset_drift"] = d
+        comments[f"wheels.{w}.sincos.offset_drift"] = (
+            "sincos_offset_drift, this run only: offset = offset_*_v + rate_*_v_per_s x (t - t_ref_s), t = s since\n"
+            "the first sample (analysed: the log's; the gateway: its start); another run, another drift")
+    for w, d in radius_revolution_entries(result).items():
+        cal["wheels"].setdefault(w, {}).setdefault("sincos", {})["radius_revolution"] = d
+        comments[f"wheels.{w}.sincos.radius_revolution"] = (
+            "sincos_amplitude_revolution: expected radius amplitude x (1 + cos cos(phi/P) + sin sin(phi/P)),\n"
+            "phi = corrected electrical angle unwrapped since the first sample, P = periods; the health checks\n"
+            "(LOSS_OF_SIGNAL, DEGRADED_SIGNAL) judge r / that factor; the angle is not touched")
     for w, bs in result.get("between_sensors", {}).items():
         for e in bs.get("effects", []):
             if e["name"] == "sensor_relative_delay":
@@ -112,31 +126,17 @@ def radius_revolution_entries(result) -> dict:
     return out
 
 
-def _pending_keys(result) -> str:
-    """Keys the gateway's calibration loader does not read yet, written as comments so the file stays
-    loadable: the expected Sin-Cos radius of an amplitude varying once per mechanical revolution."""
-    rev = radius_revolution_entries(result)
-    lines = []
+def offset_drift_entries(result) -> dict:
+    """wheel -> the ``offset_drift`` table of a found drifting offset (raw ADC volts, units in the key names)."""
+    out = {}
     for w, sensors in result.get("wheels", {}).items():
         for e in (sensors.get("sincos") or {}).get("effects", []):
             if e["name"] == "sincos_offset_drift":
                 raw = e["raw"]
-                lines += ["", "# Drifting Sin-Cos offsets (sincos_offset_drift), this run only: offset(t) = offset + "
-                          "rate x (t - t_ref_s), t = ECU", "# time since the ECU's first sample; replaces the constant "
-                          "offset_sin/offset_cos. Commented out until gateway.calibration reads it:",
-                          f"# [wheels.{w}.sincos.offset_drift]",
-                          f"# t_ref_s = {e['t_ref_s']!r}",
-                          *(f"# {k} = {v!r}" for k, v in raw.items())]
-    if not rev:
-        return "\n".join(lines) + "\n" if lines else ""
-    lines += ["", "# Expected Sin-Cos radius (sincos_amplitude_revolution): r = amplitude x (1 + cos x cos(th_m) + "
-             "sin x sin(th_m)),", "# th_m = corrected electrical angle unwrapped since the ECU's first sample / "
-             "periods. For the health checks", "# (DEGRADED_SIGNAL, LOSS_OF_SIGNAL), not a correction. Commented "
-             "out until gateway.calibration reads it:"]
-    for w, d in rev.items():
-        lines.append(f"# [wheels.{w}.sincos.radius_revolution]")
-        lines += [f"# {k} = {v!r}" for k, v in d.items()]
-    return "\n".join(lines) + "\n"
+                out[w] = {"t_ref_s": float(e["t_ref_s"]), "offset_sin_v": raw["offset_sin"],
+                          "offset_cos_v": raw["offset_cos"], "rate_sin_v_per_s": raw["rate_sin"],
+                          "rate_cos_v_per_s": raw["rate_cos"]}
+    return out
 
 
 # ---------------------------------------------------------------- plots
@@ -607,7 +607,9 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                     L.append(f"**Time-dependent.** The offsets drift ({eff['summary']}): the constant offset is "
                              f"their mean, right only mid-log. Undone as a function of the time since the ECU's "
                              f"first sample, the gateway's estimator's held-out speed error goes {_f(b)} -> "
-                             f"{_f(a)} rad/s. This line holds for this run only (a restart, another temperature "
+                             f"{_f(a)} rad/s; `replay --calibration` applies it as the same function of the time "
+                             f"since the gateway's first sample (`offset_drift` in calibration.toml). This line "
+                             f"holds for this run only (a restart, another temperature "
                              "history: another drift); a live tracker would re-estimate the offsets online - the "
                              "gateway's ellipse fit (`sincos_model.py`) with a forgetting factor of a few seconds, "
                              "validated against the radius - instead of replaying this line.")
@@ -617,8 +619,9 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                     L.append(f"**Expected radius.** The amplitude varies once per mechanical revolution "
                              f"({eff['summary']}); the angle is exact and nothing is corrected. Against the expected "
                              f"radius the held-out radius residual is {_f(a)} V instead of {_f(b)} V: the health "
-                             "checks (DEGRADED_SIGNAL, LOSS_OF_SIGNAL) should judge the radius against it "
-                             "(`radius_revolution`, commented in calibration.toml until the gateway reads it).")
+                             "checks (DEGRADED_SIGNAL, LOSS_OF_SIGNAL) of `replay`/`run --calibration` judge the "
+                             "radius against it (`radius_revolution` in calibration.toml: both channels divided "
+                             "by the expected factor, the angle untouched).")
                     L.append("")
             for eff in e["effects"]:
                 L.append(f"* `{eff['name']}`: {eff['signature']}.")
@@ -679,8 +682,7 @@ def write_report(out: Path, result, sensor_ctx, vctx, specs, plots=True):
             plots_by_key[("vehicle", va.kind)] = plot_vehicle(out, va, vsel)
     cal, comments = calibration_dict(result, sensor_ctx, vctx)
     (out / "calibration.toml").write_text(
-        "# Written by can-gateway analyze: sensor corrections for --calibration.\n" + dump_calibration(cal, comments)
-        + _pending_keys(result))
+        "# Written by can-gateway analyze: sensor corrections for --calibration.\n" + dump_calibration(cal, comments))
     result["calibration"] = str(out / "calibration.toml")
     write_markdown(out, result, plots_by_key, specs)
     (out / "report.json").write_text(json.dumps(result, indent=1, default=_default))

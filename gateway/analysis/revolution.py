@@ -35,8 +35,8 @@ class AmplitudeRevolution(SinCosEffect):
     params = ("amp_cos", "amp_sin")
     units = {"amp_cos": "(rel. to A)", "amp_sin": "(rel. to A)"}
     corrects = False
-    action = ("expected radius for the health checks (radius_revolution in calibration.toml); the angle and "
-              "the speed are exact and not touched")
+    action = ("expected radius for the health checks (radius_revolution in calibration.toml, applied by "
+              "--calibration); the angle and the speed are exact and not touched")
 
     def applicable(self, analysis) -> bool:
         return False      # not in the channel-effect selection: fitted on the radius afterwards (fit_revolution)

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ..calibration import correct_encoder, correct_sincos
+from ..calibration import correct_encoder, correct_sincos_at
 from ..sincos_model import ellipse_fit_ring
 from ..estimators.dispatch_encoder import encoder_reset, encoder_update
 from ..estimators.dispatch_sincos import sincos_estimate, sincos_push, sincos_reset
@@ -29,7 +29,6 @@ from ..estimators.kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_S
 from ..faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, HOLD_S, LOS_RADIUS,
                       MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND)
 from ._jit import njit_noalloc as njit
-from .learn import LF_SIZE, LI_SIZE, learn_init, learn_sincos
 
 ADC_RAIL = 5.115          # V: within one LSB of the 12-bit rails (+5.1175 / -5.12)
 DRIFT_ALLOWANCE = 100e-6  # s/s the clock offset may rise (ECU crystal tolerance)
@@ -44,11 +43,10 @@ QUALITY_VALID, QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_INITIALISING = 0, 1, 2
 MODE_SINCOS, MODE_ENCODER, MODE_FUSED = 0, 1, 2
 
 # fault codes (gateway.faults.Fault) as plain ints for the compiled code
-F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE, F_SENSOR_CHANGED = \
-    range(1, 11)
-N_FAULTS = 11
+F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE = range(1, 10)
+N_FAULTS = 10
 SEVERITY = np.array([F_LOS, F_STALE, F_DIVERGENCE, F_SUPPLY, F_CLIPPING, F_IMPLAUSIBLE, F_DEGRADED,
-                     F_DISAGREE, F_GAP, F_SENSOR_CHANGED], np.int64)
+                     F_DISAGREE, F_GAP], np.int64)
 
 # ---------------------------------------------------------------- float slots of a wheel
 WF_RADIUS = 0
@@ -82,8 +80,7 @@ WF_FAULT_LAST = WF_EN_OMEGA + 1       # N_FAULTS slots: last time each fault's c
 WF_FAULT_NEWEST = WF_FAULT_LAST + N_FAULTS
 WF_DIAG_SIN = WF_FAULT_NEWEST + 1
 WF_DIAG_COS = WF_DIAG_SIN + DIAG_WINDOW
-WF_LEARN = WF_DIAG_COS + DIAG_WINDOW   # LF_SIZE slots: online Sin-Cos calibration (gateway.engine.learn)
-WF_SIZE = WF_LEARN + LF_SIZE
+WF_SIZE = WF_DIAG_COS + DIAG_WINDOW
 
 # ---------------------------------------------------------------- int slots of a wheel
 WI_HAS_SC = 0
@@ -109,8 +106,7 @@ COUNTER_NAMES = ("sincos_frames", "encoder_frames", "estimates", "restarts", "br
                  "implausible_encoder_frames")
 C_SINCOS_FRAMES, C_ENCODER_FRAMES, C_ESTIMATES, C_RESTARTS, C_BRIDGED, C_IMPLAUSIBLE = range(6)
 WI_RAISED = WI_CNT + len(COUNTER_NAMES)   # N_FAULTS slots: rising edges of each fault
-WI_LEARN = WI_RAISED + N_FAULTS        # LI_SIZE slots: its int state
-WI_SIZE = WI_LEARN + LI_SIZE
+WI_SIZE = WI_RAISED + N_FAULTS
 
 # ---------------------------------------------------------------- one output (float64[OUT_SIZE])
 O_SPEED, O_ACCEL, O_QUALITY, O_SOURCE, O_T, O_HELD = range(6)
@@ -123,7 +119,6 @@ def new_wheel_state() -> tuple[np.ndarray, np.ndarray]:
     wi = np.zeros(WI_SIZE, np.int64)
     wf[WF_SC_SCALE] = 1.0
     wf[WF_SENSOR_LAG] = 0.0
-    learn_init(wf[WF_LEARN:], wi[WI_LEARN:])
     return wf, wi
 
 
@@ -237,15 +232,10 @@ def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, statu
         raise_fault(wf, wi, F_CLIPPING, t)
     if (status & 2) != 0:
         raise_fault(wf, wi, F_SUPPLY, t)
-    s0, c0 = correct_sincos(calf, cali, s0, c0)
-    s1, c1 = correct_sincos(calf, cali, s1, c1)
     t0 = index / SINCOS_RATE
-    fc = fault_code(wf, t)   # online calibration: learns while no other fault is active, corrects when it pays
-    s0, c0, s1, c1, changed = learn_sincos(wf[WF_LEARN:], wi[WI_LEARN:], t0, s0, c0, s1, c1,
-                                           fc != 0 and fc != F_SENSOR_CHANGED, wf[WF_EN_EST + EST_SPEED] if
-                                           wi[WI_EN_VALID] == 1 else np.nan, wf[WF_EN_EST + EST_T])
-    if changed:
-        raise_fault(wf, wi, F_SENSOR_CHANGED, t)
+    # the samples' ECU times: a drifting offset is a function of them; the expected radius (r / g) too
+    s0, c0 = correct_sincos_at(calf, cali, t0, s0, c0)
+    s1, c1 = correct_sincos_at(calf, cali, t0 + 1.0 / SINCOS_RATE, s1, c1)
     _clock_update(wf, WF_SC_OFF, t, t0 + 1.0 / SINCOS_RATE)
     kind = wi[WI_SC_KIND]
     # both samples in, one estimate out: nothing downstream looks at the first sample's estimate
@@ -267,6 +257,8 @@ def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, statu
     wi[WI_DIAG_N] = min(DIAG_WINDOW, wi[WI_DIAG_N] + 2)
     wf[WF_SC_ARRIVAL] = t
     if wi[WI_SC_VALID] == 1:
+        # with a radius_revolution calibration this is r / g: the correction divided both channels by the
+        # expected once-per-revolution amplitude g, so an eccentric magnet is judged against its own radius
         r = wf[WF_SC_EST + EST_RADIUS]
         if r < LOS_RADIUS:
             raise_fault(wf, wi, F_LOS, t)

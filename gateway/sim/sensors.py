@@ -5,7 +5,8 @@ A = 4.5 V, 6 mV noise, 12-bit ADC at 2.5 mV/bit; tone wheel with N equal teeth
 and a 1 MHz ECU counter). Every imperfection the papers name can be switched
 on, so that the analysis can be tested on data with effects it was not told of:
 Sin-Cos offset, unequal gains, quadrature (phase) error, acquisition delay
-between the channels, a harmonic of the electrical angle; tone-wheel tooth-pitch
+between the channels, a harmonic of the electrical angle, offsets drifting in time, an amplitude varying
+once per mechanical revolution (eccentric magnet); tone-wheel tooth-pitch
 errors and once-per-revolution eccentricity (Aguado-Rojas et al. 2020, sec. III).
 """
 from __future__ import annotations
@@ -30,22 +31,24 @@ class SinCosSensor:
     quadrature: float = 0.0        # rad, phase error of the cosine channel
     channel_delay: float = 0.0     # s, cosine sampled this long after the sine
     harmonic3: float = 0.0         # relative amplitude of a 3rd electrical harmonic in both channels
-    step_at: float = float("inf")  # s from the run's start: the step_* changes apply from then on (a sensor
-    step_offset_sin: float = 0.0   # replaced, a magnet moved): V added to the offsets
-    step_offset_cos: float = 0.0
+    offset_rate_sin: float = 0.0   # V/s, offsets growing linearly from the run's start (a thermal drift)
+    offset_rate_cos: float = 0.0
+    amplitude_revolution: float = 0.0  # relative depth of an amplitude varying once per mechanical revolution
+                                       # (an eccentric magnet), peak at mechanical angle 0; the angle is exact
 
     def sample(self, motion, t: np.ndarray, rng: np.random.Generator):
         """ADC raw codes (int) of sine and cosine at true times ``t``, and the over-range flag per sample."""
-        th_s = self.periods * motion.at(t)[0]
+        th_m = motion.at(t)[0]
+        th_s = self.periods * th_m
         th_c = self.periods * motion.at(t + self.channel_delay)[0] if self.channel_delay else th_s
-        a = self.amplitude
+        a = self.amplitude * (1.0 + self.amplitude_revolution * np.cos(th_m)) if self.amplitude_revolution else \
+            self.amplitude
         s = a * self.gain_sin * (np.sin(th_s) + self.harmonic3 * np.sin(3 * th_s)) + self.offset_sin
         c = a * self.gain_cos * (np.cos(th_c + self.quadrature) + self.harmonic3 * np.cos(3 * th_c)) \
             + self.offset_cos
-        if self.step_offset_sin or self.step_offset_cos:
-            after = np.asarray(t) >= self.step_at
-            s = s + self.step_offset_sin * after
-            c = c + self.step_offset_cos * after
+        if self.offset_rate_sin or self.offset_rate_cos:
+            s = s + self.offset_rate_sin * t
+            c = c + self.offset_rate_cos * t
         if self.noise:
             s = s + rng.normal(0.0, self.noise, s.shape)
             c = c + rng.normal(0.0, self.noise, c.shape)

@@ -1,0 +1,225 @@
+"""Calibration entries that are functions of time or of the wheel's angle, applied by the engine (issue 11
+points 9 and 10), and the braking benchmark's truth metric (issue 14, case latency8ms).
+
+* ``[wheels.W.sincos.offset_drift]``: offsets drifting linearly in time (a thermal drift), subtracted by the
+  Sin-Cos correction kernel as ``offset + rate (t - t_ref_s)``, t since the first sample;
+* ``[wheels.W.sincos.radius_revolution]``: an amplitude varying once per mechanical revolution (eccentric
+  magnet); the kernel divides both channels by ``g``, so the health checks judge r / g.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from gateway.analysis import analyze
+from gateway.calibration import (CalibrationError, SinCosCorrection, WheelCalibration, calibration_from_dict,
+                                 load_calibration)
+from gateway.codec import load_dbc
+from gateway.config import build_config
+from gateway.outputs import decode_outputs
+from gateway.replay import replay_log
+from gateway.sim import generate_frames, make_scenario, write_log
+from gateway.sim.ecu import sensors_for
+
+ROOT = Path(__file__).resolve().parent.parent
+SPEED = 80.0            # rad/s, constant: the truth of every output
+
+
+# ---------------------------------------------------------------- the file
+def _cal(sincos: dict) -> dict:
+    return calibration_from_dict({"version": 1, "wheels": {"FL": {"sincos": sincos}}})
+
+
+def test_tables_load_into_the_correction():
+    c = _cal({"gain_ratio": 1.01,
+              "offset_drift": {"t_ref_s": 6.0, "offset_sin_v": 0.12, "offset_cos_v": -0.01,
+                               "rate_sin_v_per_s": 0.02, "rate_cos_v_per_s": -0.001},
+              "radius_revolution": {"amplitude": 3.3, "periods": 4, "cos": 0.1, "sin": -0.02}})["FL"].sincos
+    assert (c.offset_sin, c.offset_cos, c.rate_sin, c.rate_cos, c.t_ref) == (0.12, -0.01, 0.02, -0.001, 6.0)
+    assert (c.revolution_cos, c.revolution_sin, c.revolution_periods, c.revolution_amplitude) == (0.1, -0.02, 4, 3.3)
+    assert not c.identity and c.gain_ratio == 1.01
+    assert _cal({"offset_sin": 0.1})["FL"].sincos.rate_sin == 0.0          # an old file: no drift, loads as before
+
+
+@pytest.mark.parametrize("sincos, named", [
+    ({"offset_drift": {"rate_sin": 0.02}}, "unknown key 'rate_sin'"),                  # the unit is in the name
+    ({"offset_drift": {"rate_sin_v_per_s": 0.5}}, "rate_sin_v_per_s = 0.5"),           # no thermal drift
+    ({"offset_drift": {"t_ref_s": -1.0}}, "t_ref_s = -1.0"),
+    ({"offset_drift": 0.02}, "[wheels.FL.sincos.offset_drift] must be a table"),
+    ({"offset_sin": 0.1, "offset_drift": {"offset_sin_v": 0.1}}, "offset_sin is given twice"),
+    ({"radius_revolution": {"cos": 0.4, "sin": 0.4}}, "depth hypot(cos, sin) = 0.566"),
+    ({"radius_revolution": {"periods": 1.5}}, "periods = 1.5"),
+    ({"radius_revolution": {"amplitude": "4.5"}}, "amplitude = '4.5'"),
+    ({"radius_revolution": {"depth": 0.1}}, "unknown key 'depth'"),
+])
+def test_a_bad_entry_is_one_line_naming_it(sincos, named):
+    with pytest.raises(CalibrationError) as exc:
+        _cal(sincos)
+    assert named in str(exc.value) and "\n" not in str(exc.value), exc.value
+
+
+def test_replay_with_a_bad_drift_value_exits_2_with_one_line(tmp_path):
+    bad = tmp_path / "cal.toml"
+    bad.write_text("version = 1\n[wheels.FL.sincos.offset_drift]\nrate_sin_v_per_s = 3.0\n")
+    log = tmp_path / "in.log"
+    log.write_text("(1.000000) can0 080#0000000000000000\n")
+    r = subprocess.run([str(Path(sys.executable).parent / "can-gateway"), "replay", str(log), "--out",
+                        str(tmp_path / "o.log"), "--calibration", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = [x for x in r.stderr.splitlines() if x.strip()]
+    assert len(lines) == 1 and "rate_sin_v_per_s = 3.0" in lines[0] and "cal.toml" in lines[0], r.stderr
+
+
+# ---------------------------------------------------------------- the kernel
+def test_drift_is_subtracted_as_a_function_of_the_sample_time():
+    """Consecutive samples, a gap (the time passed counts) and an ECU restart (its time running back: the
+    elapsed time goes on from the previous sample) - against offset + rate (t - t_ref) computed here."""
+    n = 3000
+    t = np.arange(n) * 1e-3 + 17.0                            # any ECU epoch: the time since the first sample counts
+    t[1000:] += 2.0                                           # 2 s of samples lost
+    t[2000:] -= 40.0                                          # the ECU restarted: a new time base
+    elapsed = np.concatenate([t[:2000] - t[0], t[1999] - t[0] + 1e-3 * np.arange(1, n - 1999)])
+    th = SPEED * np.arange(n) * 1e-3
+    corr = SinCosCorrection(offset_sin=0.1, offset_cos=-0.05, rate_sin=0.02, rate_cos=-0.01, t_ref=1.5)
+    s = 4.5 * np.sin(th) + 0.1 + 0.02 * (elapsed - 1.5)
+    c = 4.5 * np.cos(th) - 0.05 - 0.01 * (elapsed - 1.5)
+    cs, cc = corr.apply_arrays(s, c, t=t)
+    np.testing.assert_allclose(cs, 4.5 * np.sin(th), atol=1e-12)
+    np.testing.assert_allclose(cc, 4.5 * np.cos(th), atol=1e-12)
+    # without times: consecutive samples, the same kernel
+    cs2, _ = corr.apply_arrays(s[:1000], c[:1000])
+    np.testing.assert_allclose(cs2, cs[:1000], atol=1e-12)
+
+
+@pytest.mark.parametrize("periods", [1, 4])
+def test_expected_radius_divides_the_radius_and_leaves_the_angle(periods):
+    n = 4000
+    th_m = 30.0 * np.arange(n) * 1e-3 + 0.4                   # mechanical angle, rad
+    a = 3.3 * (1 + 0.1 * np.cos(th_m - 0.3))
+    s, c = a * np.sin(periods * th_m), a * np.cos(periods * th_m)
+    # the analysis' convention: the electrical angle unwrapped from the first sample, / P
+    phi0 = math.atan2(math.sin(periods * 0.4), math.cos(periods * 0.4))
+    shift = (periods * 0.4 - phi0) / periods                  # th_m minus the kernel's phi / P
+    corr = SinCosCorrection(revolution_cos=0.1 * math.cos(0.3 - shift), revolution_sin=0.1 * math.sin(0.3 - shift),
+                            revolution_periods=periods)
+    t = np.arange(n) * 1e-3
+    t[2500:] += 0.3                                           # a gap
+    cs, cc = corr.apply_arrays(s, c, t=t)
+    r = np.hypot(cs, cc)
+    dphi = np.angle(np.exp(1j * (np.arctan2(cs, cc) - np.arctan2(s, c))))
+    assert np.abs(dphi).max() < 1e-12                         # the angle is untouched
+    np.testing.assert_allclose(r[:2500], 3.3, rtol=1e-12)     # r / g: the magnet's own radius
+    if periods == 1:
+        np.testing.assert_allclose(r[2500:], 3.3, rtol=1e-12)  # the electrical angle is the mechanical one
+    else:
+        np.testing.assert_allclose(r[2500:], np.hypot(s, c)[2500:], rtol=1e-12)   # phase lost: g = 1
+
+
+# ---------------------------------------------------------------- end to end: analyze -> replay --calibration
+def _outputs(out_log, db):
+    return decode_outputs(can.LogReader(str(out_log)), db)["FL"]
+
+
+def _truth_rms(out_log, db, skip=1.5):
+    """Speed RMSE against the truth over every output with a usable speed (Quality 0 or 1: counting Quality 0
+    only would drop exactly the outputs a fault flags, the worst ones)."""
+    o = _outputs(out_log, db)
+    v = (o["quality"] <= 1) & np.isfinite(o["speed"]) & (o["t"] > o["t"][0] + skip)
+    assert v.sum() > 0.9 * (o["t"] > o["t"][0] + skip).sum()
+    return float(np.sqrt(np.mean((o["speed"][v] - SPEED) ** 2)))
+
+
+def _log(tmp_path, name, seconds, **sincos):
+    cfg = build_config(None, ("FL",))
+    log = tmp_path / f"{name}.log"
+    write_log(log, generate_frames(make_scenario("constant", seconds, speed=SPEED),
+                                   sensors_for(cfg, {f"FL.sincos.{k}": v for k, v in sincos.items()}), seed=3))
+    return cfg, log
+
+
+def test_offset_drift_found_by_analyze_is_undone_live_to_the_clean_error(tmp_path):
+    """0.02 V/s on the sine (simulator: ``offset_rate_sin``): with the constant offset alone (the mean, what
+    --calibration could apply before) the replay's speed error against the truth is far above the clean
+    log's; with ``offset_drift`` applied as a function of the time since the first sample it is the clean
+    error (measured: constant 0.208, drift 0.130, clean 0.130 rad/s; no calibration 0.382)."""
+    db = load_dbc()
+    cfg, log = _log(tmp_path, "drift", 12.0, offset_rate_sin=0.02)
+    _, clean = _log(tmp_path, "clean", 12.0)
+    analyze(log, tmp_path / "rep", plots=False)
+    text = (tmp_path / "rep" / "calibration.toml").read_text()
+    assert "[wheels.FL.sincos.offset_drift]" in text and "this run only" in text, text
+    cal = load_calibration(tmp_path / "rep" / "calibration.toml")
+    sc = cal["FL"].sincos
+    assert abs(sc.rate_sin - 0.02) < 1e-3 and abs(sc.rate_cos) < 1e-3, sc
+    constant = {"FL": WheelCalibration("FL", sincos=dataclasses.replace(sc, rate_sin=0.0, rate_cos=0.0))}
+    rms = {}
+    for label, c, src in (("drift", cal, log), ("constant", constant, log), ("clean", None, clean)):
+        replay_log(src, tmp_path / f"{label}_out.log", cfg, calibration=c)
+        rms[label] = _truth_rms(tmp_path / f"{label}_out.log", db)
+    assert rms["drift"] < 1.15 * rms["clean"], rms
+    assert rms["constant"] > 1.3 * rms["drift"], rms
+
+
+def _faults(out_log, db, code):
+    diag = db.get_message_by_name("WHEEL_DIAG_FL")
+    codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(out_log))
+             if m.arbitration_id == diag.frame_id]
+    assert codes
+    return sum(x == code for x in codes)
+
+
+def test_eccentric_magnet_is_no_degraded_signal_with_the_expected_radius(tmp_path):
+    """A 10 % once-per-revolution amplitude at 3.2 V dips below the 3.0 V of the DEGRADED_SIGNAL band every
+    revolution: a false fault without the calibration, none with the ``radius_revolution`` analyze found -
+    and a real loss of amplitude (2.5 V, the same magnet) is still a DEGRADED_SIGNAL with it."""
+    db = load_dbc()
+    cfg, log = _log(tmp_path, "ecc", 6.0, amplitude=3.2, amplitude_revolution=0.1)
+    analyze(log, tmp_path / "rep", plots=False)
+    assert "[wheels.FL.sincos.radius_revolution]" in (tmp_path / "rep" / "calibration.toml").read_text()
+    cal = load_calibration(tmp_path / "rep" / "calibration.toml")
+    sc = cal["FL"].sincos
+    assert abs(math.hypot(sc.revolution_cos, sc.revolution_sin) - 0.1) < 0.005, sc
+    replay_log(log, tmp_path / "without.log", cfg)
+    replay_log(log, tmp_path / "with.log", cfg, calibration=cal)
+    degraded = 2    # gateway.faults.Fault.DEGRADED_SIGNAL
+    assert _faults(tmp_path / "without.log", db, degraded) > 10
+    assert _faults(tmp_path / "with.log", db, degraded) == 0
+    _, weak = _log(tmp_path, "weak", 3.0, amplitude=2.5, amplitude_revolution=0.1)
+    replay_log(weak, tmp_path / "weak_out.log", cfg, calibration=cal)
+    assert _faults(tmp_path / "weak_out.log", db, degraded) > 10
+
+
+# ---------------------------------------------------------------- the braking benchmark's truth metric
+def test_a_calibration_that_clears_a_false_disagreement_does_not_worsen_the_truth_error(tmp_path):
+    """benchmarks/analysis_braking.py, case latency8ms: the calibration (sensor_lag_s = 8 ms) changes no speed;
+    it clears the false SENSOR_DISAGREEMENT, so more outputs are Quality 0 - those of the hardest ABS phases.
+    Counted only over Quality-0 outputs the truth error grew 4.02 -> 4.77 rad/s; over the same outputs it is
+    unchanged."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from analysis_braking import CASES, truth_error, truth_rmse_common
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    db = load_dbc()
+    cfg = build_config(None, ("FL",))
+    sc = make_scenario("abs")
+    log = tmp_path / "lat.log"
+    write_log(log, generate_frames(sc, sensors_for(cfg, CASES["latency8ms"]), seed=5))
+    cal = calibration_from_dict({"version": 1, "wheels": {"FL": {"sensor_lag_s": 0.008}}})
+    runs = []
+    for label, c in (("without", None), ("with", cal)):
+        replay_log(log, tmp_path / f"{label}.log", cfg, calibration=c)
+        runs.append(truth_error(tmp_path / f"{label}.log", sc, db))
+    (t0, e0, q0), (t1, e1, q1) = runs
+    np.testing.assert_array_equal(t0, t1)
+    np.testing.assert_array_equal(e0, e1)                      # the calibration changes no speed here
+    assert (q1 == 0).sum() > (q0 == 0).sum() + 20              # but makes many more outputs valid
+    (without, with_), n = truth_rmse_common(runs)
+    assert n > 0.9 * len(t0) and with_ <= without, (without, with_, n)
