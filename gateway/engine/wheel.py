@@ -29,6 +29,7 @@ from ..estimators.kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_S
 from ..faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, HOLD_S, LOS_RADIUS,
                       MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND)
 from ._jit import njit_noalloc as njit
+from .learn import LF_SIZE, LI_SIZE, learn_init, learn_sincos
 
 ADC_RAIL = 5.115          # V: within one LSB of the 12-bit rails (+5.1175 / -5.12)
 DRIFT_ALLOWANCE = 100e-6  # s/s the clock offset may rise (ECU crystal tolerance)
@@ -43,10 +44,11 @@ QUALITY_VALID, QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_INITIALISING = 0, 1, 2
 MODE_SINCOS, MODE_ENCODER, MODE_FUSED = 0, 1, 2
 
 # fault codes (gateway.faults.Fault) as plain ints for the compiled code
-F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE = range(1, 10)
-N_FAULTS = 10
+F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE, F_SENSOR_CHANGED = \
+    range(1, 11)
+N_FAULTS = 11
 SEVERITY = np.array([F_LOS, F_STALE, F_DIVERGENCE, F_SUPPLY, F_CLIPPING, F_IMPLAUSIBLE, F_DEGRADED,
-                     F_DISAGREE, F_GAP], np.int64)
+                     F_DISAGREE, F_GAP, F_SENSOR_CHANGED], np.int64)
 
 # ---------------------------------------------------------------- float slots of a wheel
 WF_RADIUS = 0
@@ -80,7 +82,8 @@ WF_FAULT_LAST = WF_EN_OMEGA + 1       # N_FAULTS slots: last time each fault's c
 WF_FAULT_NEWEST = WF_FAULT_LAST + N_FAULTS
 WF_DIAG_SIN = WF_FAULT_NEWEST + 1
 WF_DIAG_COS = WF_DIAG_SIN + DIAG_WINDOW
-WF_SIZE = WF_DIAG_COS + DIAG_WINDOW
+WF_LEARN = WF_DIAG_COS + DIAG_WINDOW   # LF_SIZE slots: online Sin-Cos calibration (gateway.engine.learn)
+WF_SIZE = WF_LEARN + LF_SIZE
 
 # ---------------------------------------------------------------- int slots of a wheel
 WI_HAS_SC = 0
@@ -106,7 +109,8 @@ COUNTER_NAMES = ("sincos_frames", "encoder_frames", "estimates", "restarts", "br
                  "implausible_encoder_frames")
 C_SINCOS_FRAMES, C_ENCODER_FRAMES, C_ESTIMATES, C_RESTARTS, C_BRIDGED, C_IMPLAUSIBLE = range(6)
 WI_RAISED = WI_CNT + len(COUNTER_NAMES)   # N_FAULTS slots: rising edges of each fault
-WI_SIZE = WI_RAISED + N_FAULTS
+WI_LEARN = WI_RAISED + N_FAULTS        # LI_SIZE slots: its int state
+WI_SIZE = WI_LEARN + LI_SIZE
 
 # ---------------------------------------------------------------- one output (float64[OUT_SIZE])
 O_SPEED, O_ACCEL, O_QUALITY, O_SOURCE, O_T, O_HELD = range(6)
@@ -119,6 +123,7 @@ def new_wheel_state() -> tuple[np.ndarray, np.ndarray]:
     wi = np.zeros(WI_SIZE, np.int64)
     wf[WF_SC_SCALE] = 1.0
     wf[WF_SENSOR_LAG] = 0.0
+    learn_init(wf[WF_LEARN:], wi[WI_LEARN:])
     return wf, wi
 
 
@@ -236,6 +241,12 @@ def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, statu
     # the samples' ECU times: a drifting offset is a function of them; the expected radius (r / g) too
     s0, c0 = correct_sincos_at(calf, cali, t0, s0, c0)
     s1, c1 = correct_sincos_at(calf, cali, t0 + 1.0 / SINCOS_RATE, s1, c1)
+    fc = fault_code(wf, t)   # online calibration: learns while no other fault is active, corrects when it pays
+    s0, c0, s1, c1, changed = learn_sincos(wf[WF_LEARN:], wi[WI_LEARN:], t0, s0, c0, s1, c1,
+                                           fc != 0 and fc != F_SENSOR_CHANGED, wf[WF_EN_EST + EST_SPEED] if
+                                           wi[WI_EN_VALID] == 1 else np.nan, wf[WF_EN_EST + EST_T])
+    if changed:
+        raise_fault(wf, wi, F_SENSOR_CHANGED, t)
     _clock_update(wf, WF_SC_OFF, t, t0 + 1.0 / SINCOS_RATE)
     kind = wi[WI_SC_KIND]
     # both samples in, one estimate out: nothing downstream looks at the first sample's estimate

@@ -35,6 +35,9 @@ class SinCosSensor:
     offset_rate_cos: float = 0.0
     amplitude_revolution: float = 0.0  # relative depth of an amplitude varying once per mechanical revolution
                                        # (an eccentric magnet), peak at mechanical angle 0; the angle is exact
+    step_at: float = float("inf")  # s from the run's start: the step_* changes apply from then on (a sensor
+    step_offset_sin: float = 0.0   # replaced, a magnet moved): V added to the offsets
+    step_offset_cos: float = 0.0
 
     def sample(self, motion, t: np.ndarray, rng: np.random.Generator):
         """ADC raw codes (int) of sine and cosine at true times ``t``, and the over-range flag per sample."""
@@ -49,6 +52,10 @@ class SinCosSensor:
         if self.offset_rate_sin or self.offset_rate_cos:
             s = s + self.offset_rate_sin * t
             c = c + self.offset_rate_cos * t
+        if self.step_offset_sin or self.step_offset_cos:
+            after = np.asarray(t) >= self.step_at
+            s = s + self.step_offset_sin * after
+            c = c + self.step_offset_cos * after
         if self.noise:
             s = s + rng.normal(0.0, self.noise, s.shape)
             c = c + rng.normal(0.0, self.noise, c.shape)
