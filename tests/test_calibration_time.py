@@ -223,3 +223,23 @@ def test_a_calibration_that_clears_a_false_disagreement_does_not_worsen_the_trut
     assert (q1 == 0).sum() > (q0 == 0).sum() + 20              # but makes many more outputs valid
     (without, with_), n = truth_rmse_common(runs)
     assert n > 0.9 * len(t0) and with_ <= without, (without, with_, n)
+
+
+def test_the_benchmark_figures_quoted_in_the_docs_are_what_it_prints(capsys):
+    """docs/analysis.md quotes benchmarks/analysis_braking.py as ``row `NAME`: `FRAGMENT``` (issue 14: the doc
+    once quoted figures no command printed); each fragment must be in the line the benchmark prints for NAME."""
+    import re
+    doc = (ROOT / "docs" / "analysis.md").read_text()
+    quotes = re.findall(r"row `([\w+-]+)`: (`[^`]+`(?:, `[^`]+`)*)", doc)
+    assert len(quotes) >= 3, quotes
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import analysis_braking
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    names = sorted({n for n, _ in quotes})
+    assert analysis_braking.main([arg for n in names for arg in ("--case", n)]) == 0   # never worse with it
+    printed = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line.strip()}
+    for name, frags in quotes:
+        for frag in re.findall(r"`([^`]+)`", frags):
+            assert frag in printed[name], (name, frag, printed[name])

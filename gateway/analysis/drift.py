@@ -10,7 +10,7 @@ the gateway's own estimator measures its effect on the speed. The line holds for
 function of the time since the ECU's first sample, written as ``[wheels.W.sincos.offset_drift]`` and applied
 by ``--calibration`` as the same function of the time since the gateway's first sample (the correction
 kernel, ``gateway.calibration.correct_sincos_at``); a live tracker would need the offsets re-estimated
-online (the gateway's online ellipse fit, ``sincos_model.py``, with a forgetting factor).
+online (an ellipse fit with forgetting, as the gateway's online calibration ``gateway/engine/learn.py`` does).
 """
 from __future__ import annotations
 

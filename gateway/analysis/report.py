@@ -610,9 +610,10 @@ def write_markdown(out: Path, result, plots_by_key, specs):
                              f"{_f(a)} rad/s; `replay --calibration` applies it as the same function of the time "
                              f"since the gateway's first sample (`offset_drift` in calibration.toml). This line "
                              f"holds for this run only (a restart, another temperature "
-                             "history: another drift); a live tracker would re-estimate the offsets online - the "
-                             "gateway's ellipse fit (`sincos_model.py`) with a forgetting factor of a few seconds, "
-                             "validated against the radius - instead of replaying this line.")
+                             "history: another drift); a live tracker would re-estimate the offsets online - an "
+                             "ellipse fit with forgetting over a few revolutions, validated against the radius, as "
+                             "the gateway's online Sin-Cos calibration (`gateway/engine/learn.py`) does - instead "
+                             "of replaying this line.")
                     L.append("")
                 if eff["name"] == "sincos_amplitude_revolution":
                     b, a = eff.get("radius_rms_vs_expected", [math.nan, math.nan])
