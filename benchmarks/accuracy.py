@@ -400,6 +400,7 @@ def default_accel(results) -> dict:
     before = next((row[d] for row in results["delay_table"] if abs(row["delay_s"] - est.delay_s) < 1e-12), {})
     ab = results["scenarios"]["abs"][d]
     return {"estimator": d, "delay_s": est.delay_s, "accel_delay_s": float(getattr(est, "accel_delay_s", est.delay_s)),
+            "accel_window_s": (getattr(est, "accel_len", 1) - 1) / FS,
             "accel_rmse_max": worst[1]["accel_rmse"], "worst_at": worst[0],
             "accel_bound": results["bounds"][worst[0]]["accel_rmse"], "speed_rmse_max":
             max(r["speed_rmse"] for r in consts.values()),
@@ -554,9 +555,10 @@ def markdown(results: dict, json_path: str = "docs/accuracy.json") -> str:
       "(speed 3.2 ms, acceleration 5.2 ms); it can only follow |omega| P < Kp1 A = 270 rad/s, so it slips cycles at "
       "300 and 400 rad/s.")
     a(f"- `phase-fit` (default) - least-squares polynomial fit of the *unwrapped electrical phase* (atan2 with "
-      "speed-aided unwrapping), separate windows for speed (order 2 over max(2 d, 10 ms)) and acceleration "
-      "(order 3 over max(2 d, d + 11 ms)), both evaluated at the delay d (default 5 ms) before the newest sample. "
-      "Attains the CRB of its window; no dependence on speed.")
+      "speed-aided unwrapping), from one ring of phases in one pass: speed (order 2 over max(2 d, 10 ms)) evaluated "
+      "at its delay d (`delay`, default 5 ms) before the newest sample, acceleration (order 3 over max(2 d_a, d_a + "
+      "11 ms)) at its own delay d_a (`accel-delay`, default 15 ms). Attains the CRB of its windows; no dependence "
+      "on speed.")
     a("- `phase-kf` - fixed-lag Kalman smoother of the unwrapped phase, white-jerk model (q = 1e7 rad^2/s^5), "
       "lag d. A model-based alternative: an infinite, exponentially fading memory instead of a window.")
     a("- `X@pll` - the same method with its delay set to the PLL's declared speed delay.")
@@ -593,6 +595,10 @@ def markdown(results: dict, json_path: str = "docs/accuracy.json") -> str:
         a(f"| {k} | " + " | ".join(cells) + " |")
     a("")
     a("## Acceleration RMSE [rad/s^2] per scenario (Sin-Cos methods)")
+    a("")
+    a("Against the truth at the instant the acceleration describes (its own declared delay: "
+      + ", ".join(f"{m} {_ms(results.get('delays', {}).get(m, {}).get('accel_declared_s'))} ms" for m in labels)
+      + ").")
     a("")
     a("| scenario | " + " | ".join(labels) + " |")
     a("|---|" + "---|" * len(labels))
@@ -786,20 +792,25 @@ def choose_delays_section(a, results) -> None:
     shorter = [row for row in rows if row["delay_s"] < da["accel_delay_s"] - 1e-12]
     why_not_shorter = (f"; the next shorter delay in the table, {1e3 * shorter[-1]['delay_s']:g} ms, gives "
                        f"{shorter[-1][d]['accel_rmse_max']:.1f}" if shorter else "")
-    a(f"**Default `accel-delay` = {1e3 * da['accel_delay_s']:g} ms** (speed `delay` stays "
-      f"{1e3 * da['delay_s']:g} ms: its noise, {da['speed_rmse_max']:.3f} rad/s at worst, already meets its goal, and "
-      f"a longer one only adds delay to lock detection). A braking controller's wheel-deceleration threshold (about "
-      f"-50 rad/s^2 for a 0.30 m wheel at -1.6 g) needs an acceleration whose noise is a small part of it: the goal "
-      f"is at most {GOAL_ACCEL_RMSE:g} rad/s^2 RMS at constant speed. Measured at the default: "
+    best_abs = min(rows, key=lambda r: r[d]["abs_speed_rmse"])
+    a(f"**Default `accel-delay` = {1e3 * da['accel_delay_s']:g} ms.** A braking controller's wheel-deceleration "
+      f"threshold (about -50 rad/s^2 for a 0.30 m wheel at -1.6 g) needs an acceleration whose noise is a small part "
+      f"of it: the goal is at most {GOAL_ACCEL_RMSE:g} rad/s^2 RMS at constant speed. Measured at the default: "
       f"{da['accel_rmse_max']:.2f} rad/s^2 at worst ({da['worst_at']}; bound {da['accel_bound']:.2f})"
-      f"{why_not_shorter}; {'goal met' if ok else '**goal NOT met**'}. It is the shortest such delay with margin "
-      f"for the bound's own sampling error. Its price on the ABS manoeuvre: accel RMSE {da['abs_accel_rmse']:.0f} "
-      f"rad/s^2, bias {da['abs_accel_bias']:+.1f} rad/s^2 (mean error: the window's smoothing of the steps is "
-      f"symmetric, so it averages out). Before (acceleration at the speed's {1e3 * b['accel_delay_s']:g} ms): "
-      f"{_f(b.get('accel_rmse_max'), '{:.1f}')} rad/s^2 at constant speed, {_f(b.get('abs_accel_rmse'), '{:.0f}')} "
-      f"on `abs` (bias {_f(b.get('abs_accel_bias'), '{:+.1f}')}). Longer delays are quieter and slower: each doubling "
-      "of the acceleration's window divides its noise by about 5.7 (2^2.5) and doubles the time a step takes to "
-      "pass through it.")
+      f"{why_not_shorter}; {'goal met' if ok else '**goal NOT met**'}: the shortest delay of the table that meets "
+      f"it, with room for the sampling error of a finite record. Its price on the ABS manoeuvre: acceleration RMSE "
+      f"{da['abs_accel_rmse']:.0f} rad/s^2 and bias (mean error) {da['abs_accel_bias']:+.1f} rad/s^2 - the RMSE is "
+      f"each 2000 rad/s^2 step spread over the {1e3 * da['accel_window_s']:g} ms window, on both sides of the "
+      f"step in turn, so it does not add up to a bias; the estimate has settled on a step's new level "
+      f"{1e3 * da['accel_window_s']:g} ms after the step. Before (acceleration at the speed's "
+      f"{1e3 * b['accel_delay_s']:g} ms): {_f(b.get('accel_rmse_max'), '{:.1f}')} rad/s^2 at constant speed, "
+      f"{_f(b.get('abs_accel_rmse'), '{:.0f}')} on `abs` (bias {_f(b.get('abs_accel_bias'), '{:+.1f}')}).")
+    a("")
+    a(f"**Speed `delay` stays {1e3 * da['delay_s']:g} ms**: its noise, {da['speed_rmse_max']:.3f} rad/s at worst, "
+      f"meets its goal, and on the ABS manoeuvre the table's lowest speed RMSE is at "
+      f"{1e3 * best_abs['delay_s']:g} ms ({best_abs[d]['abs_speed_rmse']:.3f} rad/s; a shorter delay lets more noise "
+      "through, a longer one lags the steps). Longer delays are quieter and slower: doubling a fit's window divides "
+      "its acceleration noise by about 5.7 (2^2.5) and its speed noise by about 2.8 (2^1.5).")
     a("")
 
 

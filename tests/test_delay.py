@@ -48,6 +48,7 @@ HONOURED = [("phase-fit", 0.010, 0.020), ("phase-fit", 0.0025, 0.0), ("phase-fit
             ("dlmt", None, 0.015), ("fused", 0.004, 0.025)]
 REFUSED = [("sg", 0.005, 0.010, "cannot differ"), ("sg", 0.0075, None, "whole number of samples"),
            ("sg", 0.001, None, "from 2 ms"), ("phase-kf", 0.005, 0.02, "cannot differ"),
+           ("phase-kf", 0.0025, 0.0025, "at whole samples"),
            ("pll", 0.1, None, "gives 0.056 ms to"), ("pll", 0.003, 0.001, "it gives"),
            ("mt", 0.004, None, "steps of 2.5 ms"), ("mt", 0.005, 0.005, "twice the speed's"),
            ("t", 0.005, None, "half a frame"), ("tsa", 0.005, None, "no filter delay"),
@@ -176,3 +177,16 @@ def test_check_config_accepts_and_rejects_the_keys(tmp_path):
     assert "[wheels.FL]: estimator sg: accel-delay = 15 ms cannot differ from delay = 5 ms" in lines[0]
     assert "[wheels.FR]: delay = 'fast' is not valid" in lines[1]
     assert "Traceback" not in p.stderr
+
+
+def test_readme_example_config_lists_the_delays_and_loads():
+    """The README's example config (its TOML block with [wheels.FL]) names both keys and passes the loader."""
+    import re
+    import tomllib
+    text = (ROOT / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```toml\n(.*?)```", text, re.S) if "[wheels.FL]" in b]
+    assert len(blocks) == 1
+    data = tomllib.loads(blocks[0])
+    assert {"delay", "accel-delay"} <= set(data["wheels"]["FL"])
+    spec = config_from_dict(data, "README").wheels["FL"]
+    assert (spec.delay, spec.accel_delay) == (0.005, 0.015)

@@ -24,11 +24,12 @@ def command(config_file):
     except ConfigError as exc:       # a rule config_errors did not reach by fragments: the loader's own word
         raise UserError(str(exc)) from None
     click.echo(f"{config_file}: ok; bus {cfg.bus.interface}/{cfg.bus.channel}")
-    from .common import _ms, wheel_delays
+    from ..estimators.base import ms
+    from .common import wheel_delays
     for pos, s in cfg.wheels.items():
         d, da = wheel_delays(s)
         click.echo(f"  {pos}: sensors={s.sensors} estimator={s.primary} periods={s.periods} ppr={s.ppr} "
-                   f"radius={s.radius} output-rate={s.output_rate:g} delay={_ms(d)} accel-delay={_ms(da)}")
+                   f"radius={s.radius} output-rate={s.output_rate:g} delay={ms(d, 3)} accel-delay={ms(da, 3)}")
 
 
 def config_errors(path) -> list[str]:

@@ -164,19 +164,16 @@ def wheel_delays(spec) -> tuple[float, float]:
     return declared_delays(delay_estimator_of(spec))
 
 
-def _ms(seconds: float) -> str:
-    return f"{seconds * 1e3:.3g} ms"
-
-
 def wheels_summary(cfg) -> str:
     """Which wheels run, with sensors, estimator and the delays of speed and acceleration, e.g.
     ``FL, FR (sincos+encoder, phase-fit: speed 5 ms, accel 15 ms); not run: RL, RR (...)``."""
     from ..config import WHEELS
+    from ..estimators.base import ms
     groups: dict[tuple, list] = {}
     for w, s in cfg.wheels.items():
         d, da = wheel_delays(s)
         groups.setdefault((s.sensors, s.primary, d, da), []).append(w)
-    runs = "; ".join(f"{', '.join(ws)} ({sensors}, {primary}: speed {_ms(d)}, accel {_ms(da)})"
+    runs = "; ".join(f"{', '.join(ws)} ({sensors}, {primary}: speed {ms(d, 3)}, accel {ms(da, 3)})"
                      for (sensors, primary, d, da), ws in groups.items())
     rest = [w for w in WHEELS if w not in cfg.wheels]
     return f"{runs or 'none'}" + (f"; not run: {', '.join(rest)} (each needs its own --wheel)" if rest else "")

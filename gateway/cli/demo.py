@@ -95,17 +95,18 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
 def delay_note(cfg) -> str:
     """One line for under the table: each wheel's acceleration delay and its expected noise at constant
     speed (the estimator's white-noise figure at the ICD's 6 mV on 4.5 V), and how to trade them."""
-    from ..estimators.bounds import phase_noise_sigma
-    from .common import _ms, delay_estimator_of
     from ..estimators import declared_delays
+    from ..estimators.base import ms
+    from ..estimators.bounds import phase_noise_sigma
+    from .common import delay_estimator_of
     parts: dict[str, list] = {}
     for w, spec in cfg.wheels.items():
         est = delay_estimator_of(spec)
         d, da = declared_delays(est)
         noise = getattr(est, "white_noise_rms", None)
-        text = f"accel {_ms(da)} behind (speed {_ms(d)})"
+        text = f"accel {ms(da, 3)} behind (speed {ms(d, 3)})"
         if noise is not None:
-            text += f", noise ~{noise(phase_noise_sigma())[1]:.0f} rad/s^2 RMS at 6 mV"
+            text += f", noise ~{noise(phase_noise_sigma())[1]:.0f} rad/s^2 RMS at constant speed (6 mV on 4.5 V)"
         parts.setdefault(f"{spec.delay_estimator} " + text, []).append(w)
     first = next(iter(cfg.wheels))
     return ("; ".join(f"{', '.join(ws)}: {t}" for t, ws in parts.items()) +

@@ -38,9 +38,9 @@ class Estimate:
     stale: bool = False
 
 
-def ms(seconds: float) -> str:
-    """A delay as the user writes it: ``5 ms``, ``2.5 ms``."""
-    return f"{seconds * 1e3:.6g} ms"
+def ms(seconds: float, digits: int = 6) -> str:
+    """A delay as the user writes it: ``5 ms``, ``2.5 ms`` (``digits`` significant digits)."""
+    return f"{seconds * 1e3:.{digits}g} ms"
 
 
 def no_choosable_delay(name: str, why: str, delay, accel_delay) -> dict:

@@ -318,4 +318,8 @@ class FixedLagKalman(KernelSinCos):
             return {}
         if not 0.0 <= d <= 0.5:
             raise ValueError(f"estimator {cls.name}: delay = {ms(d)} cannot be given; it gives 0 to 500 ms")
+        if accel_delay is not None and abs(accel_delay * sample_rate - round(accel_delay * sample_rate)) > 1e-6:
+            # a fractional lag propagates the speed only: the acceleration is the state at the next whole lag
+            raise ValueError(f"estimator {cls.name}: accel-delay = {ms(accel_delay)} cannot be given; it gives the "
+                             f"acceleration at whole samples ({ms(1.0 / sample_rate)} steps)")
         return {"delay": float(d)}
