@@ -172,8 +172,11 @@ class Metered:
         self.last_cpu = 0.0
         self.calls = 0
         self.per_frame: list[tuple[float, float, int]] = []   # (wall time, CPU s, frames) of each batch
-        if hasattr(core, "on_table"):        # the engine's array entry point, when it has one
+        if hasattr(core, "on_table"):        # the engine's array entry points, when it has them
             self.on_table = self._on_table
+        if hasattr(core, "outputs_of_table"):
+            self.outputs_of_table = self._outputs_of_table
+            self.outputs_of_time = self._outputs_of_time
 
     def on_frames(self, msgs):
         self.entry = time.perf_counter()
@@ -187,6 +190,21 @@ class Metered:
         c0 = time.thread_time()
         out = self._core.on_table(table)
         self._count(time.thread_time() - c0, len(table))
+        return out
+
+    def _outputs_of_table(self, table):
+        self.entry = time.perf_counter()
+        c0 = time.thread_time()
+        out = self._core.outputs_of_table(table)
+        self._count(time.thread_time() - c0, len(table))
+        return out
+
+    def _outputs_of_time(self, now):
+        self.entry = time.perf_counter()
+        c0 = time.thread_time()
+        out = self._core.outputs_of_time(now)
+        self.last_cpu = time.thread_time() - c0
+        self.cpu += self.last_cpu
         return out
 
     def _count(self, cpu, n):
@@ -264,11 +282,11 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
         now = time.time()
         pc = time.perf_counter() - metered.entry
         cpu = metered.last_cpu
-        for m in msgs:
-            lat_t.append(m.timestamp)
-            lat.append(now - m.timestamp)
-            proc.append(pc)
-            proc_cpu.append(cpu)
+        stamps = msgs.ts.tolist() if hasattr(msgs, "ts") else [m.timestamp for m in msgs]   # arrays: no Message
+        lat_t.extend(stamps)
+        lat.extend(now - t for t in stamps)
+        proc.extend([pc] * len(stamps))
+        proc_cpu.extend([cpu] * len(stamps))
 
     async def main():
         loop = asyncio.get_running_loop()

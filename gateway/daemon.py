@@ -35,11 +35,13 @@ import logging
 import time
 
 import can
+import numpy as np
 
 from .config import GatewayConfig
 from .core import GRACE, GatewayCore
+from .engine.api import OutputFrames
 from .sdnotify import SystemdNotifier, WatchdogPolicy
-from .socketcan import DRAIN_LIMIT, ReceiveError, frame_reader, prepare, watch
+from .socketcan import DRAIN_LIMIT, ReceiveError, frame_reader, frame_writer, prepare, watch
 from .timerfd import realtime_timer
 
 log = logging.getLogger("gateway.daemon")
@@ -89,17 +91,38 @@ def open_bus(config: GatewayConfig, **kwargs) -> can.BusABC:
 
 class Sender:
     """Sends without ever blocking the loop; a refused frame (transmit queue full, link down) is dropped and
-    counted. The first refusal after a frame went out is logged with its cause, then every 1000th."""
+    counted. The first refusal after a frame went out is logged with its cause, then every 1000th.
+
+    On a kernel socket the engine's output arrays are written as ``struct can_frame`` records
+    (``socketcan.FrameWriter``); elsewhere each frame goes through python-can's ``send``."""
 
     def __init__(self, bus: can.BusABC, recorder=None):
         self.bus = bus
         self.recorder = recorder
+        self.writer = frame_writer(bus)
         self.sent = 0
         self.dropped = 0
         self._streak = 0
 
-    def __call__(self, msgs) -> None:
-        for m in msgs:
+    def __call__(self, outs) -> None:
+        if self.writer is not None and isinstance(outs, OutputFrames):
+            taken, errors = self.writer.write(outs)
+            self.sent += len(outs) - len(errors)
+            if not errors:
+                self._streak = 0 if len(outs) else self._streak
+            else:                                  # in order: a frame that went out ends a streak of refusals
+                refused = iter(errors)
+                for ok in taken.tolist():
+                    if ok:
+                        self._streak = 0
+                    else:
+                        self._refused(next(refused))
+            if self.recorder is not None:
+                msgs = outs.messages()
+                for k in np.flatnonzero(taken).tolist():
+                    self.recorder(msgs[k])
+            return
+        for m in outs:
             try:
                 self.bus.send(m, timeout=0)
                 self.sent += 1
@@ -107,11 +130,14 @@ class Sender:
                 if self.recorder is not None:
                     self.recorder(m)
             except can.CanError as exc:
-                self.dropped += 1
-                self._streak += 1
-                if self._streak == 1 or self.dropped % 1000 == 0:
-                    cause = "link down" if is_link_down(exc) else "transmit queue full"
-                    log.warning("transmit refused (%s), %d frames dropped so far (%s)", cause, self.dropped, exc)
+                self._refused(exc)
+
+    def _refused(self, exc: BaseException) -> None:
+        self.dropped += 1
+        self._streak += 1
+        if self._streak == 1 or self.dropped % 1000 == 0:
+            cause = "link down" if is_link_down(exc) else "transmit queue full"
+            log.warning("transmit refused (%s), %d frames dropped so far (%s)", cause, self.dropped, exc)
 
 
 class Receiver:
@@ -221,7 +247,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     iface = watch(bus)                   # SocketCAN: link down (resume by itself) or gone (exit, restart)
     rx = Receiver(bus)
     log.info("receive path: %s", rx.path)
-    on_table = getattr(core, "on_table", None)
+    on_table = getattr(core, "outputs_of_table", None) or getattr(core, "on_table", None)
+    on_time = getattr(core, "outputs_of_time", None) or core.on_time
     link = "up"
     ready = False
     last_input = last_handled = None     # monotonic instants: a frame once inputs flowed / any frame
@@ -315,7 +342,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
             # ---- the quiet-bus timer: only once the queue is empty and no frame came for GRACE, so that a
             # daemon working off a backlog lets the frames emit their ticks with their own time stamps
             if empty and (last_handled is None or time.monotonic() - last_handled >= GRACE):
-                outs = core.on_time(time.time())
+                outs = on_time(time.time())
                 if outs:
                     emit(outs)
             if flush is not None:

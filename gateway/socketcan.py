@@ -13,8 +13,11 @@ frame costs a full skb, about 1 KiB of receive buffer, so the default buffer
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import errno
 import logging
+import os
 import select
 import socket
 import struct
@@ -147,9 +150,6 @@ CANFD_BRS, CANFD_ESI = 0x01, 0x02
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@ll")                                # struct timespec, as python-can reads it
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
-_CAN_FRAME = np.dtype([("can_id", "=u4"), ("len", "u1"), ("flags", "u1"), ("res", "u1"), ("len8_dlc", "u1"),
-                       ("data", "u1", 8)])                      # struct can_frame, CAN_MTU bytes
-_TIMESPEC_DTYPE = np.dtype([("sec", f"=i{struct.calcsize('l')}"), ("nsec", f"=i{struct.calcsize('l')}")])
 _FD_LENGTHS = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 12, 12, 12, 16, 16, 16, 16, 20, 20, 20, 20, 24, 24, 24, 24]
                        + [32] * 8 + [48] * 16 + [64] * 16, np.int64)   # payload length -> next valid CAN FD length
 DRAIN_LIMIT = 1024      # frames per drain at most: a backlog (3 s at full load) is worked off in bounded batches
@@ -164,53 +164,46 @@ class ReceiveError(Exception):
         self.table = table
 
 
-def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_flags: list[int], channel):
-    """The received structs as a FrameTable, attribute for attribute what python-can's ``capture_message``
-    makes of each (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept for
-    classic frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp)."""
-    n = len(frames)
+def frames_from_records(rec: np.ndarray, size: np.ndarray, stamp: np.ndarray | None, msg_flags: np.ndarray,
+                        channel):
+    """Received records as a FrameTable, attribute for attribute what python-can's ``capture_message`` makes of
+    each (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept for classic
+    frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp).
+
+    ``rec``: (n, CANFD_MTU) bytes as the kernel wrote them (``struct can_frame`` or ``canfd_frame``), ``size``
+    the bytes of each record (16 classic, 72 FD), ``stamp`` (n, 2) int64 seconds and nanoseconds, or None
+    where the kernel gave none (then the read instant), ``msg_flags`` per record."""
+    n = len(size)
     if n == 0:
         return _EMPTY
     no = np.zeros(n, bool)
-    plain = False
-    if all(len(f) == CAN_MTU for f in frames):
-        a = np.frombuffer(b"".join(frames), _CAN_FRAME)
+    can_id = np.ascontiguousarray(rec[:, :4]).view("=u4")[:, 0].astype(np.int64)
+    ln, fl, len8 = (rec[:, k].astype(np.int64) for k in (4, 5, 7))
+    is_fd = size == CANFD_MTU
+    if not is_fd.any():          # the usual drain: classic frames only, 8 data bytes wide
         is_fd = brs = esi = no
-        can_id, ln = a["can_id"].astype(np.int64), a["len"].astype(np.int64)
-        data = a["data"].copy()
-        plain = can_id.max() < CAN_ERR_FLAG          # no EFF/RTR/ERR flag on any frame: the usual drain
-        if (a["len"] | a["len8_dlc"]).max() > 8:     # odd lengths (len > 8, or len8_dlc in use): the general rule
+        data = rec[:, 8:16].copy()
+        if (ln | len8).max() > 8:     # odd lengths (len > 8, or len8_dlc in use): the general rule
             ln = _FD_LENGTHS[np.minimum(ln, 64)]
-            len8 = a["len8_dlc"].astype(np.int64)
             dlc = np.where((ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
             dlen = np.minimum(ln, 8)
-        else:                                        # the usual case: DLC 0-8, the data as it is
+        else:                         # DLC 0-8, the data as it is
             dlc = dlen = ln
-        if dlen.min() < 8:
-            data[np.arange(8)[None, :] >= dlen[:, None]] = 0   # zero padded beyond the payload, as FrameTable
-    else:     # CAN FD frames among them (a bus opened with fd=True): per frame, rarely on this gateway's inputs
-        is_fd = np.array([len(f) == CANFD_MTU for f in frames])
-        hdr = [struct.unpack_from("=IBB1xB", f) for f in frames]
-        can_id, ln, fl, len8 = (np.array(col, np.int64) for col in zip(*hdr))
-        data = np.zeros((n, 64), np.uint8)
-        for i, f in enumerate(frames):
-            body = f[8:]
-            data[i, :len(body)] = np.frombuffer(body, np.uint8)
+    else:                        # CAN FD frames among them (a bus opened with fd=True)
+        data = rec[:, 8:CANFD_MTU].copy()
         ln = _FD_LENGTHS[np.minimum(ln, 64)]
         dlc = np.where(~is_fd & (ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
-        dlen = np.minimum(ln, np.where(is_fd, 64, 8))            # the bytes the struct really holds
-        data[np.arange(64)[None, :] >= dlen[:, None]] = 0
+        dlen = np.minimum(ln, np.where(is_fd, 64, np.maximum(size - 8, 0)))   # the bytes the record really holds
         fl = np.where(is_fd, fl, 0)
         brs, esi = (fl & CANFD_BRS) != 0, (fl & CANFD_ESI) != 0
-    if None not in stamps:
-        tsp = np.frombuffer(b"".join(stamps), _TIMESPEC_DTYPE)
-        ts = tsp["sec"].astype(np.float64) + tsp["nsec"].astype(np.float64) * 1e-9   # python-can's own sum
+    if dlen.min() < data.shape[1]:
+        data[np.arange(data.shape[1])[None, :] >= dlen[:, None]] = 0   # zero padded beyond the payload
+    if stamp is not None:
+        ts = stamp[:, 0].astype(np.float64) + stamp[:, 1].astype(np.float64) * 1e-9   # python-can's own sum
     else:     # no kernel stamp (SO_TIMESTAMPNS off): the read instant, as a last resort
-        now = time.time()
-        ts = np.array([now if st is None else (lambda v: v[0] + v[1] * 1e-9)(_TIMESPEC.unpack_from(st))
-                       for st in stamps], np.float64)
-    is_rx = (np.array(msg_flags, np.int64) & socket.MSG_DONTROUTE) == 0 if any(msg_flags) else ~no
-    if plain:
+        ts = np.full(n, time.time())
+    is_rx = (msg_flags & _MSG_DONTROUTE) == 0
+    if can_id.max() < CAN_ERR_FLAG:   # no EFF/RTR/ERR flag on any frame
         ext = rtr = err = no
         arb_id = can_id & 0x7FF
     else:
@@ -224,41 +217,204 @@ def frames_from_structs(frames: list[bytes], stamps: list[bytes | None], msg_fla
 _EMPTY = FrameTable.empty()     # a drain that found nothing (read-only: nobody writes into an input table)
 
 
-class FrameReader:
-    """Reads every frame queued on a kernel CAN socket in one go: ``recvmsg`` with MSG_DONTWAIT until the
-    queue is empty (or ``limit`` frames), the SO_TIMESTAMPNS receive stamp of each, and the lot as one
-    ``FrameTable`` (arrays: time stamps, ids, flags, DLC, data) - no ``can.Message`` per frame unless asked
-    (``FrameTable.to_messages``). The socket's own blocking mode is left alone (python-can sends on it)."""
+class _Iovec(ctypes.Structure):
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
 
-    def __init__(self, sock: socket.socket, channel=None):
+
+class _Msghdr(ctypes.Structure):
+    _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32), ("msg_iov", ctypes.c_void_p),
+                ("msg_iovlen", ctypes.c_size_t), ("msg_control", ctypes.c_void_p),
+                ("msg_controllen", ctypes.c_size_t), ("msg_flags", ctypes.c_int)]
+
+
+class _Mmsghdr(ctypes.Structure):
+    _fields_ = [("msg_hdr", _Msghdr), ("msg_len", ctypes.c_uint)]
+
+
+_CMSG_HDR = struct.Struct("@Lii")        # struct cmsghdr: cmsg_len, cmsg_level, cmsg_type
+SCM_TIMESTAMPNS = SO_TIMESTAMPNS
+_SOL_SOCKET, _MSG_DONTROUTE, _MSG_DONTWAIT = int(socket.SOL_SOCKET), int(socket.MSG_DONTROUTE), int(socket.MSG_DONTWAIT)
+
+
+def _recvmmsg():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        f = libc.recvmmsg
+    except (OSError, AttributeError):
+        return None
+    f.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_void_p)
+    f.restype = ctypes.c_int
+    return f
+
+
+class FrameReader:
+    """Reads every frame queued on a kernel CAN socket in one go, with the SO_TIMESTAMPNS receive stamp of
+    each, as one ``FrameTable`` (arrays: time stamps, ids, flags, DLC, data) - no ``can.Message`` per frame
+    unless asked (``FrameTable.to_messages``). The socket's own blocking mode is left alone (python-can sends
+    on it).
+
+    On Linux one ``recvmmsg(2)`` call (through ctypes; Python has no binding) reads up to ``limit`` records
+    into buffers allocated once, so a drain costs one system call and a few array operations whatever the
+    frame count; elsewhere, or for a socket-like object without a file descriptor of its own (tests), Python's
+    ``recvmsg`` once per frame fills the same buffers. Both feed the one conversion, ``frames_from_records``."""
+
+    def __init__(self, sock, channel=None, limit: int = DRAIN_LIMIT, batched: bool = True):
         self.sock = sock
         self.channel = channel or None
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)   # python-can sets it too; the stand-in needs it
+        self.limit = limit
+        self.rec = np.zeros((limit, CANFD_MTU), np.uint8)
+        self.size = np.zeros(limit, np.int64)
+        self.stamp = np.zeros((limit, 2), np.int64)
+        self.flags = np.zeros(limit, np.int64)
+        self.has_stamp = np.zeros(limit, bool)
+        self._mm = _recvmmsg() if batched and isinstance(sock, socket.socket) else None
+        if self._mm is not None:
+            self._setup_batch()
+
+    def _setup_batch(self) -> None:
+        n = self.limit
+        self._ctl = np.zeros((n, _ANCILLARY), np.uint8)
+        self._iov = (_Iovec * n)()
+        self._hdr = (_Mmsghdr * n)()
+        base, ctl = self.rec.ctypes.data, self._ctl.ctypes.data
+        for i in range(n):
+            self._iov[i].iov_base = base + i * CANFD_MTU
+            self._iov[i].iov_len = CANFD_MTU
+            h = self._hdr[i].msg_hdr
+            h.msg_iov = ctypes.addressof(self._iov[i])
+            h.msg_iovlen = 1
+            h.msg_control = ctl + i * _ANCILLARY
+        # the fields the kernel rewrites per call, as arrays over the header array (reset with one assignment)
+        hdrs = np.ctypeslib.as_array(ctypes.cast(self._hdr, ctypes.POINTER(ctypes.c_uint8)),
+                                     (n * ctypes.sizeof(_Mmsghdr),)).reshape(n, ctypes.sizeof(_Mmsghdr))
+        off = _Mmsghdr.msg_hdr.offset
+
+        def field(name, ctype, dtype, o=None):
+            o = (off + getattr(_Msghdr, name).offset) if o is None else o
+            return hdrs[:, o:o + ctypes.sizeof(ctype)].view(dtype)[:, 0]
+        self._controllen = field("msg_controllen", ctypes.c_size_t, np.uintp)
+        self._msgflags = field("msg_flags", ctypes.c_int, np.intc)
+        self._msglen = field(None, ctypes.c_uint, np.uintc, _Mmsghdr.msg_len.offset)
+        cm = _CMSG_HDR.size
+        self._cm_level = self._ctl[:, 8:12].view(np.intc)[:, 0]
+        self._cm_type = self._ctl[:, 12:16].view(np.intc)[:, 0]
+        self._cm_ts = self._ctl[:, cm:cm + 16].view(np.int64)
+        self._controllen[:] = _ANCILLARY
+        self._hdr_ptr = ctypes.addressof(self._hdr)
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def drain(self, limit: int = DRAIN_LIMIT):
+    def drain(self, limit: int | None = None):
         """(FrameTable of the frames read, whether the queue was emptied). Raises ReceiveError carrying the
         frames read before a failed receive (ENETDOWN: link down; ENODEV: interface gone, ...)."""
+        limit = min(limit or self.limit, self.limit)
+        if self._mm is not None:
+            return self._drain_batch(limit)
         recv = self.sock.recvmsg
-        frames: list[bytes] = []
-        stamps: list[bytes | None] = []
-        flags: list[int] = []
-        empty = False
+        k = 0
         try:
-            while len(frames) < limit:
+            while k < limit:
                 cf, anc, fl, _ = recv(CANFD_MTU, _ANCILLARY, socket.MSG_DONTWAIT)
                 if not cf:          # the stand-in's peer closed: as an interface gone, nothing more will come
                     raise OSError(errno.ENODEV, "the peer of the frame socket closed")
-                frames.append(cf)
-                stamps.append(anc[0][2][:_TIMESPEC.size] if anc else None)
-                flags.append(fl)
+                self.rec[k, :len(cf)] = np.frombuffer(cf, np.uint8)
+                self.size[k] = len(cf)
+                self.flags[k] = fl
+                stamped = bool(anc) and anc[0][0] == socket.SOL_SOCKET and anc[0][1] == SCM_TIMESTAMPNS
+                if stamped:
+                    self.stamp[k] = _TIMESPEC.unpack_from(anc[0][2])
+                self.has_stamp[k] = stamped
+                k += 1
         except BlockingIOError:
-            empty = True
+            return self._table(k), True
         except OSError as exc:
-            raise ReceiveError(exc, frames_from_structs(frames, stamps, flags, self.channel)) from exc
-        return frames_from_structs(frames, stamps, flags, self.channel), empty
+            raise ReceiveError(exc, self._table(k)) from exc
+        return self._table(k), False
+
+    def _drain_batch(self, limit: int):
+        k = self._mm(self.sock.fileno(), self._hdr_ptr, limit, _MSG_DONTWAIT, None)
+        if k < 0:
+            err = ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return _EMPTY, True
+            raise ReceiveError(OSError(err, os.strerror(err)), _EMPTY)
+        size = self._msglen[:k].astype(np.int64)
+        closed = np.flatnonzero(size == 0)       # a zero-length record: the stand-in's peer closed
+        n = int(closed[0]) if len(closed) else k
+        self.size[:n] = size[:n]
+        self.flags[:n] = self._msgflags[:n]
+        self.has_stamp[:n] = ((self._controllen[:n] >= _ANCILLARY) & (self._cm_level[:n] == _SOL_SOCKET)
+                              & (self._cm_type[:n] == SCM_TIMESTAMPNS))
+        self.stamp[:n] = self._cm_ts[:n]
+        self._controllen[:k] = _ANCILLARY        # the kernel wrote the lengths it used: room again for the next
+        table = self._table(n)
+        if len(closed):
+            raise ReceiveError(OSError(errno.ENODEV, "the peer of the frame socket closed"), table)
+        return table, k < limit
+
+    def _table(self, k: int):
+        if k == 0:
+            return _EMPTY
+        stamp = self.stamp[:k] if self.has_stamp[:k].all() else None
+        if stamp is None and self.has_stamp[:k].any():      # some stamped, some not: the stamped ones keep theirs
+            t = frames_from_records(self.rec[:k], self.size[:k], None, self.flags[:k], self.channel)
+            good = self.has_stamp[:k]
+            t.ts[good] = self.stamp[:k][good, 0] + self.stamp[:k][good, 1] * 1e-9
+            return t
+        return frames_from_records(self.rec[:k], self.size[:k], stamp, self.flags[:k], self.channel)
+
+
+class FrameWriter:
+    """Writes output frames to a kernel CAN socket as ``struct can_frame`` records straight from the engine's
+    arrays (``OutputFrames``: ids, payloads, lengths): one ``send`` with MSG_DONTWAIT per frame (CAN_RAW takes
+    one frame per call), no ``can.Message`` and no python-can ``send`` per frame. A refused frame (transmit
+    queue full, link down) is reported back, never waited for."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+
+    @staticmethod
+    def records(out) -> np.ndarray:
+        """(n, CAN_MTU) classic frames: can_id (standard ids, no flags), len, data zero padded beyond it."""
+        n = len(out)
+        rec = np.zeros((n, CAN_MTU), np.uint8)
+        rec[:, :4] = np.ascontiguousarray(out.arb_id, "=u4").view(np.uint8).reshape(n, 4)
+        rec[:, 4] = out.length
+        rec[:, 8:] = out.data[:, :8]
+        rec[:, 8:][np.arange(8)[None, :] >= np.asarray(out.length)[:, None]] = 0
+        return rec
+
+    def write(self, out) -> tuple[np.ndarray, list[OSError]]:
+        """(mask of the frames the socket took, the errors of those it refused, in order)."""
+        n = len(out)
+        taken = np.ones(n, bool)
+        errors: list[OSError] = []
+        if not n:
+            return taken, errors
+        buf = memoryview(self.records(out).tobytes())
+        send = self.sock.send
+        for k in range(n):
+            try:
+                send(buf[CAN_MTU * k:CAN_MTU * (k + 1)], _MSG_DONTWAIT)
+            except OSError as exc:
+                taken[k] = False
+                errors.append(exc)
+        return taken, errors
+
+
+def frame_writer(bus) -> FrameWriter | None:
+    """A FrameWriter on the kernel socket behind ``bus`` (a SocketcanBus bound to one channel, or the
+    SeqpacketBus stand-in), None where python-can's ``send`` must do it."""
+    sock = getattr(bus, "socket", None)
+    if isinstance(bus, SeqpacketBus):
+        return FrameWriter(bus.socket)
+    if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", -1):
+        return None
+    if not getattr(bus, "channel", ""):
+        return None                             # bound to every interface: no destination of its own
+    return FrameWriter(sock)
 
 
 def frame_reader(bus) -> FrameReader | None:

@@ -15,6 +15,7 @@ import threading
 import time
 
 import can
+import numpy as np
 import pytest
 from can.interfaces.socketcan.socketcan import capture_message
 from hypothesis import given, settings
@@ -54,6 +55,10 @@ class Counting:
     def on_table(self, table):        # the daemon hands a socket drain over as arrays when the core takes them
         self.batches.append(len(table))
         return self._core.on_table(table)
+
+    def outputs_of_table(self, table):   # ... and takes the outputs back as arrays
+        self.batches.append(len(table))
+        return self._core.outputs_of_table(table)
 
     def __getattr__(self, name):
         return getattr(self._core, name)
@@ -267,9 +272,21 @@ def test_raw_reader_gives_what_capture_message_gives(fields):
             raws.append(struct.pack("=IBB1xB", can_id, min(ln, 15), fl, len8) + data)
     ref_bus, ref_peer = SeqpacketBus.pair("can0")
     raw_bus, raw_peer = SeqpacketBus.pair("can0")
+    one_bus, one_peer = SeqpacketBus.pair("can0")
     try:
         for r in raws:
             ref_peer.send(r)
+            raw_peer.send(r)
+            one_peer.send(r)
+        # recvmmsg into the reader's buffers, and Python's recvmsg per frame, give the same table
+        batched, single = FrameReader(raw_bus.socket, "can0"), FrameReader(one_bus.socket, "can0", batched=False)
+        assert batched._mm is not None and single._mm is None
+        a, b = batched.drain(), single.drain()
+        assert a[1] and b[1]
+        for name in ("arb_id", "is_ext", "is_remote", "is_error", "is_fd", "brs", "esi", "is_rx", "dlc", "dlen",
+                     "data"):
+            assert np.array_equal(getattr(a[0], name), getattr(b[0], name)), name
+        for r in raws:
             raw_peer.send(r)
         want = []
         for _ in raws:
@@ -296,7 +313,7 @@ def test_raw_reader_gives_what_capture_message_gives(fields):
             again[0].shutdown()
             again[1].close()
     finally:
-        for b, p in ((ref_bus, ref_peer), (raw_bus, raw_peer)):
+        for b, p in ((ref_bus, ref_peer), (raw_bus, raw_peer), (one_bus, one_peer)):
             b.shutdown()
             p.close()
 

@@ -103,3 +103,42 @@ def test_refused_sends_are_counted_and_logged_with_their_cause(caplog):
     lines = [r.getMessage() for r in caplog.records if "transmit refused" in r.getMessage()]
     assert len(lines) == 2 and "(link down)" in lines[0] and "(transmit queue full)" in lines[1]
     bus.shutdown()
+
+
+def test_the_raw_writer_counts_what_the_socket_refused_and_records_only_what_went_out(caplog):
+    """On a kernel socket the engine's output arrays go out as can_frame records; a full transmit queue
+    refuses some: those are counted and logged once per streak, and only the frames that went out are recorded."""
+    import socket
+
+    import numpy as np
+
+    from gateway.daemon import Sender
+    from gateway.engine.api import OutputFrames
+    from gateway.socketcan import SeqpacketBus
+
+    bus, peer = SeqpacketBus.pair("can0")
+    bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4096)     # a tiny queue the peer never reads
+    recorded = []
+    send = Sender(bus, recorder=recorded.append)
+    assert send.writer is not None
+    n = 500
+    data = (np.arange(n * 8) % 251).astype(np.uint8).reshape(n, 8)
+    out = OutputFrames(np.arange(n) * 0.01, np.full(n, 0x94), data, np.full(n, 6))
+    caplog.set_level("WARNING", logger="gateway.daemon")
+    send(out)
+    assert send.sent > 0 and send.dropped > 0 and send.sent + send.dropped == n
+    got = []
+    peer.setblocking(False)
+    try:
+        while True:
+            got.append(peer.recv(72))
+    except BlockingIOError:
+        pass
+    assert len(got) == send.sent == len(recorded)
+    for rec, m in zip(got, recorded):           # the record is what the socket took, byte for byte
+        assert rec[:4] == (0x94).to_bytes(4, "little") and rec[4] == 6 and rec[8:14] == bytes(m.data)
+        assert rec[14:] == bytes(2) and not m.is_rx
+    lines = [r.getMessage() for r in caplog.records if "transmit refused" in r.getMessage()]
+    assert len(lines) == 1 and "(transmit queue full)" in lines[0]      # one streak at the end: logged once
+    bus.shutdown()
+    peer.close()

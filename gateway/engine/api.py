@@ -35,6 +35,33 @@ def _calibration_arrays(calibration, spec):
     return build_sincos_correction(sc), build_encoder_correction(en)
 
 
+class OutputFrames:
+    """A batch of output frames as the engine made them - arrays of send stamps, ids, payloads and payload
+    lengths - with ``can.Message`` objects built only when asked (iteration, ``messages()``): the daemon
+    writes the arrays to a kernel socket as ``struct can_frame`` records and builds no message per frame."""
+
+    __slots__ = ("ts", "arb_id", "data", "length", "_msgs")
+
+    def __init__(self, ts, arb_id, data, length):
+        self.ts, self.arb_id, self.data, self.length = ts, arb_id, data, length
+        self._msgs = None
+
+    def __len__(self) -> int:
+        return len(self.ts)
+
+    def __iter__(self):
+        return iter(self.messages())
+
+    def messages(self) -> list[can.Message]:
+        if self._msgs is None:
+            rows = self.data.tobytes()
+            self._msgs = [can.Message(timestamp=t, arbitration_id=a, is_extended_id=False, is_rx=False,
+                                      data=rows[8 * k:8 * k + n])
+                          for k, (t, a, n) in enumerate(zip(self.ts.tolist(), self.arb_id.tolist(),
+                                                            self.length.tolist()))]
+        return self._msgs
+
+
 class Engine:
     """The whole gateway as a compiled state machine: frames in, frames out, no I/O."""
 
@@ -46,6 +73,7 @@ class Engine:
         self.enc_tables = E.build_encoder(self.db)
         self.enc_state = E.new_state(self.enc_tables)
         self._lengths = {m.frame_id: m.length for m in self.db.messages}
+        self._length_of_id = None
         cal = calibration or {}
         self.gf, self.gi = R.new_global_state()
         self.wf = np.zeros((N_WHEELS, W.WF_SIZE))
@@ -182,15 +210,21 @@ class Engine:
 
     def output_lengths(self, ids) -> np.ndarray:
         """Payload bytes of each output frame (by id, from the DBC)."""
-        lengths = self._lengths
-        return np.fromiter((lengths.get(a, 8) for a in ids.tolist()), np.int64, len(ids))
+        ids = np.asarray(ids, np.int64)
+        if len(ids) and ids.max() >= 0x800:      # an extended id in a user's DBC: by name, frame by frame
+            return np.fromiter((self._lengths.get(a, 8) for a in ids.tolist()), np.int64, len(ids))
+        if self._length_of_id is None:           # standard ids: one table lookup per batch
+            self._length_of_id = np.full(0x800, 8, np.int64)
+            for a, n in self._lengths.items():
+                if a < 0x800:
+                    self._length_of_id[a] = n
+        return self._length_of_id[ids]
+
+    def _outputs(self, ts, ids, data) -> OutputFrames:
+        return OutputFrames(ts, ids, data, self.output_lengths(ids))
 
     def _messages(self, ts, ids, data) -> list[can.Message]:
-        lengths = self._lengths
-        rows = data.tobytes()
-        return [can.Message(timestamp=t, arbitration_id=a, is_extended_id=False, is_rx=False,
-                            data=rows[8 * k:8 * k + lengths.get(a, 8)])
-                for k, (t, a) in enumerate(zip(ts.tolist(), ids.tolist()))]
+        return self._outputs(ts, ids, data).messages()
 
     def _columns(self, msgs):
         n = len(msgs)
@@ -209,6 +243,10 @@ class Engine:
     def on_table(self, table) -> list[can.Message]:
         """A ``FrameTable`` (the daemon's socket drain): the outputs as ``can.Message`` objects."""
         return self._messages(*self.process_table(table))
+
+    def outputs_of_table(self, table) -> OutputFrames:
+        """``on_table``, the outputs as arrays (``OutputFrames``): the daemon's path to a kernel socket."""
+        return self._outputs(*self.process_table(table))
 
     def on_frames(self, msgs) -> list[can.Message]:
         """python-can messages in arrival order, each preceded by the timer rule (a batch = frame by frame)."""
@@ -230,14 +268,18 @@ class Engine:
 
     def on_time(self, now: float) -> list[can.Message]:
         """The quiet-bus timer at bus time ``now``: outputs whose tick passed more than GRACE ago, unsent."""
-        if not math.isfinite(now):
-            return []
-        d, s = self.dec_tables, self.dec_state
-        m = R.timer_outputs(self.gf, self.gi, self.wf, self.wi, self.last_out, self.rates, s.counts,
-                            self.enc_tables, self.enc_state, self.events, self.scratch, float(now), self.out_ts,
-                            self.out_id, self.out_data, 0)
-        self._drain_events()
-        return self._messages(self.out_ts[:m], self.out_id[:m], self.out_data[:m])
+        return self.outputs_of_time(now).messages()
+
+    def outputs_of_time(self, now: float) -> OutputFrames:
+        """``on_time``, the outputs as arrays (``OutputFrames``)."""
+        m = 0
+        if math.isfinite(now):
+            s = self.dec_state
+            m = R.timer_outputs(self.gf, self.gi, self.wf, self.wi, self.last_out, self.rates, s.counts,
+                                self.enc_tables, self.enc_state, self.events, self.scratch, float(now), self.out_ts,
+                                self.out_id, self.out_data, 0)
+            self._drain_events()
+        return self._outputs(self.out_ts[:m].copy(), self.out_id[:m].copy(), self.out_data[:m].copy())
 
     def start_clock(self, t: float) -> None:
         """Start the output grid at bus time ``t`` before the first frame (the daemon, at start-up)."""
