@@ -621,6 +621,7 @@ def markdown(results: dict, json_path: str = "docs/accuracy.json") -> str:
       f"the 1st (2nd) time derivative of a polynomial phase model of order {b.get('speed_order')} "
       f"({b.get('accel_order')}) over the default's window of {b.get('speed_window_samples')} "
       f"({b.get('accel_window_samples')}) samples, evaluated at its lag of {_f(b.get('lag_samples'), '{:g}')} "
+      f"({_f(b.get('accel_lag_samples', b.get('lag_samples')), '{:g}')}) "
       f"samples, white phase noise sigma_phi. The least-squares fit attains it, so the ratio RMSE/bound measures "
       f"implementation loss (atan2 at finite SNR, non-white quantisation, unwrapping) at constant speed and the "
       f"model bias on manoeuvres. Speed {b['speed_rmse']:.4f} rad/s, acceleration {b['accel_rmse']:.2f} rad/s^2 "
