@@ -17,6 +17,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from gateway.analysis import analyze
 from gateway.calibration import (CalibrationError, SinCosCorrection, WheelCalibration, calibration_from_dict,
@@ -243,3 +244,37 @@ def test_the_benchmark_figures_quoted_in_the_docs_are_what_it_prints(capsys):
     for name, frags in quotes:
         for frag in re.findall(r"`([^`]+)`", frags):
             assert frag in printed[name], (name, frag, printed[name])
+
+
+# ---------------------------------------------------------------- properties of the kernel
+@settings(max_examples=60, deadline=None)
+@given(m_cos=st.floats(-0.35, 0.35), m_sin=st.floats(-0.35, 0.35), periods=st.integers(1, 8),
+       speed=st.floats(-300.0, 300.0), th0=st.floats(-10.0, 10.0), amp=st.floats(2.5, 5.0))
+def test_property_the_expected_radius_never_moves_the_angle(m_cos, m_sin, periods, speed, th0, amp):
+    """Any modulation, P, speed (either direction, up to 2400 rad/s electrical) and starting angle: the angle
+    is untouched and the radius is the magnet's own, r / g = amplitude (above the loss-of-signal 1 V)."""
+    th_m = th0 + speed * np.arange(400) * 1e-3
+    phi0 = math.atan2(math.sin(periods * th0), math.cos(periods * th0))
+    th_k = th_m - (periods * th0 - phi0) / periods           # the kernel's mechanical angle (from phi0)
+    a = amp * (1 + m_cos * np.cos(th_k) + m_sin * np.sin(th_k))
+    s, c = a * np.sin(periods * th_m), a * np.cos(periods * th_m)
+    cs, cc = SinCosCorrection(revolution_cos=m_cos, revolution_sin=m_sin, revolution_periods=periods) \
+        .apply_arrays(s, c)
+    assert np.abs(np.angle(np.exp(1j * (np.arctan2(cs, cc) - np.arctan2(s, c))))).max() < 1e-12
+    np.testing.assert_allclose(np.hypot(cs, cc), amp, rtol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(o=st.tuples(st.floats(-1, 1), st.floats(-1, 1)), rate=st.tuples(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2)),
+       t_ref=st.floats(0, 100), t0=st.floats(0, 1e4), gaps=st.lists(st.integers(1, 5000), min_size=0, max_size=5))
+def test_property_the_drift_is_offset_plus_rate_times_the_elapsed_time(o, rate, t_ref, t0, gaps):
+    t = t0 + np.arange(300) * 1e-3
+    for k, g in enumerate(gaps):                            # counter gaps of g samples: the time passes
+        t[(k + 1) * 50:] += g * 1e-3
+    e = t - t[0]
+    s = 4.5 * np.sin(3 * e) + o[0] + rate[0] * (e - t_ref)
+    c = 4.5 * np.cos(3 * e) + o[1] + rate[1] * (e - t_ref)
+    cs, cc = SinCosCorrection(offset_sin=o[0], offset_cos=o[1], rate_sin=rate[0], rate_cos=rate[1],
+                              t_ref=t_ref).apply_arrays(s, c, t=t)
+    np.testing.assert_allclose(cs, 4.5 * np.sin(3 * e), atol=1e-9)
+    np.testing.assert_allclose(cc, 4.5 * np.cos(3 * e), atol=1e-9)
