@@ -278,3 +278,14 @@ def test_property_the_drift_is_offset_plus_rate_times_the_elapsed_time(o, rate, 
                               t_ref=t_ref).apply_arrays(s, c, t=t)
     np.testing.assert_allclose(cs, 4.5 * np.sin(3 * e), atol=1e-9)
     np.testing.assert_allclose(cc, 4.5 * np.cos(3 * e), atol=1e-9)
+
+
+def test_time_dependent_tables_keep_the_outputs_independent_of_the_chunking(tmp_path):
+    """The elapsed time and the mechanical phase live in the correction's state arrays: frame by frame and in
+    one chunk give the same bytes (the engine's chunk invariance, with both tables applied)."""
+    cfg, log = _log(tmp_path, "both", 2.0, amplitude=3.2, amplitude_revolution=0.1, offset_rate_sin=0.05)
+    cal = _cal({"offset_drift": {"t_ref_s": 1.0, "offset_sin_v": 0.05, "rate_sin_v_per_s": 0.05},
+                "radius_revolution": {"amplitude": 3.2, "periods": 1, "cos": 0.1, "sin": 0.0}})
+    replay_log(log, tmp_path / "one.log", cfg, calibration=cal, chunk=1)
+    replay_log(log, tmp_path / "all.log", cfg, calibration=cal)
+    assert (tmp_path / "one.log").read_bytes() == (tmp_path / "all.log").read_bytes()
