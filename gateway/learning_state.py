@@ -204,3 +204,14 @@ class LearningStore:
                 n += k - self._withdrawn[pos]
                 self._withdrawn[pos] = k
         return n
+
+
+async def keep_saved(store: LearningStore, period: float = 1.0) -> None:
+    """The daemon's companion task: logs withdrawals each second, saves every SAVE_PERIOD_S (it runs in the
+    engine's event loop, so a save never sees an engine call half done)."""
+    import asyncio
+    import time
+    while True:
+        await asyncio.sleep(period)
+        store.log_withdrawals()
+        store.maybe_save(time.monotonic())

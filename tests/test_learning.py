@@ -109,6 +109,23 @@ def test_learning_off_changes_nothing():
     assert [bytes(m.data) for m in out_on] != [bytes(m.data) for m in out_off]
 
 
+def test_a_clean_sensor_is_left_alone():
+    """Four clean wheels: whatever noise makes of the learned values stays below what is applied, so the
+    outputs are those of a gateway without learning, byte for byte (a replay from a cold start reproduces them)."""
+    cfg = GatewayConfig()
+    f = generate_frames(make_scenario("constant", 4.0, speed=60.0), sensors_for(cfg), seed=8)
+    outs = {}
+    for learning in (True, False):
+        core = GatewayCore(cfg)
+        LearningStore(core, "/nonexistent-learning-dir", enabled=learning)
+        outs[learning] = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(f)]
+        if learning:
+            for pos in cfg.wheels:
+                r = wheel_report(core, pos)
+                assert r["applied"] == [] and r["counters"]["revolutions_learned"] >= 30, (pos, r)
+    assert outs[True] == outs[False]
+
+
 def test_periods_two_learns_per_electrical_revolution():
     cfg, core, _ = engine(periods=2)
     core.on_frames(frames_for(cfg, duration=1.0, effects=EFFECTS))

@@ -129,7 +129,8 @@ def test_a_torsional_oscillation_is_not_learned():
             t = c["t"] - f[0].timestamp
             m = (t > 0.5) & np.isfinite(c["speed"])
             # the value describes about 5.2 ms before its frame (estimator delay + transport)
-            rmse[learning, name] = math.sqrt(float(np.mean((c["speed"][m] - sc.wheels["FL"].at(t[m] - 0.0052)[1]) ** 2)))
+            err = c["speed"][m] - sc.wheels["FL"].at(t[m] - 0.0052)[1]
+            rmse[learning, name] = math.sqrt(float(np.mean(err ** 2)))
             r = wheel_report(core, "FL")
             if learning and name == "clean":
                 assert r["applied"] == [] and r["counters"]["restarts"] == 0
@@ -147,5 +148,5 @@ def test_abs_cycling_raises_nothing_on_clean_sensors():
     core.on_frames(f)
     for pos in ("FL", "FR", "RL", "RR"):
         r = wheel_report(core, pos)["counters"]
-        assert r["restarts"] == 0 and r["withdrawn"] == 0, (pos, r)
+        assert r["restarts"] == 0 and r["withdrawn"] == 0 and wheel_report(core, pos)["applied"] == [], (pos, r)
         assert core.wheels[pos].faults.raised[Fault.SENSOR_CHANGED] == 0

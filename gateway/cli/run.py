@@ -33,8 +33,11 @@ log = logging.getLogger("gateway")
 @click.option("--duration", type=FiniteFloatRange(0.0, min_open=True), help="Stop after this many seconds (default: run until SIGINT/SIGTERM).")
 @click.option("--rcvbuf", type=click.IntRange(1024), help="SocketCAN receive buffer in bytes (default: room "
               "for 3 s of full load, about 8 MiB; the kernel counts what overflows it).")
+@click.option("--no-learning", is_flag=True, help="Do not learn the Sin-Cos calibration online (learning is on "
+              "by default, with its safety rules; README 'Online calibration').")
+@click.option("--reset-learning", is_flag=True, help="Forget the learned calibration (its state files) before starting.")
 def command(interface, channel, dbc, wheels, config_file, calibration, record_dir, record_max_mb, scenario, seed,
-            duration, rcvbuf):
+            duration, rcvbuf, no_learning, reset_learning):
     """Run the gateway daemon until SIGINT or SIGTERM (exit 0), or a bus failure (exit 75)."""
     cfg = make_config(config_file, wheels, interface=interface, channel=channel, dbc=dbc, calibration=calibration)
     check_interface(cfg.bus.interface, "--interface" if interface else "[bus] interface")
@@ -46,6 +49,11 @@ def command(interface, channel, dbc, wheels, config_file, calibration, record_di
     logging.getLogger().setLevel(min(logging.getLogger().level, logging.INFO))
     core = GatewayCore(cfg, calibration=cal)
     log.info("engine ready in %.2f s (compiled, or loaded from numba's cache)", core.warm_up())
+    from ..learning_state import LearningStore, default_directory, keep_saved
+    learning = LearningStore(core, default_directory(cfg.bus.channel), enabled=not no_learning)
+    if reset_learning:
+        learning.reset()
+    learning.load()
     recorder = None
     if record_dir:
         from ..record import Recorder
@@ -72,11 +80,16 @@ def command(interface, channel, dbc, wheels, config_file, calibration, record_di
             loop.add_signal_handler(sig, stop.set)
         if duration:
             loop.call_later(duration, stop.set)
-        return await serve(core, bus, stop, recorder=recorder, rcvbuf=rcvbuf)
+        saver = asyncio.create_task(keep_saved(learning))   # every minute, between two engine calls
+        try:
+            return await serve(core, bus, stop, recorder=recorder, rcvbuf=rcvbuf)
+        finally:
+            saver.cancel()
 
     try:
         code = asyncio.run(main())
     finally:
+        learning.save()
         ecu_stop.set()
         if ecu_thread is not None:
             ecu_thread.join(2.0)

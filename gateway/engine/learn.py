@@ -22,9 +22,10 @@ unbiased), and the gates keep that in hand:
 Uncertainty: ``cov(x) ~ s^2 N^-1`` with ``s^2`` the weighted residual variance of the conic (conservative
 under forgetting: the weights are <= 1), propagated to each physical parameter with a finite-difference
 Jacobian of the conic -> (offsets, gains, quadrature) conversion (the conversion ``ellipse_fit_ring`` also
-does for WHEEL_DIAG). A parameter is applied only when it is significant, ``|p| > K_SIG sigma``, and only
-after ``MIN_REVS`` accepted revolutions; the applied correction moves to a new value over about half an
-electrical revolution (a step of the corrected angle would be a speed spike in the estimator).
+does for WHEEL_DIAG). A parameter is applied only when it is significant, ``|p| > K_SIG sigma`` and larger
+than what matters for the speed (``MIN_EFFECT``), and only after ``MIN_REVS`` accepted revolutions; the
+applied correction moves to a new value over about half an electrical revolution (a step of the corrected
+angle would be a speed spike in the estimator).
 
 Safety (each rule has a test, tests/test_learning_safety.py):
 
@@ -59,7 +60,9 @@ MIN_REV_TIME = TWO_PI / 300.0   # s: electrical revolutions faster than 300 rad/
 MAX_REV_TIME = 5.0          # s: slower ones neither (and a creeping wheel restarts its batch)
 MIN_REV_SAMPLES = 16
 LAMBDA = 0.9                # forgetting per revolution: the learned model is about the last 10 revolutions
-K_SIG = 3.0                 # a parameter is applied when |p| > K_SIG sigma
+K_SIG = 3.0                 # a parameter is applied when |p| > K_SIG sigma and |p| > MIN_EFFECT:
+MIN_EFFECT = (0.001, 0.001, 0.0003, 0.0003, 0.0003)   # V, V, 1, 1, rad: below, the speed error it causes
+                            # is < 0.01 rad/s per 100 rad/s, under the noise; a clean sensor is left alone
 MIN_REVS = 2                # revolutions learned before anything is applied
 K_JUMP = 6.0                # combined sigmas between one revolution's fit and the learned model: a change
 JUMP_FLOOR = (0.004, 0.004, 0.003, 0.003, 0.003)   # V, V, 1, 1, rad: model error, not noise
@@ -282,6 +285,12 @@ def _fit(lf, n, r, w, out, out_sigma) -> bool:
 
 
 @njit
+def _significant(lf, j) -> bool:
+    p = abs(lf[LF_P + j])
+    return p > K_SIG * lf[LF_PS + j] and p > MIN_EFFECT[j]
+
+
+@njit
 def _set_target(lf, li):
     """The significant learned parameters as the correction kernel's form (identity for the others)."""
     _identity(lf, LF_TARGET)
@@ -289,12 +298,12 @@ def _set_target(lf, li):
         return
     amp = lf[LF_P + 5]
     for j in range(2):
-        if abs(lf[LF_P + j]) > K_SIG * lf[LF_PS + j]:
+        if _significant(lf, j):
             lf[LF_TARGET + j] = lf[LF_P + j]
     for j in range(2, 4):
-        if abs(lf[LF_P + j]) > K_SIG * lf[LF_PS + j]:
+        if _significant(lf, j):
             lf[LF_TARGET + j] = 1.0 / (1.0 + lf[LF_P + j])
-    if abs(lf[LF_P + 4]) > K_SIG * lf[LF_PS + 4]:
+    if _significant(lf, 4):
         lf[LF_TARGET + 4], lf[LF_TARGET + 5] = math.sin(lf[LF_P + 4]), math.cos(lf[LF_P + 4])
     if not math.isfinite(amp):
         _identity(lf, LF_TARGET)
