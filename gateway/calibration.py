@@ -213,6 +213,7 @@ def reset_sincos_correction(f, i):
 
 
 def _reset_time(f):
+    """No sample seen yet: the elapsed time and the mechanical phase start at the next one."""
     f[SC_T_BASE] = f[SC_T_LAST] = f[SC_REV_PHASE] = math.nan
     f[SC_REV_LOST] = 0.0
 
