@@ -149,7 +149,7 @@ def test_offset_drift_found_by_analyze_is_undone_live_to_the_clean_error(tmp_pat
     """0.02 V/s on the sine (simulator: ``offset_rate_sin``): with the constant offset alone (the mean, what
     --calibration could apply before) the replay's speed error against the truth is far above the clean
     log's; with ``offset_drift`` applied as a function of the time since the first sample it is the clean
-    error (measured: constant 0.208, drift 0.130, clean 0.130 rad/s; no calibration 0.382)."""
+    error (measured: constant 0.334, drift 0.130, clean 0.130 rad/s; no calibration 0.721)."""
     db = load_dbc()
     cfg, log = _log(tmp_path, "drift", 12.0, offset_rate_sin=0.02)
     _, clean = _log(tmp_path, "clean", 12.0)
