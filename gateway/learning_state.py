@@ -51,18 +51,19 @@ def wheel_arrays(engine, pos: str):
 
 
 def wheel_report(engine, pos: str) -> dict:
-    """State, learned parameters (V, %, deg) with their sigmas, what is applied, and the counters of one wheel."""
+    """State, learned parameters (V, %, deg) with their sigmas, the candidate correction's parameters and those
+    applied (the candidate once the verdict has proven it), and the counters of one wheel."""
     lf, li = wheel_arrays(engine, pos)
     p, s = lf[L.LF_P:L.LF_P + 6].tolist(), lf[L.LF_PS:L.LF_PS + 5].tolist()
     unit = (1.0, 1.0, 100.0, 100.0, math.degrees(1.0))
     tgt = lf[L.LF_TARGET:L.LF_TARGET + 6]
-    applied = [tgt[0] != 0.0, tgt[1] != 0.0, tgt[2] != 1.0, tgt[3] != 1.0, tgt[4] != 0.0]
+    candidate = [n for j, n in enumerate(L.PARAM_NAMES) if tgt[j] != L.IDENTITY[j]]
     return {
         "enabled": bool(li[L.LI_ENABLED]), "state": L.STATE_NAMES[int(li[L.LI_STATE])],
         "revolutions": int(li[L.LI_REVS]),
         "learned": {n: p[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
         "sigma": {n: s[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
-        "applied": [n for j, n in enumerate(L.PARAM_NAMES) if applied[j]],
+        "candidate": candidate, "applied": candidate if li[L.LI_PROVEN] else [],
         "counters": {n: int(li[L.LI_CNT + j]) for j, n in enumerate(L.COUNTER_NAMES)},
     }
 
@@ -123,8 +124,9 @@ class LearningStore:
             lf[:L.LF_SAVED_END] = lf_saved
             li[:L.LI_SAVED_END] = li_saved
             li[L.LI_ENABLED] = 1
-            lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]   # in use from the first sample
-            li[L.LI_APPLYING] = 1
+            if li[L.LI_PROVEN]:
+                lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]   # in use from the first sample
+                li[L.LI_APPLYING] = 1
             loaded.append(pos)
             r = wheel_report(self.engine, pos)
             log.info("%s learned calibration loaded from %s: %s after %d revolutions, applied: %s", pos, p,

@@ -29,16 +29,22 @@ angle would be a speed spike in the estimator).
 
 Safety (each rule has a test, tests/test_learning_safety.py):
 
-- *beside*: the uncorrected samples (the calibrated ones, what the gateway uses without learning) and the
-  corrected ones run through the same short-window speed estimate (angle difference over ``SPEED_WINDOW``
-  samples); per revolution their disagreement with the tone wheel's speed (mean square, at each new
-  tone-wheel estimate) decides, or, without a usable tone wheel, the radius residual (variance of the radius
-  over the revolution). A correction that is worse than no correction by ``WORSE_MARGIN`` for ``WORSE_REVS``
-  revolutions in a row is withdrawn at once (counter ``withdrawn``), learning restarts, and no correction is
-  applied for ``HOLDOFF_REVS`` revolutions.
-- *sudden change*: each revolution is also fitted alone; when any parameter of two consecutive revolutions
-  differs from the learned one by more than ``K_JUMP`` combined sigmas (plus a floor for what the model does
-  not describe), the sensor has changed (replaced, magnet moved, connector): learning restarts from the
+- *beside*: the learned correction is first a *candidate*. The samples without it (the calibrated ones, what
+  the gateway uses without learning) and the samples with it run through the same short-window speed
+  estimate (angle difference over ``SPEED_WINDOW`` samples). Per revolution their disagreement with the tone
+  wheel's speed (mean square, at each new tone-wheel estimate) decides; without a usable tone wheel, their
+  smoothness (the speed's variance over the revolution: an angle error periodic in the electrical angle is
+  a speed ripple, real motion adds to both alike). Not the radius: geometry alone cannot tell a 90 mV offset
+  from a 2 % once-per-revolution amplitude (an eccentric magnet, P = 1), nor a gain mismatch from a 3rd
+  harmonic (to first order both give the same curve; their angle errors differ in sign). The candidate is
+  applied to the output only after ``PROVE_REVS`` revolutions in a row better than none. A candidate
+  (applied or not) worse than none by ``WORSE_MARGIN`` for ``WORSE_REVS`` revolutions in a row is withdrawn
+  at once (counter ``withdrawn``), learning restarts, and nothing is applied for ``HOLDOFF_REVS``
+  revolutions (doubled with each further withdrawal).
+- *sudden change*: each revolution is also fitted alone; when an offset or a gain of two consecutive
+  revolutions differs from the learned one by more than ``K_JUMP`` combined sigmas (plus a floor for what the
+  model does not describe; not the quadrature, which a channel delay makes follow the speed), the sensor has
+  changed (replaced, magnet moved, connector): learning restarts from the
   newest revolution (counter ``restarts``) and the wheel step raises SENSOR_CHANGED until ``MIN_REVS``
   revolutions have been learned again. A single outlying revolution is dropped, not learned.
 
@@ -69,7 +75,9 @@ JUMP_FLOOR = (0.004, 0.004, 0.003, 0.003, 0.003)   # V, V, 1, 1, rad: model erro
 JUMP_REVS = 2               # consecutive outlying revolutions that mean a changed sensor
 WORSE_MARGIN = 0.05         # relative: a correction this much worse than none counts as worse
 WORSE_REVS = 2
-HOLDOFF_REVS = 10
+PROVE_REVS = 2              # revolutions in a row the candidate must be better before it is applied
+HOLDOFF_REVS = 10           # after a withdrawal; doubled with each further one (up to 64x)
+IDENTITY = (0.0, 0.0, 1.0, 1.0, 0.0, 1.0)   # o_s, o_c, k_s, k_c, sin q, cos q of no correction
 SPEED_WINDOW = 10           # samples (10 ms) of the short-window speeds compared with the tone wheel
 MIN_EN_COMPARISONS = 4      # tone-wheel estimates per revolution for the tone-wheel verdict
 CONVERGED_SIGMA = (0.002, 0.002, 0.001, 0.001, 0.001)   # V, V, 1, 1, rad: state CONVERGED below these
@@ -84,25 +92,26 @@ LF_R = 25                   # 5: its right-hand side
 LF_W = 30                   # weighted sample count
 LF_P = 31                   # 6: learned offset_sin, offset_cos, gain_sin, gain_cos, quadrature, amplitude
 LF_PS = 37                  # 5: their standard deviations (NaN: none yet)
-LF_TARGET = 42              # 6: correction to apply: o_s, o_c, k_s, k_c, sin q, cos q
+LF_TARGET = 42              # 6: the candidate correction: o_s, o_c, k_s, k_c, sin q, cos q
 LF_SAVED_END = 48           # slots 0 .. LF_SAVED_END are the learned state (persisted)
-LF_APPLIED = 48             # 6: the correction in use, moving towards LF_TARGET
+LF_APPLIED = 48             # 6: the correction in use: towards LF_TARGET once proven, else to none
 LF_BN = 54                  # 25 + 5 + 1: the current revolution's normal equations and count
 LF_BR = 79
 LF_BW = 84
 LF_B_T0 = 85                # sensor time the batch started
 LF_B_A0 = 86                # unwrapped raw angle at its start
-LF_B_RAW_R, LF_B_RAW_R2, LF_B_COR_R, LF_B_COR_R2 = 87, 88, 89, 90   # radius sums, raw and corrected
-LF_B_RAW_E2, LF_B_COR_E2, LF_B_EN_N = 91, 92, 93                    # tone-wheel disagreement sums, count
-LF_B_RAW_W, LF_B_EN_W = 94, 95                                      # sum |raw speed|, sum tone-wheel speed
-LF_PREV_T = 96              # sensor time of the previous sample (NaN: none)
-LF_PREV_A = 97              # raw angle of the previous sample, and its unwrapped sum
-LF_UNW = 98
-LF_CPREV_A = 99             # the same for the corrected samples
-LF_CUNW = 100
-LF_EN_T = 101               # instant of the last tone-wheel estimate compared
-LF_PERIODS = 102            # electrical periods per revolution (configuration)
-LF_RING_RAW = 103           # SPEED_WINDOW: unwrapped raw angles of the last samples
+LF_B_RAW_S, LF_B_RAW_S2, LF_B_COR_S, LF_B_COR_S2 = 87, 88, 89, 90   # speed sums, without and with the
+LF_B_SM_N = 91                                                      # candidate (smoothness), count
+LF_B_RAW_E2, LF_B_COR_E2, LF_B_EN_N = 92, 93, 94                    # tone-wheel disagreement sums, count
+LF_B_RAW_W, LF_B_EN_W = 95, 96                                      # sum |raw speed|, sum tone-wheel speed
+LF_PREV_T = 97              # sensor time of the previous sample (NaN: none)
+LF_PREV_A = 98              # raw angle of the previous sample, and its unwrapped sum
+LF_UNW = 99
+LF_CPREV_A = 100            # the same for the candidate-corrected samples
+LF_CUNW = 101
+LF_EN_T = 102               # instant of the last tone-wheel estimate compared
+LF_PERIODS = 103            # electrical periods per revolution (configuration)
+LF_RING_RAW = 104           # SPEED_WINDOW: unwrapped raw angles of the last samples
 LF_RING_COR = LF_RING_RAW + SPEED_WINDOW
 LF_X = LF_RING_COR + SPEED_WINDOW      # 5: conic solution
 LF_PB = LF_X + 5                       # 6: a revolution's own parameters
@@ -113,22 +122,25 @@ LF_J = LF_XT + 5                       # 30: Jacobian (6 x 5)
 LF_INV = LF_J + 30                     # 25: inverse of the normal matrix
 LF_AUG = LF_INV + 25                   # 50: Gauss-Jordan work
 LF_K_JUMP = LF_AUG + 50                # the rules' thresholds, K_JUMP and WORSE_MARGIN (inf: the rule is off,
-LF_WORSE_MARGIN = LF_K_JUMP + 1        # which only the tests do, to show what each rule prevents)
+LF_WORSE_MARGIN = LF_K_JUMP + 1        # which only the tests do, to show what each prevents)
 LF_SIZE = LF_WORSE_MARGIN + 1
 
 # ---------------------------------------------------------------- int slots (wi[WI_LEARN + LI_*])
 LI_ENABLED = 0
 LI_STATE = 1                # STATE_*
 LI_REVS = 2                 # revolutions learned since the last restart
-LI_SAVED_END = 3            # slots 0 .. LI_SAVED_END: persisted
-LI_B_BAD = 3                # the current batch saw a fault
-LI_RING_POS, LI_RING_N = 4, 5
-LI_APPLYING = 6             # 1 while a correction is applied or being faded in/out
-LI_WORSE = 7                # consecutive revolutions the correction was worse
-LI_JUMP = 8                 # consecutive outlying revolutions
-LI_HOLDOFF = 9              # revolutions before a correction may be applied again after a withdrawal
-LI_ALARM = 10               # 1 from a sensor change until re-learned: SENSOR_CHANGED
-LI_CNT = 11                 # counters, in the order of COUNTER_NAMES
+LI_PROVEN = 3               # 1: the verdict found the candidate better than none: it is applied
+LI_SAVED_END = 4            # slots 0 .. LI_SAVED_END: persisted
+LI_B_BAD = 4                # the current batch saw a fault
+LI_RING_POS, LI_RING_N = 5, 6
+LI_APPLYING = 7             # 1 while a correction is applied or being faded in/out
+LI_WORSE = 8                # consecutive revolutions the candidate was worse than none
+LI_JUMP = 9                 # consecutive outlying revolutions
+LI_HOLDOFF = 10             # revolutions before a correction may be applied again after a withdrawal
+LI_ALARM = 11               # 1 from a sensor change until re-learned: SENSOR_CHANGED
+LI_BETTER = 12              # consecutive revolutions the candidate was better than none
+LI_CANDIDATE = 13           # 1: the target (candidate) correction is not the identity
+LI_CNT = 14                 # counters, in the order of COUNTER_NAMES
 COUNTER_NAMES = ("revolutions_learned", "revolutions_rejected", "compared", "compared_tone_wheel", "withdrawn",
                  "restarts")
 C_LEARNED, C_REJECTED, C_COMPARED, C_COMPARED_EN, C_WITHDRAWN, C_RESTARTS = range(6)
@@ -165,6 +177,9 @@ def learn_restart(lf, li):
     for k in range(5):
         lf[LF_PS + k] = math.nan
     _identity(lf, LF_TARGET)
+    li[LI_CANDIDATE] = 0
+    li[LI_PROVEN] = 0
+    li[LI_BETTER] = 0
     li[LI_REVS] = 0
     li[LI_STATE] = STATE_LEARNING
     li[LI_WORSE] = 0
@@ -175,7 +190,7 @@ def learn_restart(lf, li):
 @njit
 def _batch_restart(lf, li):
     for k in range(LF_BN, LF_B_EN_W + 1):
-        lf[k] = 0.0
+        lf[k] = 0.0                     # the batch's sums: LF_BN .. LF_B_EN_W are contiguous
     lf[LF_B_T0] = math.nan
     lf[LF_B_A0] = lf[LF_UNW]
     li[LI_B_BAD] = 0
@@ -295,6 +310,7 @@ def _set_target(lf, li):
     """The significant learned parameters as the correction kernel's form (identity for the others)."""
     _identity(lf, LF_TARGET)
     if li[LI_REVS] < MIN_REVS or li[LI_HOLDOFF] > 0 or li[LI_STATE] == STATE_WITHDRAWN:
+        li[LI_CANDIDATE] = li[LI_PROVEN] = li[LI_BETTER] = 0
         return
     amp = lf[LF_P + 5]
     for j in range(2):
@@ -307,15 +323,23 @@ def _set_target(lf, li):
         lf[LF_TARGET + 4], lf[LF_TARGET + 5] = math.sin(lf[LF_P + 4]), math.cos(lf[LF_P + 4])
     if not math.isfinite(amp):
         _identity(lf, LF_TARGET)
+    li[LI_CANDIDATE] = 0
+    for k in range(6):
+        if lf[LF_TARGET + k] != IDENTITY[k]:
+            li[LI_CANDIDATE] = 1
+    if li[LI_CANDIDATE] == 0:
+        li[LI_PROVEN] = 0
+        li[LI_BETTER] = 0
 
 
 @njit
 def _withdraw(lf, li):
     _identity(lf, LF_APPLIED)      # at once: the output goes back to what it is without learning
+    li[LI_APPLYING] = 0
     li[LI_CNT + C_WITHDRAWN] += 1
     learn_restart(lf, li)
     li[LI_STATE] = STATE_WITHDRAWN
-    li[LI_HOLDOFF] = HOLDOFF_REVS
+    li[LI_HOLDOFF] = HOLDOFF_REVS << min(li[LI_CNT + C_WITHDRAWN] - 1, 6)
 
 
 @njit
@@ -328,24 +352,32 @@ def _end_revolution(lf, li, t) -> None:
     if li[LI_B_BAD] != 0 or not (MIN_REV_TIME <= dur <= MAX_REV_TIME) or lf[LF_BW] < MIN_REV_SAMPLES:
         li[LI_CNT + C_REJECTED] += 1
         return
-    if li[LI_APPLYING] != 0:
+    if li[LI_CANDIDATE] != 0:
+        # the verdict on the candidate, beside the samples without it: the tone wheel, else smoothness
         n_en = lf[LF_B_EN_N]
         ratio = lf[LF_B_RAW_W] / lf[LF_B_EN_W] if lf[LF_B_EN_W] > 0.0 else 0.0
         if n_en >= MIN_EN_COMPARISONS and 0.8 < ratio < 1.25:
             raw, cor = lf[LF_B_RAW_E2] / n_en, lf[LF_B_COR_E2] / n_en
+            decided = True
             li[LI_CNT + C_COMPARED_EN] += 1
         else:
-            m = lf[LF_BW]
-            raw = lf[LF_B_RAW_R2] / m - (lf[LF_B_RAW_R] / m) ** 2
-            cor = lf[LF_B_COR_R2] / m - (lf[LF_B_COR_R] / m) ** 2
+            m = lf[LF_B_SM_N]
+            decided = m >= MIN_REV_SAMPLES
+            raw = lf[LF_B_RAW_S2] / m - (lf[LF_B_RAW_S] / m) ** 2 if decided else 0.0
+            cor = lf[LF_B_COR_S2] / m - (lf[LF_B_COR_S] / m) ** 2 if decided else 0.0
         li[LI_CNT + C_COMPARED] += 1
-        if cor > raw * (1.0 + lf[LF_WORSE_MARGIN]) + 1e-12:
+        if decided and cor > raw * (1.0 + lf[LF_WORSE_MARGIN]) + 1e-12:
             li[LI_WORSE] += 1
+            li[LI_BETTER] = 0
             if li[LI_WORSE] >= WORSE_REVS:
                 _withdraw(lf, li)
                 return
         else:
             li[LI_WORSE] = 0
+            li[LI_BETTER] = li[LI_BETTER] + 1 if decided and cor < raw else 0
+            if li[LI_BETTER] >= PROVE_REVS:
+                li[LI_PROVEN] = 1
+                li[LI_APPLYING] = 1
     if li[LI_HOLDOFF] > 0:
         li[LI_HOLDOFF] -= 1
     if not _fit(lf, LF_BN, LF_BR, LF_BW, LF_PB, LF_PBS):
@@ -353,7 +385,7 @@ def _end_revolution(lf, li, t) -> None:
         return
     outlier = False
     if li[LI_REVS] >= MIN_REVS:
-        for j in range(5):
+        for j in range(4):          # not the quadrature: a channel delay makes it follow the speed
             lim = lf[LF_K_JUMP] * math.sqrt(lf[LF_PBS + j] ** 2 + lf[LF_PS + j] ** 2) + JUMP_FLOOR[j]
             if abs(lf[LF_PB + j] - lf[LF_P + j]) > lim:
                 outlier = True
@@ -404,27 +436,36 @@ def _one_sample(lf, li, t, s, c, blocked, en_speed, en_t):
     d = _wrap(a - lf[LF_PREV_A])
     lf[LF_PREV_A] = a
     lf[LF_UNW] += d
-    # the correction in use moves towards its target over about half an electrical revolution
+    # the candidate (the target correction) beside the samples without it: the verdict's stream
+    cand = li[LI_CANDIDATE] != 0
+    st, ct = s, c
+    if cand:
+        tg = LF_TARGET
+        st = (s - lf[tg]) * lf[tg + 2]
+        ct = ((c - lf[tg + 1]) * lf[tg + 3] + st * lf[tg + 4]) / lf[tg + 5]
+    # the correction in use moves towards the candidate once it is proven, else back to none, over about
+    # half an electrical revolution (a step of the angle would be a speed spike in the estimator)
+    sc, cc = s, c
     if li[LI_APPLYING] != 0:
+        proven = li[LI_PROVEN] != 0
         g = min(1.0, abs(d) / math.pi)
         moving = False
         for k in range(6):
-            step = lf[LF_TARGET + k] - lf[LF_APPLIED + k]
+            step = (lf[LF_TARGET + k] if proven else IDENTITY[k]) - lf[LF_APPLIED + k]
             if step != 0.0:
                 if abs(step) < 1e-12:
-                    lf[LF_APPLIED + k] = lf[LF_TARGET + k]
+                    lf[LF_APPLIED + k] += step
                 else:
                     lf[LF_APPLIED + k] += g * step
                     moving = True
-        ap = LF_APPLIED
-        ident = lf[ap] == 0.0 and lf[ap + 1] == 0.0 and lf[ap + 2] == 1.0 and lf[ap + 3] == 1.0 and lf[ap + 4] == 0.0
-        if ident and not moving:
-            li[LI_APPLYING] = 0
-    sc, cc = s, c
-    if li[LI_APPLYING] != 0:
-        ap = LF_APPLIED
-        sc = (s - lf[ap]) * lf[ap + 2]
-        cc = ((c - lf[ap + 1]) * lf[ap + 3] + sc * lf[ap + 4]) / lf[ap + 5]
+        if not moving and not proven:
+            li[LI_APPLYING] = 0      # back at no correction
+        elif not moving:
+            sc, cc = st, ct          # the correction in use is the candidate
+        else:
+            ap = LF_APPLIED
+            sc = (s - lf[ap]) * lf[ap + 2]
+            cc = ((c - lf[ap + 1]) * lf[ap + 3] + sc * lf[ap + 4]) / lf[ap + 5]
     # this revolution's normal equations, from the samples without learned correction
     if blocked:
         li[LI_B_BAD] = 1
@@ -452,26 +493,26 @@ def _one_sample(lf, li, t, s, c, blocked, en_speed, en_t):
     lf[LF_BR + 3] += z3
     lf[LF_BR + 4] += z4
     lf[LF_BW] += 1.0
-    # the two streams side by side: radius spread, and short-window speeds against the tone wheel
-    if li[LI_APPLYING] != 0:
-        rr = math.sqrt(s * s + c * c)
-        rc = math.sqrt(sc * sc + cc * cc)
-        lf[LF_B_RAW_R] += rr
-        lf[LF_B_RAW_R2] += rr * rr
-        lf[LF_B_COR_R] += rc
-        lf[LF_B_COR_R2] += rc * rc
-        ca = math.atan2(sc, cc)
+    # the two streams side by side: short-window speeds, their spread and against the tone wheel
+    if cand:
+        ca = math.atan2(st, ct)
         lf[LF_CUNW] += _wrap(ca - lf[LF_CPREV_A])
         lf[LF_CPREV_A] = ca
     else:
         lf[LF_CUNW] = lf[LF_UNW]
         lf[LF_CPREV_A] = a
     pos = li[LI_RING_POS]
-    if li[LI_RING_N] == SPEED_WINDOW and li[LI_APPLYING] != 0 and math.isfinite(en_speed) and \
-            en_t != lf[LF_EN_T]:
+    if li[LI_RING_N] == SPEED_WINDOW and cand:
         k = SPEED_WINDOW * DT * lf[LF_PERIODS]
-        w_raw = abs(lf[LF_UNW] - lf[LF_RING_RAW + pos]) / k
-        w_cor = abs(lf[LF_CUNW] - lf[LF_RING_COR + pos]) / k
+        w_raw = (lf[LF_UNW] - lf[LF_RING_RAW + pos]) / k
+        w_cor = (lf[LF_CUNW] - lf[LF_RING_COR + pos]) / k
+        lf[LF_B_RAW_S] += w_raw
+        lf[LF_B_RAW_S2] += w_raw * w_raw
+        lf[LF_B_COR_S] += w_cor
+        lf[LF_B_COR_S2] += w_cor * w_cor
+        lf[LF_B_SM_N] += 1.0
+    if li[LI_RING_N] == SPEED_WINDOW and cand and math.isfinite(en_speed) and en_t != lf[LF_EN_T]:
+        w_raw, w_cor = abs(w_raw), abs(w_cor)
         lf[LF_B_RAW_E2] += (w_raw - en_speed) ** 2
         lf[LF_B_COR_E2] += (w_cor - en_speed) ** 2
         lf[LF_B_EN_N] += 1.0
@@ -490,10 +531,6 @@ def _one_sample(lf, li, t, s, c, blocked, en_speed, en_t):
         li[LI_CNT + C_REJECTED] += 1
         _batch_restart(lf, li)
         lf[LF_B_T0] = t
-    if li[LI_APPLYING] == 0:
-        for k in range(5):
-            if lf[LF_TARGET + k] != lf[LF_APPLIED + k]:
-                li[LI_APPLYING] = 1
     return sc, cc
 
 
