@@ -20,6 +20,7 @@ def feed(offset_sin, offset_cos, gain_sin, gain_cos, quadrature, speed, wobble, 
     for the last revolution."""
     lf, li = np.zeros(L.LF_SIZE), np.zeros(L.LI_SIZE, np.int64)
     L.learn_init(lf, li)
+    li[L.LI_ENABLED] = 1
     if margin is not None:
         lf[L.LF_WORSE_MARGIN] = margin
     rng = np.random.default_rng(seed)
@@ -98,6 +99,7 @@ def test_a_candidate_is_applied_only_once_proven():
     for PROVE_REVS revolutions, then it fades in."""
     lf, li = np.zeros(L.LF_SIZE), np.zeros(L.LI_SIZE, np.int64)
     L.learn_init(lf, li)
+    li[L.LI_ENABLED] = 1
     speed, n = 40.0, 2000
     t = np.arange(n) / 1000.0
     th = speed * t
