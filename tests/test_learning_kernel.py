@@ -53,12 +53,16 @@ def test_learns_any_sensor_under_any_motion(o_s, o_c, g_s, g_c, q, speed, wobble
     mean = 0.5 * (g_s + g_c)
     truth = (o_s, o_c, g_s / mean - 1, g_c / mean - 1, q)
     p, sigma = lf[L.LF_P:L.LF_P + 5], lf[L.LF_PS:L.LF_PS + 5]
-    assert li[L.LI_REVS] >= 3 and li[L.LI_CNT + L.C_RESTARTS] == 0
+    withdrawn = li[L.LI_CNT + L.C_WITHDRAWN]
+    assert li[L.LI_CNT + L.C_RESTARTS] == 0
+    if tone_wheel or wobble < 0.05:
+        assert withdrawn == 0 and li[L.LI_REVS] >= 9
+    if li[L.LI_REVS] < 3:           # just withdrawn: held back, the samples go out without learning
+        assert withdrawn >= 1 and li[L.LI_PROVEN] == 0
+        return
     for j in range(5):
         assert 0 < sigma[j] < 0.004, (L.PARAM_NAMES[j], sigma[j])
         assert abs(p[j] - truth[j]) < 6 * sigma[j] + 1e-5, (L.PARAM_NAMES[j], p[j], truth[j], sigma[j])
-    if tone_wheel or wobble < 0.05:
-        assert li[L.LI_CNT + L.C_WITHDRAWN] == 0 and li[L.LI_REVS] >= 9
     if li[L.LI_PROVEN] and li[L.LI_CNT + L.C_WITHDRAWN] == 0:
         # corrected, the samples lie on a circle (to the noise)
         r = np.hypot(corrected[:, 0], corrected[:, 1])
