@@ -126,7 +126,7 @@ def test_a_torsional_oscillation_is_not_learned():
             f = generate_frames(sc, sensors_for(cfg, eff), seed=6)
             outs = core.on_frames(f)
             c = decode_outputs(outs)["FL"]
-            t = c["t"] - f[0].timestamp
+            t = c["t"]                    # frames stamped at true time (generate_frames' t0 = 0)
             m = (t > 0.5) & np.isfinite(c["speed"])
             # the value describes about 5.2 ms before its frame (estimator delay + transport)
             err = c["speed"][m] - sc.wheels["FL"].at(t[m] - 0.0052)[1]
@@ -150,3 +150,37 @@ def test_abs_cycling_raises_nothing_on_clean_sensors():
         r = wheel_report(core, pos)["counters"]
         assert r["restarts"] == 0 and r["withdrawn"] == 0 and wheel_report(core, pos)["applied"] == [], (pos, r)
         assert core.wheels[pos].faults.raised[Fault.SENSOR_CHANGED] == 0
+
+
+# ---------------------------------------------------------------- never worse, whatever the sensor has
+NOT_AN_ELLIPSE = {"harmonic3": {"FL.sincos.harmonic3": 0.01}, "eccentric_magnet": {"FL.sincos.amplitude_revolution": 0.02}}
+AFFINE = {"offset_gain_quadrature": EFFECTS, "channel_delay": {"FL.sincos.channel_delay": 2e-4}}
+
+
+@pytest.mark.parametrize("sensors", ["sincos+encoder", "sincos"])
+@pytest.mark.parametrize("name", sorted({**NOT_AN_ELLIPSE, **AFFINE}))
+def test_never_worse_than_without_learning_on_an_abs_stop(sensors, name):
+    """The ABS stop (slip cycling, 500-1500 rad/s^2) with each effect: learning never makes the speed error
+    against the truth worse; what the ellipse model describes it reduces, what it does not (a 3rd harmonic
+    looks like a gain mismatch, an eccentric magnet like an offset) it withdraws without applying it."""
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL", sensors=sensors)})
+    sc = make_scenario("abs")
+    eff = {**NOT_AN_ELLIPSE, **AFFINE}[name]
+    f = generate_frames(sc, sensors_for(cfg, {k.replace("FL.", "") if k.startswith("FL.") else k: v
+                                              for k, v in eff.items()}), seed=2)
+    rmse = {}
+    for learning in (True, False):
+        core = GatewayCore(cfg)
+        LearningStore(core, "/nonexistent-learning-dir", enabled=learning)
+        c = decode_outputs(core.on_frames(f))["FL"]
+        v = (c["quality"] <= 1) & np.isfinite(c["speed"]) & (c["t"] > 0.2)
+        err = c["speed"][v] - sc.wheels["FL"].at(c["t"][v] - 0.0052)[1]   # frames stamped at true time
+        rmse[learning] = math.sqrt(float(np.mean(err ** 2)))
+        if learning:
+            r = wheel_report(core, "FL")
+    assert r["counters"]["restarts"] == 0
+    if name in NOT_AN_ELLIPSE:
+        assert r["applied"] == [] and r["counters"]["withdrawn"] >= 1
+        assert rmse[True] == rmse[False]
+    else:
+        assert rmse[True] < 0.8 * rmse[False], rmse
