@@ -11,6 +11,8 @@ each scenario, used for every run of it). RMSE in rad/s.
   20 .. 30 with learning, without, and of the clean sensor (goal: with learning <= 1.10 x clean); and the
   convergence curve: the first revolution from which every later window is within 10 % of the clean
   sensor's same window; and the worst window of (with learning) / (without).
+- ``full_effects``: the same at 30 rad/s with everything the issue lists: + 3rd harmonic 1 %, tooth pitch
+  errors 2 % and eccentricity 0.003 rad (neither is learned online yet).
 - ``torsional``: clean sensor, 60 rad/s with a true 14 Hz oscillation of 3 rad/s: RMSE with learning over
   without (goal: changes by less than 2 %), and what was applied.
 - ``step``: the cold-start effects, then offset +0.05 V at t = 5 s, at 30 rad/s: revolutions after the step
@@ -46,6 +48,8 @@ from gateway.sim.ecu import sensors_for  # noqa: E402
 WHEEL = "FL"
 EFFECTS = {"sincos.offset_sin": 0.08, "sincos.gain_sin": 1.03, "sincos.quadrature": math.radians(2.0)}
 STEP = {"sincos.step_at": 5.0, "sincos.step_offset_sin": 0.05}
+#: the issue's whole list: what the ellipse cannot describe (3rd harmonic) and the tone wheel's teeth too
+FULL = {**EFFECTS, "sincos.harmonic3": 0.01, "encoder.pitch_error": 0.02, "encoder.eccentricity": 0.003}
 GOAL_REVS, GOAL_WITHIN, GOAL_TORSIONAL, GOAL_NEVER_WORSE = 20, 1.10, 0.02, 1.05
 
 
@@ -111,12 +115,13 @@ def converged_at(on, clean, start=0) -> int | None:
     return None
 
 
-def cold(speed: float, revs_total: int = 30) -> dict:
+def cold(speed: float, revs_total: int = 30, effects=None) -> dict:
     duration = max(2.0, (revs_total + 0.5) * 2 * math.pi / speed)
     sc = make_scenario("constant", duration, speed=speed)
     clean = run_case(sc, None, True)
     delay = fit_delay(sc, clean[0], clean[1], clean[5])
-    runs = {"clean": clean, "learning": run_case(sc, EFFECTS, True), "no_learning": run_case(sc, EFFECTS, False)}
+    effects = effects or EFFECTS
+    runs = {"clean": clean, "learning": run_case(sc, effects, True), "no_learning": run_case(sc, effects, False)}
     width = window_revs(speed)
     edges = rev_times(sc, np.arange(0, revs_total + 1, width))
     win = {k: window_rmse(*errors(sc, r, delay), edges) for k, r in runs.items()}
@@ -193,7 +198,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     speeds = (30.0, 100.0) if args.quick else (10.0, 30.0, 100.0)
-    res = {"cold": [cold(s) for s in speeds], "torsional": torsional(), "step": step(), "cpu": cpu()}
+    res = {"cold": [cold(s) for s in speeds], "full_effects": cold(30.0, effects=FULL), "torsional": torsional(),
+           "step": step(), "cpu": cpu()}
     for c in res["cold"]:
         print(f"cold start {c['speed']:5.0f} rad/s: RMSE rev 20-30 clean {c['rmse_clean']:.4f}, learning "
               f"{c['rmse_learning']:.4f} ({c['ratio_to_clean']:.3f} x clean), no learning {c['rmse_no_learning']:.4f};"
@@ -201,6 +207,11 @@ def main(argv=None) -> int:
               f"{c['worst_ratio_to_uncorrected']:.3f} x uncorrected; goal {'met' if c['goal_met'] else 'NOT met'}")
         print(f"    learned {', '.join(f'{k} {v:.4g}' for k, v in c['learned']['learned'].items())}; "
               f"state {c['learned']['state']}, counters {c['learned']['counters']}")
+    c = res["full_effects"]
+    print(f"all the issue's effects (+ 3rd harmonic 1 %, teeth 2 % + eccentricity 0.003 rad), 30 rad/s: RMSE rev "
+          f"20-30 clean {c['rmse_clean']:.4f}, learning {c['rmse_learning']:.4f} ({c['ratio_to_clean']:.3f} x clean), "
+          f"no learning {c['rmse_no_learning']:.4f}; applied {c['learned']['applied'] or 'nothing'}, withdrawn "
+          f"{c['learned']['counters']['withdrawn']}; goal {'met' if c['goal_met'] else 'NOT met (the harmonic is not learned)'}")
     t = res["torsional"]
     print(f"torsional 14 Hz, clean sensor: RMSE no learning {t['rmse_no_learning']:.4f}, learning "
           f"{t['rmse_learning']:.4f} ({100 * t['change']:+.2f} %), applied {t['learned']['applied'] or 'nothing'};"
