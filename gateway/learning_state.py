@@ -202,7 +202,7 @@ class LearningStore:
             k = int(li[L.LI_CNT + L.C_WITHDRAWN])
             if k > self._withdrawn[pos]:
                 log.warning("%s learned Sin-Cos correction withdrawn (worse than none against the %s); %d so far",
-                            pos, "tone wheel" if self.engine.specs[pos].has_encoder else "radius", k)
+                            pos, "tone wheel" if self.engine.specs[pos].has_encoder else "speed's smoothness", k)
                 n += k - self._withdrawn[pos]
                 self._withdrawn[pos] = k
         return n

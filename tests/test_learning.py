@@ -201,3 +201,11 @@ def test_one_sensor_wheels(sensors, tmp_path):
     core.on_frames(frames_for(cfg, duration=1.0, effects=EFFECTS if sensors == "sincos" else {}))
     store.save()
     assert store.positions == (["FL"] if sensors == "sincos" else [])
+
+
+def test_withdrawals_are_logged_once_each(tmp_path, caplog):
+    _, core, store = engine(tmp=tmp_path)
+    lf, li = wheel_arrays(core, "FL")
+    li[L.LI_CNT + L.C_WITHDRAWN] = 2
+    assert store.log_withdrawals() == 2 and store.log_withdrawals() == 0
+    assert caplog.text.count("FL learned Sin-Cos correction withdrawn") == 1
