@@ -6,6 +6,8 @@ For each case: the effects named, their parameters against the truth, the error 
 held-out time, the two sensors' shared residual, the relative delay, and (for the Sin-Cos cases) the speed
 RMSE against the simulator's truth of `replay` with and without the calibration the analysis wrote, over
 the same outputs (those where both sent a usable speed, Quality 0 or 1), and the number of valid outputs.
+Both replays run without the online calibration (`replay --no-learning`), so that the figure is what the
+offline calibration alone does (the online one learns the Sin-Cos ellipse effects by itself: benchmarks/learning.py).
 Exit code 1 when a calibration makes that error worse in any case.
 """
 from __future__ import annotations
@@ -112,7 +114,7 @@ def main(argv=None):
                 r, runs = {}, []
                 for label, c in (("without", None), ("with", cal)):
                     o = tmp / f"{name}_{label}.log"
-                    replay_log(log, o, cfg, calibration=c)
+                    replay_log(log, o, cfg, calibration=c, learning=False)
                     runs.append(truth_error(o, sc, db))
                     codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(o))
                              if m.arbitration_id == diag.frame_id]

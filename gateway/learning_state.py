@@ -50,6 +50,11 @@ def wheel_arrays(engine, pos: str):
     return engine.wf[w, W.WF_LEARN:W.WF_LEARN + L.LF_SIZE], engine.wi[w, W.WI_LEARN:W.WI_LEARN + L.LI_SIZE]
 
 
+def _finite(x: float):
+    """None for a value not learned yet (NaN): the report goes into JSON (``--stats``), which has no NaN."""
+    return x if math.isfinite(x) else None
+
+
 def wheel_report(engine, pos: str) -> dict:
     """State, learned parameters (V, %, deg) with their sigmas, the candidate correction's parameters and those
     applied (the candidate once the verdict has proven it), and the counters of one wheel."""
@@ -61,8 +66,8 @@ def wheel_report(engine, pos: str) -> dict:
     return {
         "enabled": bool(li[L.LI_ENABLED]), "state": L.STATE_NAMES[int(li[L.LI_STATE])],
         "revolutions": int(li[L.LI_REVS]),
-        "learned": {n: p[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
-        "sigma": {n: s[j] * unit[j] for j, n in enumerate(L.PARAM_NAMES)},
+        "learned": {n: _finite(p[j] * unit[j]) for j, n in enumerate(L.PARAM_NAMES)},
+        "sigma": {n: _finite(s[j] * unit[j]) for j, n in enumerate(L.PARAM_NAMES)},
         "candidate": candidate, "applied": candidate if li[L.LI_PROVEN] else [],
         "counters": {n: int(li[L.LI_CNT + j]) for j, n in enumerate(L.COUNTER_NAMES)},
     }
@@ -82,7 +87,7 @@ class LearningStore:
         for pos in self.positions:
             lf, li = wheel_arrays(engine, pos)
             lf[L.LF_PERIODS] = float(engine.specs[pos].periods)
-            li[L.LI_ENABLED] = 1 if enabled else 0
+        engine.set_learning(enabled)
 
     def _fingerprint(self, pos: str) -> dict:
         """What the learned state is valid for: the wheel's configuration and its starting correction."""

@@ -36,10 +36,11 @@ def replay_frames(core: GatewayCore, frames, sink) -> None:
 
 
 def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *, chunk: int = CHUNK,
-               info: dict | None = None, allow_empty: bool = False) -> dict:
+               info: dict | None = None, allow_empty: bool = False, learning: bool = True) -> dict:
     """Replay ``input_log`` and write only the gateway's output frames to ``output_log``. Returns the counters.
 
-    ``chunk`` frames go to the engine per call (1: frame by frame, as a daemon woken per frame would);
+    ``learning``: the online Sin-Cos calibration, on as in the daemon (False: ``--no-learning``, the offline
+    calibration's effect alone). ``chunk`` frames go to the engine per call (1: frame by frame, as a daemon woken per frame would);
     ``info`` (a dict) receives the frame counts and the time of each stage. A log without one usable gateway
     input frame raises ``NoGatewayInput`` (and leaves no output) unless ``allow_empty``."""
     info = {} if info is None else info
@@ -49,6 +50,7 @@ def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *
     tab = read_table(input_log)
     t1 = time.perf_counter()
     core = GatewayCore(config, calibration=calibration)
+    core.set_learning(learning)
     t2 = time.perf_counter()
     parts = [core.process_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
     t3 = time.perf_counter()

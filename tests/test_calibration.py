@@ -143,9 +143,10 @@ def test_replay_with_calibration_reduces_the_speed_error(tmp_path, wheel, effect
     write_log(log, generate_frames(sc, sensors_for(cfg, effects), seed=7))
     analyze(log, tmp_path / "rep", wheel_specs=(wheel,), plots=False)
     cal_file = tmp_path / "rep" / "calibration.toml"
-    replay_log(log, tmp_path / "nominal.log", cfg)
+    # the offline calibration's own effect: both without the online one (which learns the Sin-Cos effects too)
+    replay_log(log, tmp_path / "nominal.log", cfg, learning=False)
     r = CliRunner().invoke(main, ["replay", str(log), "--out", str(tmp_path / "cal.log"), "--wheel", wheel,
-                                  "--calibration", str(cal_file)])
+                                  "--calibration", str(cal_file), "--no-learning"])
     assert r.exit_code == 0, r.output
     before, after = _truth_rms(tmp_path / "nominal.log", sc), _truth_rms(tmp_path / "cal.log", sc)
     assert after * 3 < before, (before, after)
@@ -177,8 +178,10 @@ def test_a_calibration_reaches_the_fused_output(tmp_path, effects, table):
     else:
         cal = calibration_from_dict({"wheels": {"FL": table}})
     tab = FrameTable.from_messages(frames)
-    plain = GatewayCore(cfg).on_table(tab)
-    fixed = GatewayCore(cfg, calibration=cal).on_table(tab)
+    plain, fixed = GatewayCore(cfg), GatewayCore(cfg, calibration=cal)
+    for core in (plain, fixed):        # the offline calibration alone (the online one would learn the offset too)
+        core.set_learning(False)
+    plain, fixed = plain.on_table(tab), fixed.on_table(tab)
     o0, o1 = decode_outputs(plain)["FL"], decode_outputs(fixed)["FL"]
     ok = np.isfinite(o0["speed"]) & np.isfinite(o1["speed"]) & (o0["t"] > 0.3)
     assert ok.sum() > 100

@@ -63,8 +63,15 @@ def test_ignored_reads_gitignore_as_git_does():
 
 
 def readme_command_lines() -> list[str]:
-    blocks = re.findall(r"^```(?:sh|bash|console)?\n(.*?)^```", (ROOT / "README.md").read_text(), re.M | re.S)
-    return [line.strip() for block in blocks for line in block.splitlines() if line.strip()]
+    """The lines of the README's shell blocks (fences without a language or sh/bash/console; a ```toml block's
+    closing fence must not open a shell block)."""
+    lines, lang = [], None
+    for line in (ROOT / "README.md").read_text().splitlines():
+        if line.startswith("```"):
+            lang = line[3:].strip() if lang is None else None
+        elif lang in ("", "sh", "bash", "console") and line.strip():
+            lines.append(line.strip())
+    return lines
 
 
 def test_readme_commands_work_as_root_and_as_user():

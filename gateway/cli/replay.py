@@ -23,10 +23,14 @@ from .common import (OutputFile, UserError, announce_wheels, config_option, dbc_
 @click.option("--chunk", type=click.IntRange(1), default=65536, show_default=True,
               help="Frames per call into the engine. Any value gives the same outputs (the engine's chunk "
                    "invariance); 1 feeds frame by frame, as a daemon woken per frame would.")
+@click.option("--no-learning", is_flag=True,
+              help="Without the online Sin-Cos calibration (on by default, as in the daemon): what the offline "
+                   "--calibration alone does.")
 @click.option("--allow-empty", is_flag=True,
               help="Write the outputs even when the log holds no usable gateway input frame (they are then all "
                    "'not available'); without it such a log is an error (exit 2).")
-def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, chunk, allow_empty):
+def command(input_log, output_log, dbc, wheels, config_file, calibration, stats, chunk, no_learning,
+            allow_empty):
     """Replay INPUT_LOG through the gateway and write its output frames, on the input's time base."""
     cfg = make_config(config_file, wheels, dbc=dbc, calibration=calibration)
     cal = load_calibration_file(cfg.calibration) if cfg.calibration else None
@@ -38,7 +42,7 @@ def command(input_log, output_log, dbc, wheels, config_file, calibration, stats,
     info: dict = {}
     try:
         counters = replay_log(input_log, output_log, cfg, calibration=cal, chunk=chunk, info=info,
-                              allow_empty=allow_empty)
+                              allow_empty=allow_empty, learning=not no_learning)
     except LogFormatError as exc:
         raise UserError(str(exc)) from None
     except (ValueError, OSError) as exc:

@@ -154,6 +154,14 @@ class Engine:
         self.kernel_drops = 0
         self.tx_dropped = 0
 
+    def set_learning(self, enabled: bool) -> None:
+        """Online Sin-Cos calibration on (the default) or off (``--no-learning``: the samples pass unchanged)."""
+        from . import learn as L
+        for w, pos in enumerate(WHEELS):
+            spec = self.specs.get(pos)
+            if spec is not None and spec.has_sincos:
+                self.wi[w, W.WI_LEARN + L.LI_ENABLED] = 1 if enabled else 0
+
     # ------------------------------------------------------------ start-up
     def warm_up(self) -> float:
         """Compile (first start after install) or load from numba's cache every compiled entry point, on a
@@ -427,4 +435,7 @@ class WheelView:
         wi = self._e.wi[self._w]
         d = {name: int(wi[W.WI_CNT + j]) for j, name in enumerate(W.COUNTER_NAMES)}
         d["faults_raised"] = {f.name: n for f, n in self._raised().items() if n}
+        if self.spec.has_sincos:
+            from ..learning_state import wheel_report
+            d["learning"] = wheel_report(self._e, self.position)
         return d
