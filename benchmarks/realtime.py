@@ -241,7 +241,7 @@ def rss(field="VmRSS") -> float:
 
 
 def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: str, result: str,
-                frames_fd: int | None = None) -> None:
+                frames_fd: int | None = None, learning: bool = True) -> None:
     import logging
 
     import can
@@ -252,6 +252,7 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
     logging.getLogger("gateway").setLevel(logging.ERROR)   # start-up STALE_INPUT before the ECUs send
     if target == "gateway":
         core = GatewayCore(GatewayConfig())
+        core.set_learning(learning)
     elif target == "floor":
         from naive_gateway import FloorGateway
         core = FloorGateway()
@@ -272,21 +273,15 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
         bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters)
     from gateway.daemon import Receiver
     receive_path = [Receiver(bus).path]
-    lat_t: list[float] = []     # arrival time stamps of the inputs behind each output
-    lat: list[float] = []
-    proc: list[float] = []
-    proc_cpu: list[float] = []
+    handed: list = []     # (instant handed to the bus, processing wall, batch CPU, arrival stamps behind the outputs)
     info = {"bridged": 0, "outputs_seen_by_bridge": 0}
 
     def on_outputs(msgs):
         now = time.time()
         pc = time.perf_counter() - metered.entry
         cpu = metered.last_cpu
-        stamps = msgs.ts.tolist() if hasattr(msgs, "ts") else [m.timestamp for m in msgs]   # arrays: no Message
-        lat_t.extend(stamps)
-        lat.extend(now - t for t in stamps)
-        proc.extend([pc] * len(stamps))
-        proc_cpu.extend([cpu] * len(stamps))
+        # the arrays as they are (no Message, no per-frame Python work in the measured loop): expanded at the end
+        handed.append((now, pc, cpu, msgs.ts if hasattr(msgs, "ts") else np.array([m.timestamp for m in msgs])))
 
     async def main():
         loop = asyncio.get_running_loop()
@@ -383,7 +378,10 @@ def daemon_main(fd: int, target: str, seconds: float, interface: str, channel: s
         bridge_bus.shutdown()
     b, e = snaps["begin"], snaps["end"]
     dt = e["time"] - b["time"]
-    lt, la, pr, pc = np.array(lat_t), np.array(lat), np.array(proc), np.array(proc_cpu)
+    lt = np.concatenate([h[3] for h in handed]) if handed else np.zeros(0)
+    la = np.concatenate([h[0] - h[3] for h in handed]) if handed else np.zeros(0)
+    pr = np.concatenate([np.full(len(h[3]), h[1]) for h in handed]) if handed else np.zeros(0)
+    pc = np.concatenate([np.full(len(h[3]), h[2]) for h in handed]) if handed else np.zeros(0)
     sel = (lt >= b["time"]) & (lt < e["time"])
     pct = lambda a, q: float(np.percentile(a, q) * 1e3) if len(a) else float("nan")
     counters = core.counters()
@@ -432,7 +430,8 @@ def _rusage() -> float:
 
 
 # ================================================================ orchestration
-def run_one(target: str, seconds: float, interface: str, channel: str, seed: int, tmp: Path) -> dict:
+def run_one(target: str, seconds: float, interface: str, channel: str, seed: int, tmp: Path,
+            learning: bool = True) -> dict:
     a, b = socket.socketpair()
     fds_d, fds_e, extra_d, extra_e = [a.fileno()], [b.fileno()], [], []
     pair = ()
@@ -447,7 +446,7 @@ def run_one(target: str, seconds: float, interface: str, channel: str, seed: int
     me = str(Path(__file__).resolve())
     d = subprocess.Popen([py, me, "--role", "daemon", "--fd", str(a.fileno()), "--target", target, "--seconds",
                           str(seconds), "--interface", interface, "--channel", channel, "--result", str(result),
-                          *extra_d], pass_fds=fds_d)
+                          *extra_d, *([] if learning else ["--no-learning"])], pass_fds=fds_d)
     e = subprocess.Popen([py, me, "--role", "ecu", "--fd", str(b.fileno()), "--seconds", str(seconds),
                           "--interface", interface, "--channel", channel, "--seed", str(seed), *extra_e],
                          pass_fds=fds_e)
@@ -483,7 +482,8 @@ def _row(r: dict) -> dict:
 
 
 def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None = None, seed: int = 1,
-        order=("gateway", "naive", "floor"), log=print, second_row: str | None = None) -> dict:
+        order=("gateway", "naive", "floor"), log=print, second_row: str | None = None,
+        learning: bool = True) -> dict:
     """Every daemon of ``order`` on ``interface`` (the top-level figures, "baseline" = naive, "floor"), then
     - with ``second_row`` (another interface) - the gateway and the floor again on that one ("second_row")."""
     import tempfile
@@ -502,7 +502,7 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
         res = {}
         for target in targets:
             log(f"{target} on {iface}: {seconds:g} s of traffic after {WARMUP:g} s warm-up ...")
-            res[target] = r = run_one(target, seconds, iface, chan(iface, target), seed, Path(tmp))
+            res[target] = r = run_one(target, seconds, iface, chan(iface, target), seed, Path(tmp), learning)
             log(f"  cpu {100 * r['cpu_fraction']:.1f} % of a core (engine {100 * r['cpu_fraction_core']:.1f} %, "
                 f"{r['engine_us_per_frame']:.1f} us per frame median), latency p50 {r['latency_p50_ms']:.3f} "
                 f"p99 {r['latency_p99_ms']:.3f} max {r['latency_max_ms']:.2f} ms, processing p99 "
@@ -543,6 +543,7 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
         "zero_frames_lost": g["frames_lost"] == 0,
     }
     out["settings"] = {"seconds": seconds, "warmup_s": WARMUP, "interface": interface, "second_row": second_row,
+                       "online_learning": learning,
                        "scenario": "drive",
                        "config": "GatewayConfig() defaults: 4 wheels, sincos+encoder, all outputs at default rates",
                        "note": "see the module docstring for what is counted"}
@@ -562,6 +563,8 @@ def main(argv=None) -> None:
                     help="the gateway and the floor again on this interface (default: python-can's virtual bus)")
     ap.add_argument("--targets", default="gateway,naive,floor",
                     help="daemons to measure, in order (default gateway,naive,floor; the goals need all three)")
+    ap.add_argument("--no-learning", action="store_true",
+                    help="the gateway without its online Sin-Cos calibration (on by default, as in the daemon)")
     ap.add_argument("--channel")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--role", choices=("main", "ecu", "daemon"), default="main", help=argparse.SUPPRESS)
@@ -574,11 +577,13 @@ def main(argv=None) -> None:
     if a.role == "ecu":
         return ecu_main(a.fd, seconds, a.interface, a.channel, a.seed, a.frames_fd)
     if a.role == "daemon":
-        return daemon_main(a.fd, a.target, seconds, a.interface, a.channel, a.result, a.frames_fd)
+        return daemon_main(a.fd, a.target, seconds, a.interface, a.channel, a.result, a.frames_fd,
+                           learning=not a.no_learning)
     if not a.json:
         ap.error("--json PATH is required")
     second = None if a.second_row in ("none", a.interface) else a.second_row
-    out = run(seconds, a.interface, a.channel, a.seed, order=tuple(a.targets.split(",")), second_row=second)
+    out = run(seconds, a.interface, a.channel, a.seed, order=tuple(a.targets.split(",")), second_row=second,
+              learning=not a.no_learning)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(out, indent=2))
     print(f"-> {a.json}")

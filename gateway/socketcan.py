@@ -26,6 +26,7 @@ import time
 import can
 import numpy as np
 
+from .engine import decode as D
 from .offline.frames import FrameTable
 
 log = logging.getLogger("gateway.socketcan")
@@ -144,14 +145,11 @@ def watch(bus) -> InterfaceWatch | None:
 
 
 # ---------------------------------------------------------------- batched receive: the kernel's can_frame structs
-CAN_MTU, CANFD_MTU = 16, 72
+CAN_MTU, CANFD_MTU = D.CAN_MTU, D.CANFD_MTU
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-CANFD_BRS, CANFD_ESI = 0x01, 0x02
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@ll")                                # struct timespec, as python-can reads it
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
-_FD_LENGTHS = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 12, 12, 12, 16, 16, 16, 16, 20, 20, 20, 20, 24, 24, 24, 24]
-                       + [32] * 8 + [48] * 16 + [64] * 16, np.int64)   # payload length -> next valid CAN FD length
 DRAIN_LIMIT = 1024      # frames per drain at most: a backlog (3 s at full load) is worked off in bounded batches
 
 
@@ -162,56 +160,6 @@ class ReceiveError(Exception):
         super().__init__(str(error))
         self.error = error
         self.table = table
-
-
-def frames_from_records(rec: np.ndarray, size: np.ndarray, stamp: np.ndarray | None, msg_flags: np.ndarray,
-                        channel):
-    """Received records as a FrameTable, attribute for attribute what python-can's ``capture_message`` makes of
-    each (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept for classic
-    frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp).
-
-    ``rec``: (n, CANFD_MTU) bytes as the kernel wrote them (``struct can_frame`` or ``canfd_frame``), ``size``
-    the bytes of each record (16 classic, 72 FD), ``stamp`` (n, 2) int64 seconds and nanoseconds, or None
-    where the kernel gave none (then the read instant), ``msg_flags`` per record."""
-    n = len(size)
-    if n == 0:
-        return _EMPTY
-    no = np.zeros(n, bool)
-    can_id = np.ascontiguousarray(rec[:, :4]).view("=u4")[:, 0].astype(np.int64)
-    ln, fl, len8 = (rec[:, k].astype(np.int64) for k in (4, 5, 7))
-    is_fd = size == CANFD_MTU
-    if not is_fd.any():          # the usual drain: classic frames only, 8 data bytes wide
-        is_fd = brs = esi = no
-        data = rec[:, 8:16].copy()
-        if (ln | len8).max() > 8:     # odd lengths (len > 8, or len8_dlc in use): the general rule
-            ln = _FD_LENGTHS[np.minimum(ln, 64)]
-            dlc = np.where((ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
-            dlen = np.minimum(ln, 8)
-        else:                         # DLC 0-8, the data as it is
-            dlc = dlen = ln
-    else:                        # CAN FD frames among them (a bus opened with fd=True)
-        data = rec[:, 8:CANFD_MTU].copy()
-        ln = _FD_LENGTHS[np.minimum(ln, 64)]
-        dlc = np.where(~is_fd & (ln == 8) & (len8 > 8) & (len8 <= 15), len8, ln)
-        dlen = np.minimum(ln, np.where(is_fd, 64, np.maximum(size - 8, 0)))   # the bytes the record really holds
-        fl = np.where(is_fd, fl, 0)
-        brs, esi = (fl & CANFD_BRS) != 0, (fl & CANFD_ESI) != 0
-    if dlen.min() < data.shape[1]:
-        data[np.arange(data.shape[1])[None, :] >= dlen[:, None]] = 0   # zero padded beyond the payload
-    if stamp is not None:
-        ts = stamp[:, 0].astype(np.float64) + stamp[:, 1].astype(np.float64) * 1e-9   # python-can's own sum
-    else:     # no kernel stamp (SO_TIMESTAMPNS off): the read instant, as a last resort
-        ts = np.full(n, time.time())
-    is_rx = (msg_flags & _MSG_DONTROUTE) == 0
-    if can_id.max() < CAN_ERR_FLAG:   # no EFF/RTR/ERR flag on any frame
-        ext = rtr = err = no
-        arb_id = can_id & 0x7FF
-    else:
-        ext, rtr, err = (can_id & CAN_EFF_FLAG) != 0, (can_id & CAN_RTR_FLAG) != 0, (can_id & CAN_ERR_FLAG) != 0
-        arb_id = np.where(ext, can_id & 0x1FFFFFFF, can_id & 0x7FF)
-    return FrameTable(ts=ts, arb_id=arb_id, is_ext=ext, is_remote=rtr, is_error=err, is_fd=is_fd, brs=brs,
-                      esi=esi, is_rx=is_rx, dlc=dlc, dlen=dlen, data=data, chan=np.zeros(n, np.int32),
-                      channels=[channel])
 
 
 _EMPTY = FrameTable.empty()     # a drain that found nothing (read-only: nobody writes into an input table)
@@ -234,6 +182,7 @@ class _Mmsghdr(ctypes.Structure):
 _CMSG_HDR = struct.Struct("@Lii")        # struct cmsghdr: cmsg_len, cmsg_level, cmsg_type
 SCM_TIMESTAMPNS = SO_TIMESTAMPNS
 _SOL_SOCKET, _MSG_DONTROUTE, _MSG_DONTWAIT = int(socket.SOL_SOCKET), int(socket.MSG_DONTROUTE), int(socket.MSG_DONTWAIT)
+_STAMP_LEN = socket.CMSG_LEN(_TIMESPEC.size)     # ancillary data that holds a whole timespec
 
 
 def _recvmmsg():
@@ -254,26 +203,18 @@ class FrameReader:
     on it).
 
     On Linux one ``recvmmsg(2)`` call (through ctypes; Python has no binding) reads up to ``limit`` records
-    into buffers allocated once, so a drain costs one system call and a few array operations whatever the
-    frame count; elsewhere, or for a socket-like object without a file descriptor of its own (tests), Python's
-    ``recvmsg`` once per frame fills the same buffers. Both feed the one conversion, ``frames_from_records``."""
+    and their ancillary data into buffers allocated once; elsewhere, or for a socket-like object without a
+    file descriptor of its own (tests), Python's ``recvmsg`` once per frame fills the same buffers. Either
+    way one compiled kernel (``engine.decode.dissect_records``) makes the table's columns, exactly as
+    python-can's ``capture_message`` makes each message."""
 
     def __init__(self, sock, channel=None, limit: int = DRAIN_LIMIT, batched: bool = True):
         self.sock = sock
         self.channel = channel or None
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)   # python-can sets it too; the stand-in needs it
-        self.limit = limit
-        self.rec = np.zeros((limit, CANFD_MTU), np.uint8)
-        self.size = np.zeros(limit, np.int64)
-        self.stamp = np.zeros((limit, 2), np.int64)
-        self.flags = np.zeros(limit, np.int64)
-        self.has_stamp = np.zeros(limit, bool)
-        self._mm = _recvmmsg() if batched and isinstance(sock, socket.socket) else None
-        if self._mm is not None:
-            self._setup_batch()
-
-    def _setup_batch(self) -> None:
-        n = self.limit
+        self.limit = n = limit
+        self.rec = np.zeros((n, CANFD_MTU), np.uint8)
+        self._can_id = self.rec.view(np.uint32)[:, 0]
         self._ctl = np.zeros((n, _ANCILLARY), np.uint8)
         self._iov = (_Iovec * n)()
         self._hdr = (_Mmsghdr * n)()
@@ -285,23 +226,25 @@ class FrameReader:
             h.msg_iov = ctypes.addressof(self._iov[i])
             h.msg_iovlen = 1
             h.msg_control = ctl + i * _ANCILLARY
-        # the fields the kernel rewrites per call, as arrays over the header array (reset with one assignment)
-        hdrs = np.ctypeslib.as_array(ctypes.cast(self._hdr, ctypes.POINTER(ctypes.c_uint8)),
-                                     (n * ctypes.sizeof(_Mmsghdr),)).reshape(n, ctypes.sizeof(_Mmsghdr))
-        off = _Mmsghdr.msg_hdr.offset
+        # the fields the kernel writes per record, as arrays over the header and ancillary buffers
+        size = ctypes.sizeof(_Mmsghdr)
+        hdrs = np.ctypeslib.as_array(ctypes.cast(self._hdr, ctypes.POINTER(ctypes.c_uint8)), (n * size,))
+        hdrs = hdrs.reshape(n, size)
 
-        def field(name, ctype, dtype, o=None):
-            o = (off + getattr(_Msghdr, name).offset) if o is None else o
-            return hdrs[:, o:o + ctypes.sizeof(ctype)].view(dtype)[:, 0]
-        self._controllen = field("msg_controllen", ctypes.c_size_t, np.uintp)
-        self._msgflags = field("msg_flags", ctypes.c_int, np.intc)
-        self._msglen = field(None, ctypes.c_uint, np.uintc, _Mmsghdr.msg_len.offset)
+        def field(offset, ctype, dtype):
+            return hdrs[:, offset:offset + ctypes.sizeof(ctype)].view(dtype)[:, 0]
+        msg = _Mmsghdr.msg_hdr.offset
+        self._controllen = field(msg + _Msghdr.msg_controllen.offset, ctypes.c_size_t, np.uintp)
+        self._msgflags = field(msg + _Msghdr.msg_flags.offset, ctypes.c_int, np.intc)
+        self._msglen = field(_Mmsghdr.msg_len.offset, ctypes.c_uint, np.uintc)
         cm = _CMSG_HDR.size
         self._cm_level = self._ctl[:, 8:12].view(np.intc)[:, 0]
         self._cm_type = self._ctl[:, 12:16].view(np.intc)[:, 0]
         self._cm_ts = self._ctl[:, cm:cm + 16].view(np.int64)
         self._controllen[:] = _ANCILLARY
         self._hdr_ptr = ctypes.addressof(self._hdr)
+        self._mm = _recvmmsg() if batched and isinstance(sock, socket.socket) else None
+        self._dissect(0, *self._columns(0))     # load (or compile) the kernel now, not on the first drain
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -310,8 +253,21 @@ class FrameReader:
         """(FrameTable of the frames read, whether the queue was emptied). Raises ReceiveError carrying the
         frames read before a failed receive (ENETDOWN: link down; ENODEV: interface gone, ...)."""
         limit = min(limit or self.limit, self.limit)
-        if self._mm is not None:
-            return self._drain_batch(limit)
+        if self._mm is None:
+            return self._drain_each(limit)
+        k = self._mm(self.sock.fileno(), self._hdr_ptr, limit, _MSG_DONTWAIT, None)
+        if k < 0:
+            err = ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return _EMPTY, True
+            raise ReceiveError(OSError(err, os.strerror(err)), _EMPTY)
+        table, closed = self._table(k)
+        self._controllen[:k] = _ANCILLARY        # the kernel wrote the lengths it used: room again for the next
+        if closed:
+            raise ReceiveError(OSError(errno.ENODEV, "the peer of the frame socket closed"), table)
+        return table, k < limit
+
+    def _drain_each(self, limit: int):
         recv = self.sock.recvmsg
         k = 0
         try:
@@ -320,50 +276,47 @@ class FrameReader:
                 if not cf:          # the stand-in's peer closed: as an interface gone, nothing more will come
                     raise OSError(errno.ENODEV, "the peer of the frame socket closed")
                 self.rec[k, :len(cf)] = np.frombuffer(cf, np.uint8)
-                self.size[k] = len(cf)
-                self.flags[k] = fl
-                stamped = bool(anc) and anc[0][0] == socket.SOL_SOCKET and anc[0][1] == SCM_TIMESTAMPNS
-                if stamped:
-                    self.stamp[k] = _TIMESPEC.unpack_from(anc[0][2])
-                self.has_stamp[k] = stamped
+                self._msglen[k] = len(cf)
+                self._msgflags[k] = fl
+                self._controllen[k] = 0
+                if anc:
+                    level, kind, body = anc[0]
+                    self._cm_level[k], self._cm_type[k] = level, kind
+                    self._cm_ts[k] = _TIMESPEC.unpack_from(body) if len(body) >= _TIMESPEC.size else (0, 0)
+                    self._controllen[k] = socket.CMSG_LEN(len(body))
                 k += 1
         except BlockingIOError:
-            return self._table(k), True
+            return self._table(k)[0], True
         except OSError as exc:
-            raise ReceiveError(exc, self._table(k)) from exc
-        return self._table(k), False
+            raise ReceiveError(exc, self._table(k)[0]) from exc
+        return self._table(k)[0], False
 
-    def _drain_batch(self, limit: int):
-        k = self._mm(self.sock.fileno(), self._hdr_ptr, limit, _MSG_DONTWAIT, None)
-        if k < 0:
-            err = ctypes.get_errno()
-            if err in (errno.EAGAIN, errno.EWOULDBLOCK):
-                return _EMPTY, True
-            raise ReceiveError(OSError(err, os.strerror(err)), _EMPTY)
-        size = self._msglen[:k].astype(np.int64)
-        closed = np.flatnonzero(size == 0)       # a zero-length record: the stand-in's peer closed
-        n = int(closed[0]) if len(closed) else k
-        self.size[:n] = size[:n]
-        self.flags[:n] = self._msgflags[:n]
-        self.has_stamp[:n] = ((self._controllen[:n] >= _ANCILLARY) & (self._cm_level[:n] == _SOL_SOCKET)
-                              & (self._cm_type[:n] == SCM_TIMESTAMPNS))
-        self.stamp[:n] = self._cm_ts[:n]
-        self._controllen[:k] = _ANCILLARY        # the kernel wrote the lengths it used: room again for the next
-        table = self._table(n)
-        if len(closed):
-            raise ReceiveError(OSError(errno.ENODEV, "the peer of the frame socket closed"), table)
-        return table, k < limit
+    @staticmethod
+    def _columns(k: int):
+        return (np.empty(k), np.empty((3, k), np.int64), np.empty((7, k), np.bool_), np.empty((k, 8), np.uint8),
+                np.empty((k, 64), np.uint8))
+
+    def _dissect(self, k: int, ts, ints, bools, data8, data64):
+        return D.dissect_records(self.rec, self._can_id, self._msglen, self._msgflags, self._controllen,
+                                 self._cm_level, self._cm_type, self._cm_ts, _STAMP_LEN, _SOL_SOCKET,
+                                 SCM_TIMESTAMPNS, _MSG_DONTROUTE, k, ts, ints, bools, data8, data64)
 
     def _table(self, k: int):
+        """(FrameTable of the first ``k`` records, whether a zero-length record - the peer closed - ended it)."""
         if k == 0:
-            return _EMPTY
-        stamp = self.stamp[:k] if self.has_stamp[:k].all() else None
-        if stamp is None and self.has_stamp[:k].any():      # some stamped, some not: the stamped ones keep theirs
-            t = frames_from_records(self.rec[:k], self.size[:k], None, self.flags[:k], self.channel)
-            good = self.has_stamp[:k]
-            t.ts[good] = self.stamp[:k][good, 0] + self.stamp[:k][good, 1] * 1e-9
-            return t
-        return frames_from_records(self.rec[:k], self.size[:k], stamp, self.flags[:k], self.channel)
+            return _EMPTY, False
+        ts, ints, bools, data8, data64 = cols = self._columns(k)
+        m, any_fd = self._dissect(k, *cols)
+        if m == 0:
+            return _EMPTY, True
+        if m < k:
+            ts, ints, bools, data8, data64 = ts[:m], ints[:, :m], bools[:, :m], data8[:m], data64[:m]
+        if np.isnan(ts).any():    # no kernel stamp (SO_TIMESTAMPNS off): the read instant, as a last resort
+            ts[np.isnan(ts)] = time.time()
+        return FrameTable(ts=ts, arb_id=ints[0], is_ext=bools[0], is_remote=bools[1], is_error=bools[2],
+                          is_fd=bools[3], brs=bools[4], esi=bools[5], is_rx=bools[6], dlc=ints[1], dlen=ints[2],
+                          data=data64 if any_fd else data8, chan=np.zeros(m, np.int32),
+                          channels=[self.channel]), m < k
 
 
 class FrameWriter:

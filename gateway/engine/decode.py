@@ -499,3 +499,62 @@ def record_to_frame(kind: int, rec, t: float, wheels: tuple):
                             float(rec[REC_FRAME_TIME]), int(rec[REC_ENC_GAP]), bool(rec[REC_ENC_RESYNC]))
     speed = float(rec[REC_REF_SPEED])
     return RefSpeedFrame(t, None if speed != speed else speed, int(rec[REC_REF_COUNTER]))
+
+
+# ================================================================ the kernel's can_frame records, as the socket gave them
+CAN_MTU, CANFD_MTU = 16, 72
+_CAN_EFF, _CAN_RTR, _CAN_ERR = 0x80000000, 0x40000000, 0x20000000
+_FD_LENGTH = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 12, 12, 12, 16, 16, 16, 16, 20, 20, 20, 20, 24, 24, 24, 24]
+                      + [32] * 8 + [48] * 16 + [64] * 16, np.int64)   # payload length -> next valid CAN FD length
+
+
+@njit
+def dissect_records(rec, can_id, size, msg_flags, ctl_len, ctl_level, ctl_type, ctl_ts, stamp_len, sol_socket,
+                    scm_timestampns, dontroute, n, ts, ints, bools, data8, data64):
+    """Received ``struct can_frame`` / ``canfd_frame`` records as the columns python-can's ``capture_message``
+    would make of them (``dissect_can_frame``: payload length rounded up to a CAN FD length, ``len8_dlc`` kept
+    for classic frames, FD flags only on FD frames; ``is_rx`` from MSG_DONTROUTE; the SO_TIMESTAMPNS stamp of
+    each record's ancillary data, NaN where it has none).
+
+    In: ``rec`` (N, 72) bytes as the kernel wrote them, ``can_id`` their first word, ``size`` the bytes of each
+    record, ``msg_flags``, the ancillary data's length, level, type and timespec (sec, nsec) per record. Out,
+    for the first ``n``: ``ts``; ``ints`` rows arbitration id, DLC, payload length; ``bools`` rows extended,
+    remote, error, FD, BRS, ESI, rx; payloads in ``data8`` and, when any record is FD, ``data64`` (zero padded
+    beyond the payload). Returns (records converted: up to the first empty one, a closed peer; any FD)."""
+    any_fd = False
+    m = n
+    for k in range(n):
+        if size[k] == 0:
+            m = k
+            break
+        if size[k] == CANFD_MTU:
+            any_fd = True
+    for k in range(m):
+        cid = np.int64(can_id[k])
+        fd = size[k] == CANFD_MTU
+        ln = _FD_LENGTH[min(np.int64(rec[k, 4]), 64)]
+        len8 = np.int64(rec[k, 7])
+        d = len8 if (not fd and ln == 8 and 8 < len8 <= 15) else ln
+        hold = 64 if fd else max(min(np.int64(size[k]) - 8, 8), 0)      # the bytes the record really holds
+        nb = min(ln, hold)
+        ext = (cid & _CAN_EFF) != 0
+        ints[0, k] = cid & 0x1FFFFFFF if ext else cid & 0x7FF
+        ints[1, k] = d
+        ints[2, k] = nb
+        bools[0, k] = ext
+        bools[1, k] = (cid & _CAN_RTR) != 0
+        bools[2, k] = (cid & _CAN_ERR) != 0
+        bools[3, k] = fd
+        bools[4, k] = fd and (rec[k, 5] & 0x01) != 0
+        bools[5, k] = fd and (rec[k, 5] & 0x02) != 0
+        bools[6, k] = (msg_flags[k] & dontroute) == 0
+        if ctl_len[k] >= stamp_len and ctl_level[k] == sol_socket and ctl_type[k] == scm_timestampns:
+            ts[k] = np.float64(ctl_ts[k, 0]) + np.float64(ctl_ts[k, 1]) * 1e-9   # python-can's own sum
+        else:
+            ts[k] = np.nan
+        for j in range(8):
+            data8[k, j] = rec[k, 8 + j] if j < nb else 0
+        if any_fd:
+            for j in range(64):
+                data64[k, j] = rec[k, 8 + j] if j < nb else 0
+    return m, any_fd
