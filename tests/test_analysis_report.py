@@ -178,15 +178,17 @@ def test_the_identified_lag_stops_false_disagreement_faults_in_replay(tmp_path):
     db = load_dbc()
     diag = db.get_message_by_name("WHEEL_DIAG_FL")
 
-    def disagreement_frames(calibration):
+    def disagreement(calibration):
+        """(times SENSOR_DISAGREEMENT was raised, WHEEL_DIAG frames that carry it: sampled at 10 Hz)"""
         out = tmp_path / f"out_{calibration is not None}.log"
-        replay_log(p, out, GatewayConfig(wheels={"FL": WheelSpec("FL")}), calibration=calibration)
+        counters = replay_log(p, out, GatewayConfig(wheels={"FL": WheelSpec("FL")}), calibration=calibration)
         codes = [diag.decode(m.data, decode_choices=False)["FaultCode"] for m in can.LogReader(str(out))
                  if m.arbitration_id == diag.frame_id]
         assert len(codes) > 30
-        return sum(c == 9 for c in codes)
-    assert disagreement_frames(None) >= 5          # the false alarm the lag causes
-    assert disagreement_frames(cal) == 0
+        return counters["wheels"]["FL"]["faults_raised"].get("SENSOR_DISAGREEMENT", 0), sum(c == 9 for c in codes)
+    raised, frames = disagreement(None)
+    assert raised >= 1 and frames >= 2, (raised, frames)       # the false alarm the lag causes
+    assert disagreement(cal) == (0, 0)
 
 
 @pytest.mark.parametrize("effects,expected", [
