@@ -172,54 +172,31 @@ class Metered:
         self.last_cpu = 0.0
         self.calls = 0
         self.per_frame: list[tuple[float, float, int]] = []   # (wall time, CPU s, frames) of each batch
-        if hasattr(core, "on_table"):        # the engine's array entry points, when it has them
-            self.on_table = self._on_table
-        if hasattr(core, "outputs_of_table"):
-            self.outputs_of_table = self._outputs_of_table
-            self.outputs_of_time = self._outputs_of_time
+        # the engine's array entry points, when it has them (frames in: counted as a batch)
+        for name in ("on_table", "outputs_of_table"):
+            if hasattr(core, name):
+                setattr(self, name, self._metered(name, batch=True))
+        if hasattr(core, "outputs_of_time"):
+            self.outputs_of_time = self._metered("outputs_of_time", batch=False)
+        self.on_frames = self._metered("on_frames", batch=True)
+        self.on_time = self._metered("on_time", batch=False)
 
-    def on_frames(self, msgs):
-        self.entry = time.perf_counter()
-        c0 = time.thread_time()
-        out = self._core.on_frames(msgs)
-        self._count(time.thread_time() - c0, len(msgs))
-        return out
+    def _metered(self, name, batch):
+        """The core's ``name``, with its entry time and CPU time recorded (``batch``: its argument is frames)."""
+        call = getattr(self._core, name)
 
-    def _on_table(self, table):
-        self.entry = time.perf_counter()
-        c0 = time.thread_time()
-        out = self._core.on_table(table)
-        self._count(time.thread_time() - c0, len(table))
-        return out
-
-    def _outputs_of_table(self, table):
-        self.entry = time.perf_counter()
-        c0 = time.thread_time()
-        out = self._core.outputs_of_table(table)
-        self._count(time.thread_time() - c0, len(table))
-        return out
-
-    def _outputs_of_time(self, now):
-        self.entry = time.perf_counter()
-        c0 = time.thread_time()
-        out = self._core.outputs_of_time(now)
-        self.last_cpu = time.thread_time() - c0
-        self.cpu += self.last_cpu
-        return out
-
-    def _count(self, cpu, n):
-        self.last_cpu = cpu
-        self.cpu += cpu
-        self.calls += 1
-        self.per_frame.append((time.time(), cpu, n))
-
-    def on_time(self, now):
-        self.entry = time.perf_counter()
-        c0 = time.thread_time()
-        out = self._core.on_time(now)
-        self.last_cpu = time.thread_time() - c0
-        self.cpu += self.last_cpu
-        return out
+        def metered(arg):
+            self.entry = time.perf_counter()
+            c0 = time.thread_time()
+            out = call(arg)
+            cpu = time.thread_time() - c0
+            self.last_cpu = cpu
+            self.cpu += cpu
+            if batch:
+                self.calls += 1
+                self.per_frame.append((time.time(), cpu, len(arg)))
+            return out
+        return metered
 
     def __getattr__(self, name):
         return getattr(self._core, name)

@@ -109,7 +109,7 @@ class Sender:
             taken, errors = self.writer.write(outs)
             self.sent += len(outs) - len(errors)
             if not errors:
-                self._streak = 0 if len(outs) else self._streak
+                self._streak = 0
             else:                                  # in order: a frame that went out ends a streak of refusals
                 refused = iter(errors)
                 for ok in taken.tolist():
