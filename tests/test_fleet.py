@@ -203,13 +203,14 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     run = subprocess.Popen(CLI + ["fleet", "analyze", pattern, "--out", str(out), "--scheduler", cluster],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 600
-    while time.monotonic() < deadline and len(list(out.glob("results/*/*.json"))) < 2 and run.poll() is None:
-        time.sleep(0.02)
+    # interrupt on the first result: the workers finish logs in bursts, so waiting for more races the end
+    while time.monotonic() < deadline and not list(out.glob("results/*/*.json")) and run.poll() is None:
+        time.sleep(0.01)
     run.send_signal(signal.SIGINT)
     _, err = run.communicate(timeout=900)
     first = {p: p.stat().st_mtime_ns for p in out.glob("results/*/*.json")}
     assert run.returncode == 130, err[-2000:]
-    assert 2 <= len(first) < n, "the run was not interrupted mid-way"
+    assert 1 <= len(first) < n, "the run was not interrupted mid-way"
     assert "interrupted" in err and "run interrupted" in (out / "fleet.md").read_text()
     assert not list(out.glob("results/*/.tmp-*"))           # nothing half-written
 

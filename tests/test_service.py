@@ -90,9 +90,12 @@ def test_sd_notify_ready_watchdog_stopping_and_record_after_sigterm(tmp_path):
 def test_record_is_complete_and_readable_after_sigint_and_kill(tmp_path, sig):
     proc, _ = start(tmp_path, notify=False)
     try:
-        deadline = time.time() + 20
-        while time.time() < deadline and sum(len(f.read_bytes()) for f in (tmp_path / "rec").glob("*.log")) < 300_000:
-            time.sleep(0.2)   # wait until the daemon is well into the scenario (start-up is slow under load)
+        # wait until the daemon is well into the scenario: start-up compiles the engine when its cache is
+        # cold (a fresh install, or an edited kernel source), which takes minutes under load
+        deadline = time.time() + 300
+        while (time.time() < deadline and proc.poll() is None
+               and sum(len(f.read_bytes()) for f in (tmp_path / "rec").glob("*.log")) < 300_000):
+            time.sleep(0.2)
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=10)
     finally:
