@@ -155,11 +155,12 @@ class Engine:
         self.tx_dropped = 0
 
     def set_learning(self, enabled: bool) -> None:
-        """Online Sin-Cos calibration on (the default) or off (``--no-learning``: the samples pass unchanged)."""
+        """Online calibration on (the default) or off (``--no-learning``: the samples and edge times pass
+        unchanged); the tone wheel's (learn_pitch) follows the same switch, so every configured wheel has it."""
         from . import learn as L
         for w, pos in enumerate(WHEELS):
             spec = self.specs.get(pos)
-            if spec is not None and spec.has_sincos:
+            if spec is not None:
                 self.wi[w, W.WI_LEARN + L.LI_ENABLED] = 1 if enabled else 0
 
     # ------------------------------------------------------------ start-up
@@ -438,4 +439,7 @@ class WheelView:
         if self.spec.has_sincos:
             from ..learning_state import wheel_report
             d["learning"] = wheel_report(self._e, self.position)
+        if self.spec.has_encoder:   # the tone wheel's online tooth table (gateway.engine.learn_pitch)
+            from .learn_pitch import pitch_report
+            d["tone_wheel_learning"] = pitch_report(self._e, self.position)
         return d

@@ -29,7 +29,8 @@ from ..estimators.kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_S
 from ..faults import (DISAGREE_ABS, DISAGREE_MAX_LAG, DISAGREE_REL, DISAGREE_TIME, HOLD_S, LOS_RADIUS,
                       MAX_PLAUSIBLE_ACCEL, MAX_PLAUSIBLE_SPEED, RADIUS_BAND)
 from ._jit import njit_noalloc as njit
-from .learn import LF_SIZE, LI_SIZE, learn_init, learn_sincos
+from .learn import LF_SIZE, LI_ENABLED, LI_SIZE, learn_init, learn_sincos
+from .learn_pitch import PF_SIZE, PI_ENABLED, PI_SIZE, learn_pitch, pitch_init
 
 ADC_RAIL = 5.115          # V: within one LSB of the 12-bit rails (+5.1175 / -5.12)
 DRIFT_ALLOWANCE = 100e-6  # s/s the clock offset may rise (ECU crystal tolerance)
@@ -83,7 +84,8 @@ WF_FAULT_NEWEST = WF_FAULT_LAST + N_FAULTS
 WF_DIAG_SIN = WF_FAULT_NEWEST + 1
 WF_DIAG_COS = WF_DIAG_SIN + DIAG_WINDOW
 WF_LEARN = WF_DIAG_COS + DIAG_WINDOW   # LF_SIZE slots: online Sin-Cos calibration (gateway.engine.learn)
-WF_SIZE = WF_LEARN + LF_SIZE
+WF_PITCH = WF_LEARN + LF_SIZE       # PF_SIZE slots: online tone-wheel calibration (gateway.engine.learn_pitch)
+WF_SIZE = WF_PITCH + PF_SIZE
 
 # ---------------------------------------------------------------- int slots of a wheel
 WI_HAS_SC = 0
@@ -110,7 +112,8 @@ COUNTER_NAMES = ("sincos_frames", "encoder_frames", "estimates", "restarts", "br
 C_SINCOS_FRAMES, C_ENCODER_FRAMES, C_ESTIMATES, C_RESTARTS, C_BRIDGED, C_IMPLAUSIBLE = range(6)
 WI_RAISED = WI_CNT + len(COUNTER_NAMES)   # N_FAULTS slots: rising edges of each fault
 WI_LEARN = WI_RAISED + N_FAULTS        # LI_SIZE slots: its int state
-WI_SIZE = WI_LEARN + LI_SIZE
+WI_PITCH = WI_LEARN + LI_SIZE        # PI_SIZE slots: its int state
+WI_SIZE = WI_PITCH + PI_SIZE
 
 # ---------------------------------------------------------------- one output (float64[OUT_SIZE])
 O_SPEED, O_ACCEL, O_QUALITY, O_SOURCE, O_T, O_HELD = range(6)
@@ -124,6 +127,7 @@ def new_wheel_state() -> tuple[np.ndarray, np.ndarray]:
     wf[WF_SC_SCALE] = 1.0
     wf[WF_SENSOR_LAG] = 0.0
     learn_init(wf[WF_LEARN:], wi[WI_LEARN:])
+    pitch_init(wf[WF_PITCH:], wi[WI_PITCH:])
     return wf, wi
 
 
@@ -322,6 +326,15 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     wf[WF_EDGE_AGE] = frame_time - last_edge_time
     _clock_update(wf, WF_EN_OFF, t, frame_time)
     le, ft = correct_encoder(calf, cali, edge_count, last_edge_time, frame_time, wf[WF_EN_OMEGA])
+    # online tone-wheel calibration: learns from the calibrated edge times, corrects them once it pays; it
+    # follows the Sin-Cos calibration's switch (one switch for the online calibration)
+    fc = fault_code(wf, t)
+    wi[WI_PITCH + PI_ENABLED] = wi[WI_LEARN + LI_ENABLED]
+    le, ft, changed = learn_pitch(wf[WF_PITCH:], wi[WI_PITCH:], wi[WI_PPR], edge_count, le, ft, wf[WF_EN_OMEGA],
+                                  fc != 0 and fc != F_SENSOR_CHANGED, wf[WF_SC_EST + EST_SPEED] if
+                                  wi[WI_SC_VALID] == 1 else np.nan, resync)
+    if changed:
+        raise_fault(wf, wi, F_SENSOR_CHANGED, t)
     new = encoder_update(kind, enf, eni, edge_count, le, ft, est)
     wi[WI_EN_NEW] = 1 if new else 0
     if new:

@@ -1,0 +1,289 @@
+"""The online tone-wheel calibration (gateway/engine/learn_pitch.py): the per-tooth angle error table learned
+from the edge times alone, its tooth index kept through wraps and lost frames and re-found after a jump, and
+its safety rules (each shown failing with the rule off)."""
+import math
+
+import numpy as np
+import pytest
+
+from gateway.codec import load_dbc
+from gateway.config import GatewayConfig, WheelSpec
+from gateway.core import GatewayCore
+from gateway.engine import learn_pitch as P
+from gateway.engine import wheel as W
+from gateway.faults import Fault
+from gateway.engine.learn_pitch import pitch_arrays, pitch_report
+from gateway.learning_state import LearningStore
+from gateway.outputs import decode_outputs
+from gateway.sim import generate_frames, make_scenario
+from gateway.sim.ecu import sensors_for
+
+TEETH = {"encoder.pitch_error": 0.02, "encoder.eccentricity": 0.003}
+PPR = 48
+PITCH = 2 * math.pi / PPR
+
+
+def engine(sensors="encoder", estimator="", learning=True, directory="/nonexistent-learning-dir"):
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL", sensors=sensors, estimator=estimator)})
+    core = GatewayCore(cfg)
+    LearningStore(core, directory, enabled=learning)
+    return cfg, core
+
+
+def sim(cfg, duration, speed, effects=None, scenario="constant", seed=3):
+    sens = sensors_for(cfg, effects or {})
+    sc = make_scenario(scenario, duration, speed=speed)
+    return sc, sens, generate_frames(sc, sens, seed=seed)
+
+
+def true_table(tone_wheel) -> np.ndarray:
+    """The simulated wheel's tooth angle errors (rad) by its own boundary index, mean removed."""
+    k = np.arange(tone_wheel.ppr)
+    err = np.random.default_rng(tone_wheel.seed).normal(0.0, tone_wheel.pitch_error, tone_wheel.ppr) \
+        if tone_wheel.pitch_error else np.zeros(tone_wheel.ppr)
+    e = err * PITCH + tone_wheel.eccentricity * np.sin(k * PITCH + tone_wheel.eccentricity_phase)
+    return e - e.mean()
+
+
+def learned(core):
+    pf, pi = pitch_arrays(core, "FL")
+    w = pf[P.PF_W:P.PF_W + PPR]
+    sigma = np.sqrt(pf[P.PF_S:P.PF_S + PPR] / np.maximum(w, 1e-12) ** 2)
+    return pf[P.PF_TABLE:P.PF_TABLE + PPR].copy(), sigma, pf, pi
+
+
+def aligned(table, truth):
+    """The truth rotated to the learned table's tooth numbering (the best circular correlation)."""
+    s = max(range(PPR), key=lambda s: float(np.dot(table, np.roll(truth, -s))))
+    return np.roll(truth, -s)
+
+
+def first_harmonic(e):
+    k = np.arange(len(e))
+    return 2.0 / len(e) * abs(np.sum(e * np.exp(-2j * np.pi * k / len(e))))
+
+
+def rmse(sc, outs, t0, t1, start, delay):
+    c = decode_outputs(outs)["FL"]
+    t = c["t"] - start
+    m = (t >= t0) & (t < t1) & np.isfinite(c["speed"]) & (c["quality"] <= 1)
+    truth = sc.wheels["FL"].at(t[m] - delay)[1]
+    return math.sqrt(float(np.mean((c["speed"][m] - truth) ** 2)))
+
+
+def edit_enc(frames, edit):
+    """Frames with each ENC_FL frame passed through ``edit(t, fields) -> fields or None`` (None: dropped)."""
+    db = load_dbc()
+    msg = db.get_message_by_name("ENC_FL")
+    out = []
+    for m in frames:
+        if m.arbitration_id != msg.frame_id:
+            out.append(m)
+            continue
+        f = edit(m.timestamp - frames[0].timestamp, msg.decode(bytes(m.data)))
+        if f is None:
+            continue
+        m2 = m.__class__(timestamp=m.timestamp, arbitration_id=m.arbitration_id, is_extended_id=False,
+                         data=msg.encode(f))
+        out.append(m2)
+    return out
+
+
+def counters(pi):
+    return {n: int(pi[P.PI_CNT + j]) for j, n in enumerate(P.COUNTER_NAMES)}
+
+
+# ---------------------------------------------------------------- learning
+@pytest.mark.parametrize("speed,duration", [(10.0, 8.0), (100.0, 3.0)])
+def test_pitch_errors_and_eccentricity_learned_within_sigma_from_cold(speed, duration):
+    cfg, core = engine()
+    _, sens, frames = sim(cfg, duration, speed, TEETH)
+    core.on_frames(frames)
+    table, sigma, pf, pi = learned(core)
+    truth = aligned(table, true_table(sens["FL"].encoder))
+    assert np.all(np.abs(table - truth) < 5 * sigma)          # every tooth
+    assert math.sqrt(float(np.mean(((table - truth) / sigma) ** 2))) < 2.0
+    assert np.all(sigma < 1e-4)
+    # eccentricity = the table's first harmonic (the random pitch errors have one too: compare with the truth's)
+    assert abs(pf[P.PF_ECC] - first_harmonic(truth)) < 3 * float(np.max(sigma))
+    assert abs(first_harmonic(truth) - 0.003) < 0.001
+    r = pitch_report(core, "FL")
+    assert r["state"] == "converged" and r["applied"]
+    assert r["table_rms_rad"] == pytest.approx(float(np.std(truth)), rel=0.05)
+
+
+@pytest.mark.parametrize("speed", [10.0, 100.0])
+def test_encoder_only_speed_within_10pct_of_clean_after_20_revolutions(speed):
+    rev = 2 * math.pi / speed
+    duration = 30.5 * rev + 0.2
+    res = {}
+    for case, effects, learning in (("clean", None, True), ("learning", TEETH, True), ("off", TEETH, False)):
+        cfg, core = engine(learning=learning)
+        sc, _, frames = sim(cfg, duration, speed, effects)
+        outs = core.on_frames(frames)
+        if case == "clean":
+            c = decode_outputs(outs)["FL"]
+            ok = np.isfinite(c["speed"])
+            t = c["t"][ok] - frames[0].timestamp
+            delay = min(np.arange(0.0, 0.02, 0.0002),
+                        key=lambda d: float(np.mean((c["speed"][ok] - sc.wheels["FL"].at(t - d)[1]) ** 2)))
+        res[case] = rmse(sc, outs, 20 * rev, 30 * rev, frames[0].timestamp, delay)
+    # a clean tone wheel at constant speed is exact to the output's 0.01 rad/s: 10 % of it, or two of its steps
+    assert res["learning"] <= max(1.10 * res["clean"], res["clean"] + 0.02), res
+    assert res["off"] > 5 * res["learning"] and res["off"] > res["clean"] + 0.1, res   # the effect was there
+
+
+def test_clean_tone_wheel_outputs_byte_for_byte_unchanged():
+    """Every output frame but WHEEL_DIAG (its LearnState says whether learning is on) byte for byte; DIAG's fault."""
+    diag = load_dbc().get_message_by_name("WHEEL_DIAG_FL").frame_id
+    for sensors in ("encoder", "sincos+encoder"):
+        outs = {}
+        for learning in (True, False):
+            cfg, core = engine(sensors, learning=learning)
+            _, _, frames = sim(cfg, 4.0, 40.0)
+            o = core.on_frames(frames)
+            outs[learning] = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in o if m.arbitration_id != diag]
+            outs[learning].append(decode_outputs(o)["FL"]["fault"].tolist())
+            if learning:
+                _, _, _, pi = learned(core)
+                assert pi[P.PI_APPLY] == 0 and counters(pi)["revolutions_learned"] > 10
+        assert outs[True] == outs[False]
+
+
+def test_chunking_does_not_change_outputs_while_learning():
+    cfg, core = engine()
+    _, _, frames = sim(cfg, 3.0, 60.0, TEETH)
+    whole = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(frames)]
+    cfg, core = engine()
+    parts = []
+    rng = np.random.default_rng(1)
+    k = 0
+    while k < len(frames):
+        n = int(rng.integers(1, 400))
+        parts += [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(frames[k:k + n])]
+        k += n
+    assert parts == whole
+    assert learned(core)[3][P.PI_APPLY] == 1
+
+
+# ---------------------------------------------------------------- the tooth index
+def test_counter_wrap_keeps_the_tooth_index():
+    """65536 is not a multiple of 48: an index taken from the 16-bit count would jump at the wrap."""
+    cfg, core = engine()
+    _, sens, frames = sim(cfg, 4.0, 100.0, TEETH)
+    start = None
+
+    def shift(t, f):
+        nonlocal start
+        if start is None:
+            start = f["EdgeCount"]
+        f["EdgeCount"] = (f["EdgeCount"] - start + 65536 - 1500) % 65536   # wraps after ~2 s at 100 rad/s
+        return f
+
+    core.on_frames(edit_enc(frames, shift))
+    table, sigma, pf, pi = learned(core)
+    truth = aligned(table, true_table(sens["FL"].encoder))
+    assert np.all(np.abs(table - truth) < 5 * sigma)
+    c = counters(pi)
+    assert c["resynchronised"] == 0 and c["restarts"] == 0 and c["resync_failed"] == 0
+    assert pi[P.PI_APPLY] == 1
+
+
+def test_lost_frames_keep_the_index_and_a_count_jump_resynchronises():
+    cfg, core = engine()
+    _, sens, frames = sim(cfg, 6.0, 60.0, TEETH)
+
+    def lose_then_jump(t, f):
+        if 2.0 <= t < 2.1:
+            return None                                    # 20 frames lost: the count still explains the speed
+        if t >= 3.5:
+            f["EdgeCount"] = (f["EdgeCount"] + 1000 + 17) % 65536   # ECU restart: a count unrelated to the old
+        return f
+
+    seen = {}
+
+    core.on_frames(edit_enc([m for m in frames if m.timestamp - frames[0].timestamp < 3.0], lose_then_jump))
+    _, _, _, pi = learned(core)
+    seen["before_jump"] = counters(pi)
+    assert pi[P.PI_APPLY] == 1
+    rest = edit_enc(frames, lose_then_jump)
+    rest = [m for m in rest if m.timestamp - frames[0].timestamp >= 3.0]
+    core.on_frames(rest)
+    table, sigma, pf, pi = learned(core)
+    c = counters(pi)
+    assert seen["before_jump"]["resynchronised"] == 0 and seen["before_jump"]["restarts"] == 0
+    assert c["resynchronised"] == 1 and c["resync_failed"] == 0 and c["restarts"] == 0
+    truth = aligned(table, true_table(sens["FL"].encoder))
+    assert np.all(np.abs(table - truth) < 5 * sigma)
+    assert pi[P.PI_APPLY] == 1 and pi[P.PI_STATE] != P.STATE_SEARCH
+
+
+# ---------------------------------------------------------------- safety
+@pytest.mark.parametrize("scenario,speed", [("torsional", 60.0), ("abs", None)])
+def test_real_wheel_motion_is_not_learned(scenario, speed):
+    """Both sensors see a torsional oscillation or ABS cycling: nothing is applied, the speed is unchanged."""
+    res = {}
+    for learning in (True, False):
+        cfg, core = engine("sincos+encoder", estimator="mt", learning=learning)
+        sc, _, frames = sim(cfg, 4.0, speed, scenario=scenario)
+        outs = core.on_frames(frames)
+        res[learning] = rmse(sc, outs, 0.3, 4.0, frames[0].timestamp, 0.0)
+        if learning:
+            _, _, _, pi = learned(core)
+            assert pi[P.PI_APPLY] == 0 and pi[P.PI_PROVEN] == 0
+            assert int(core.wi[0, W.WI_RAISED + W.F_SENSOR_CHANGED]) == 0
+    assert abs(res[True] / res[False] - 1.0) < 0.02
+
+
+def wrong_learned_state():
+    """A proven table of another tone wheel (seed 7), 1000 times as heavy as a learned one (slow to forget):
+    a state file from before the wheel was replaced, say."""
+    cfg, core = engine("sincos+encoder", estimator="mt")
+    _, _, frames = sim(cfg, 3.0, 60.0, {**TEETH, "encoder.seed": 7})
+    core.on_frames(frames)
+    pf, pi = pitch_arrays(core, "FL")
+    assert pi[P.PI_APPLY] == 1
+    f = pf[:P.PF_SAVED_END].copy()
+    f[P.PF_W:P.PF_SAVED_END] *= 1000.0
+    return f, pi[:P.PI_SAVED_END].copy()
+
+
+def run_from_state(saved, duration, k_jump, worse_margin):
+    """A run on the seed-0 wheel starting from ``saved`` with the two rules' thresholds (inf: off)."""
+    cfg, core = engine("sincos+encoder", estimator="mt")
+    pf, pi = pitch_arrays(core, "FL")
+    pf[:P.PF_SAVED_END], pi[:P.PI_SAVED_END] = saved
+    pf[P.PF_K_JUMP], pf[P.PF_WORSE_MARGIN] = k_jump, worse_margin
+    sc, sens, frames = sim(cfg, duration, 60.0, TEETH)
+    outs = core.on_frames(frames)
+    return core, sc, sens, frames, outs
+
+
+def test_a_table_worse_than_none_is_withdrawn():
+    """The sensor-change rule is off in both runs (it would restart learning too): the verdict alone."""
+    saved = wrong_learned_state()
+    res = {}
+    for rule in (True, False):
+        core, sc, _, frames, outs = run_from_state(saved, 3.0, math.inf, P.WORSE_MARGIN if rule else math.inf)
+        res[rule] = (rmse(sc, outs, 1.0, 3.0, frames[0].timestamp, 0.0), counters(learned(core)[3])["withdrawn"])
+    cfg, core = engine("sincos+encoder", estimator="mt", learning=False)
+    sc, _, frames = sim(cfg, 3.0, 60.0, TEETH)
+    none = rmse(sc, core.on_frames(frames), 1.0, 3.0, frames[0].timestamp, 0.0)
+    assert res[True][1] >= 1 and res[False][1] == 0
+    assert res[True][0] <= 1.05 * none          # withdrawn: no worse than no correction
+    assert res[False][0] > 1.2 * none           # the rule off: the wrong table stays applied
+
+
+def test_a_replaced_tone_wheel_restarts_learning_and_raises_sensor_changed():
+    """The withdrawal rule is off in both runs: the sensor-change rule alone."""
+    saved = wrong_learned_state()
+    res = {}
+    for rule in (True, False):
+        core, _, sens, _, outs = run_from_state(saved, 4.0, P.K_JUMP if rule else math.inf, math.inf)
+        table, _, _, pi = learned(core)
+        err = float(np.std(table - aligned(table, true_table(sens["FL"].encoder))))
+        res[rule] = (counters(pi)["restarts"], int(core.wi[0, W.WI_RAISED + W.F_SENSOR_CHANGED]), err,
+                     decode_outputs(outs)["FL"]["fault"])
+    assert res[True][0] >= 1 and res[True][1] >= 1 and Fault.SENSOR_CHANGED.value in set(res[True][3].tolist())
+    assert res[False][0] == 0 and res[False][1] == 0
+    assert res[True][2] < 3e-4 < res[False][2]      # relearned the new wheel; without the rule still the old one
