@@ -85,7 +85,7 @@ def encode_loop(which, etab, es, n, row, model, faults):
             total += E.encode_lock(etab, es, w, (k & 1) == 1, x * 0.5, x * 100.0, row)
         elif which == 3:
             model[0] = x * 0.01
-            total += E.encode_diag(etab, es, w, model, k & 63, row)
+            total += E.encode_diag(etab, es, w, model, k & 15, k & 3, row)
         else:
             total += E.encode_status(etab, es, k * 0.01, faults, k, k & 255, 3, x * 0.2, row)
         total += row[0]
@@ -115,7 +115,7 @@ row = np.zeros(8, np.uint8); rec = np.zeros(D.REC_SIZE)
 D.decode_frame(tab.ids, tab.sig_i, tab.sig_f, st.st_i, st.st_f, st.counts, 0.0, 0x80, 0, 8, 8, row, rec)
 t2 = clock()
 E.encode_speed(et, es, 0, 1.0, 0.3, 0, row); E.encode_accel(et, es, 0, 1.0, 0, row)
-E.encode_lock(et, es, 0, False, 1.0, 0.0, row); E.encode_diag(et, es, 0, np.zeros(7), 0, row)
+E.encode_lock(et, es, 0, False, 1.0, 0.0, row); E.encode_diag(et, es, 0, np.zeros(7), 0, 0, row)
 E.encode_status(et, es, 1.0, np.zeros(4, np.int64), 1, 1, 1, 1.0, row)
 t3 = clock()
 print(*(b[k] - a[k] for a, b in ((t0, t1), (t1, t2), (t2, t3)) for k in (0, 1)))

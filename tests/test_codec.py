@@ -104,7 +104,7 @@ def test_lock_output_round_trip(locked, slip, lt):
 def test_diag_and_status_round_trip(model, code):
     enc = OutputEncoder(DB)
     d = decoded_output(enc.diag("FL", 0.0, model, code))
-    assert d["FaultCode"] == min(63, code)
+    assert d["FaultCode"] == min(15, code)
     assert d["Amplitude"] == pytest.approx(min(model["Amplitude"], 10.22), abs=0.005 + 1e-9)
     s = decoded_output(enc.status(0.0, 1e9, {"FL": 2}, 70000, 300, 3, 51.3))
     assert s["Uptime"] == 65535 and s["FramesReceived"] == 65535 and s["FramesRejected"] == 255

@@ -155,3 +155,40 @@ def test_a_dbc_with_an_input_outside_the_kernel_filter_is_refused(tmp_path):
     bad.write_text(text)
     with pytest.raises(ValueError, match="ENC_FL has id 0x190"):
         acceptance_filters(load_dbc(str(bad)))
+
+
+def test_wheel_diag_carries_the_icd_signals_and_the_learning_state(db, icd_text):
+    """The ICD's WHEEL_DIAG signals (its words: amplitude, offset and gain per channel, quadrature, residual, fault
+    code), plus LearnState in bits 62-63; FaultCode holds every code; the 64 bits do not overlap."""
+    from gateway.faults import Fault
+    row = next(line for line in icd_text.splitlines() if line.startswith("| `WHEEL_DIAG_<W>`"))
+    for word in ("amplitude", "offset", "gain", "quadrature", "residual", "fault code"):
+        assert word in row
+    want = {"Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms",
+            "FaultCode", "LearnState"}
+    for w in WHEELS:
+        msg = db.get_message_by_name(f"WHEEL_DIAG_{w}")
+        assert {s.name for s in msg.signals} == want
+        used = set()
+        for s in msg.signals:
+            bits = set(range(s.start, s.start + s.length))
+            assert not bits & used, (msg.name, s.name)
+            used |= bits
+        assert used <= set(range(64))
+        fault = msg.get_signal_by_name("FaultCode")
+        assert fault.maximum >= max(int(f) for f in Fault) and (1 << fault.length) - 1 >= fault.maximum
+        ls = msg.get_signal_by_name("LearnState")
+        assert (ls.start, ls.length, ls.is_signed) == (62, 2, False)
+        assert {int(k): str(v) for k, v in ls.choices.items()} == {0: "Off", 1: "Learning", 2: "Applied",
+                                                                   3: "Withdrawn"}
+        assert "withdrawn" in ls.comment.lower() and "off" in ls.comment.lower()
+
+
+def test_an_old_diag_payload_decodes_as_before_with_learn_state_off(db):
+    """A frame from before LearnState (FaultCode in bits 58-63, codes <= 10): same values, LearnState 0."""
+    msg = db.get_message_by_name("WHEEL_DIAG_FL")
+    for code in (0, 5, 10):
+        raw = (code << 58) | (450 << 0) | (0x05 << 10)        # Amplitude 4.50 V, OffsetSin 10 mV
+        d = msg.decode(raw.to_bytes(8, "little"), decode_choices=False)
+        assert d["FaultCode"] == code and d["LearnState"] == 0
+        assert d["Amplitude"] == pytest.approx(4.5) and d["OffsetSin"] == pytest.approx(0.010)

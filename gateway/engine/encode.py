@@ -37,9 +37,11 @@ A_ACCEL, A_QUALITY, A_COUNTER = range(3)
 L_LOCKED, L_SLIP, L_LOCKED_TIME, L_COUNTER = range(4)
 DIAG_FIELDS = ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms")
 D_FAULT_CODE = len(DIAG_FIELDS)                 # slots 0..6 are the model fields, in DIAG_FIELDS order
+D_LEARN_STATE = D_FAULT_CODE + 1                # optional: a DBC without it (before issue 13) sends without it
+OPTIONAL_SIGNALS = {"WHEEL_DIAG": ("LearnState",)}
 ST_UPTIME, ST_RECEIVED, ST_REJECTED, ST_LOST, ST_BUS_LOAD, ST_FAULT = range(6)   # ST_FAULT + wheel: Fault<W>
 SLOT_NAMES = (("Speed", "LinearSpeed", "Quality", "Counter"), ("Accel", "Quality", "Counter"),
-              ("Locked", "Slip", "LockedTime", "Counter"), DIAG_FIELDS + ("FaultCode",),
+              ("Locked", "Slip", "LockedTime", "Counter"), DIAG_FIELDS + ("FaultCode", "LearnState"),
               ("Uptime", "FramesReceived", "FramesRejected", "FramesLost", "BusLoad"))   # + Fault<W> per wheel
 
 # ---------------------------------------------------------------- columns of the tables
@@ -201,13 +203,15 @@ def encode_lock(etab, es, w, locked, slip_percent, locked_time_ms, data_row):
 
 
 @njit
-def encode_diag(etab, es, w, model, fault_code, data_row):
-    """WHEEL_DIAG_<w> from ``model`` (float64, DIAG_FIELDS order, NaN = missing); returns the arbitration id."""
+def encode_diag(etab, es, w, model, fault_code, learn_state, data_row):
+    """WHEEL_DIAG_<w> from ``model`` (float64, DIAG_FIELDS order, NaN = missing) and the online calibration's
+    ``learn_state`` (0 off, 1 learning, 2 applied, 3 withdrawn); returns the arbitration id."""
     r = es.raws
     for j in range(len(DIAG_FIELDS)):
         raw, _, _ = _saturated_raw(etab, es, MSG_DIAG, w, j, SAT_DIAG + j, model[j], False)
         r[j] = raw
     r[D_FAULT_CODE] = _clamped_raw(etab, MSG_DIAG, w, D_FAULT_CODE, float(fault_code))
+    r[D_LEARN_STATE] = _clamped_raw(etab, MSG_DIAG, w, D_LEARN_STATE, float(learn_state))
     return _pack(etab, MSG_DIAG, w, r, data_row)
 
 
@@ -254,6 +258,8 @@ def build_encoder(db=None, wheels: tuple = WHEELS) -> EncoderTables:
                 try:
                     s = m.get_signal_by_name(sname)
                 except KeyError:
+                    if sname in OPTIONAL_SIGNALS.get(base, ()):
+                        continue             # length 0 (the zeroed row): packs nothing, range [0, 0]
                     raise ValueError(f"message {name} has no signal {sname}") from None
                 if s.minimum is None or s.maximum is None:
                     raise ValueError(f"{name}.{sname}: the signal needs a range [minimum|maximum] to saturate into")
@@ -326,10 +332,10 @@ class Encoder:
                           float(locked_time_ms), self._row)
         return self._message(MSG_LOCK, w, aid, t)
 
-    def diag(self, wheel, t, model: dict, fault_code: int):
+    def diag(self, wheel, t, model: dict, fault_code: int, learn_state: int = 0):
         w = self.wheels.index(wheel)
         values = np.array([self._float(model.get(name)) for name in DIAG_FIELDS])
-        aid = encode_diag(self.tables, self.state, w, values, float(fault_code), self._row)
+        aid = encode_diag(self.tables, self.state, w, values, float(fault_code), int(learn_state), self._row)
         return self._message(MSG_DIAG, w, aid, t)
 
     def status(self, t, uptime_s, faults: dict, received, rejected, lost, bus_load_percent):

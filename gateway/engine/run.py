@@ -20,6 +20,7 @@ import numpy as np
 
 from . import decode as D
 from . import encode as E
+from . import learn as L
 from . import wheel as W
 from ._jit import njit_noalloc as njit
 
@@ -203,8 +204,43 @@ def _diag_frame(gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, 
         gi[GI_LAST_FAULT + w] = code
     gi[GI_SENT + 3] += 1
     W.sensor_model(wf[w], wi[w], model, work)
-    aid = E.encode_diag(etab, es, w, model, code, out_data[n])
+    if model[0] == model[0]:             # samples in the window: the learned model, where there is one
+        learned_sensor_model(wf[w], wi[w], model)
+    aid = E.encode_diag(etab, es, w, model, code, learn_state(wi[w]), out_data[n])
     return _put(out_ts, out_id, n, stamp, aid)
+
+
+LEARN_OFF, LEARN_LEARNING, LEARN_APPLIED, LEARN_WITHDRAWN = range(4)   # WHEEL_DIAG.LearnState (the DBC's VAL_)
+
+
+@njit
+def learn_state(wi) -> int:
+    """WHEEL_DIAG.LearnState of a wheel from its online calibration's state (gateway.engine.learn)."""
+    b = W.WI_LEARN
+    if wi[b + L.LI_ENABLED] == 0:
+        return LEARN_OFF
+    if wi[b + L.LI_ALARM] != 0 or wi[b + L.LI_STATE] == L.STATE_WITHDRAWN:
+        return LEARN_WITHDRAWN            # hold-off after a withdrawal, or re-learning after SENSOR_CHANGED
+    if wi[b + L.LI_PROVEN] != 0 and wi[b + L.LI_APPLYING] != 0:
+        return LEARN_APPLIED              # the verdict found the correction better: it is in the output
+    return LEARN_LEARNING
+
+
+@njit
+def learned_sensor_model(wf, wi, model) -> bool:
+    """WHEEL_DIAG's OffsetSin .. QuadratureError (model slots 1-5) from the online calibration's learned model
+    of the calibrated samples, once it has learned MIN_REVS revolutions; False (model untouched: the window
+    fit) before, or with learning off."""
+    if wi[W.WI_LEARN + L.LI_ENABLED] == 0 or wi[W.WI_LEARN + L.LI_REVS] < L.MIN_REVS:
+        return False
+    p = W.WF_LEARN + L.LF_P               # offset_sin, offset_cos (V), gain_sin, gain_cos (1), quadrature (rad)
+    for k in range(5):
+        if not math.isfinite(wf[p + k]):
+            return False
+    model[1], model[2] = wf[p], wf[p + 1]
+    model[3], model[4] = 100.0 * wf[p + 2], 100.0 * wf[p + 3]     # %
+    model[5] = math.degrees(wf[p + 4])
+    return True
 
 
 @njit
