@@ -23,7 +23,10 @@ from .common import (FiniteFloatRange, OutputFile, announce_wheels, check_interf
 @click.option("--as-fast-as-possible", "afap", is_flag=True, help="Live: do not pace in real time.")
 @click.option("--effect", "effects", multiple=True, metavar="[POS.]SENSOR.FIELD=VALUE",
               help="Sensor imperfection, e.g. sincos.offset_sin=0.05, FL.encoder.eccentricity=0.002, "
-                   "sincos_drift_ppm=80, FL.sincos_latency_s=0.004 (an ECU's extra latency). Fields: see gateway/sim/sensors.py. Repeatable.")
+                   "sincos_drift_ppm=80, FL.sincos_latency_s=0.004 (an ECU's extra latency); changing during the run: "
+                   "sincos.step_at=5 with sincos.step_offset_sin=0.05 (a step), sincos.drift_from=2 with "
+                   "sincos.drift_offset_sin=0.002 (V/s) or sincos.drift_gain_cos=0.001 (1/s) (a slow drift). "
+                   "Fields: see gateway/sim/sensors.py. Repeatable.")
 @click.option("--ecu", "ecus", multiple=True, metavar="POS.SENSOR|ref",
               help="Only this ECU's frames (e.g. FL.sincos, RR.encoder, ref); repeat for several. "
                    "Run one process per ECU this way; the same --seed keeps them one consistent vehicle.")

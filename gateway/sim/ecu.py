@@ -7,6 +7,7 @@ Each ECU has its own free-running clock: a random start value (so counters and
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from ..codec import load_dbc
 from .scenarios import WHEELS, Scenario
-from .sensors import ADC_LSB, SinCosSensor, ToneWheel
+from .sensors import ADC_LSB, FIELD_LIMITS, SinCosSensor, ToneWheel
 
 
 @dataclass
@@ -176,6 +177,9 @@ def sensors_for(config, effects: dict[str, float] | None = None) -> dict[str, Wh
                     raise ValueError(f"effect {key!r}: wheel {pos} has no {parts[0]} sensor")
                 if not hasattr(model, parts[1]):
                     raise ValueError(f"effect {key!r}: {type(model).__name__} has no field {parts[1]!r}")
+                lo, hi, unit = FIELD_LIMITS.get(parts[1], (-math.inf, math.inf, ""))
+                if not lo <= float(value) <= hi:
+                    raise ValueError(f"effect {key!r}: {float(value):g} is outside {lo:g} .. {hi:g} {unit}")
                 setattr(model, parts[1], type(getattr(model, parts[1]))(value))
             else:
                 raise ValueError(f"effect {key!r}: expected [POS.]sincos.FIELD, [POS.]encoder.FIELD or "

@@ -5,7 +5,8 @@ A = 4.5 V, 6 mV noise, 12-bit ADC at 2.5 mV/bit; tone wheel with N equal teeth
 and a 1 MHz ECU counter). Every imperfection the papers name can be switched
 on, so that the analysis can be tested on data with effects it was not told of:
 Sin-Cos offset, unequal gains, quadrature (phase) error, acquisition delay
-between the channels, a harmonic of the electrical angle, offsets drifting in time, an amplitude varying
+between the channels, a harmonic of the electrical angle, offsets drifting in time, a step of the offsets at an
+instant, offsets and gains drifting linearly from an instant on, an amplitude varying
 once per mechanical revolution (eccentric magnet); tone-wheel tooth-pitch
 errors and once-per-revolution eccentricity (Aguado-Rojas et al. 2020, sec. III).
 """
@@ -17,6 +18,15 @@ import numpy as np
 
 ADC_LSB = 0.0025
 ADC_MIN, ADC_MAX = -2048, 2047
+
+
+#: effects whose value has a bounded meaning: (minimum, maximum, unit); ``sensors_for`` refuses others
+FIELD_LIMITS = {
+    "step_at": (0.0, float("inf"), "s"),
+    "drift_from": (0.0, 3600.0, "s"),
+    "drift_offset_sin": (-0.5, 0.5, "V/s"), "drift_offset_cos": (-0.5, 0.5, "V/s"),
+    "drift_gain_sin": (-0.1, 0.1, "1/s"), "drift_gain_cos": (-0.1, 0.1, "1/s"),
+}
 
 
 @dataclass
@@ -38,6 +48,11 @@ class SinCosSensor:
     step_at: float = float("inf")  # s from the run's start: the step_* changes apply from then on (a sensor
     step_offset_sin: float = 0.0   # replaced, a magnet moved): V added to the offsets
     step_offset_cos: float = 0.0
+    drift_from: float = 0.0        # s from the run's start: the drift_* rates apply from then on (a slow
+    drift_offset_sin: float = 0.0  # thermal or ageing drift the online calibration must follow): V/s added
+    drift_offset_cos: float = 0.0  # to the offsets,
+    drift_gain_sin: float = 0.0    # 1/s added to the relative gains (0.001 = +0.1 % per second)
+    drift_gain_cos: float = 0.0
 
     def sample(self, motion, t: np.ndarray, rng: np.random.Generator):
         """ADC raw codes (int) of sine and cosine at true times ``t``, and the over-range flag per sample."""
@@ -46,9 +61,13 @@ class SinCosSensor:
         th_c = self.periods * motion.at(t + self.channel_delay)[0] if self.channel_delay else th_s
         a = self.amplitude * (1.0 + self.amplitude_revolution * np.cos(th_m)) if self.amplitude_revolution else \
             self.amplitude
-        s = a * self.gain_sin * (np.sin(th_s) + self.harmonic3 * np.sin(3 * th_s)) + self.offset_sin
-        c = a * self.gain_cos * (np.cos(th_c + self.quadrature) + self.harmonic3 * np.cos(3 * th_c)) \
-            + self.offset_cos
+        gain_s, gain_c, off_s, off_c = self.gain_sin, self.gain_cos, self.offset_sin, self.offset_cos
+        if self.drift_offset_sin or self.drift_offset_cos or self.drift_gain_sin or self.drift_gain_cos:
+            since = np.maximum(np.asarray(t, float) - self.drift_from, 0.0)
+            gain_s, gain_c = gain_s + self.drift_gain_sin * since, gain_c + self.drift_gain_cos * since
+            off_s, off_c = off_s + self.drift_offset_sin * since, off_c + self.drift_offset_cos * since
+        s = a * gain_s * (np.sin(th_s) + self.harmonic3 * np.sin(3 * th_s)) + off_s
+        c = a * gain_c * (np.cos(th_c + self.quadrature) + self.harmonic3 * np.cos(3 * th_c)) + off_c
         if self.offset_rate_sin or self.offset_rate_cos:
             s = s + self.offset_rate_sin * t
             c = c + self.offset_rate_cos * t
