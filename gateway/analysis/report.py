@@ -563,6 +563,9 @@ def write_markdown(out: Path, result, plots_by_key, specs):
         L.append("")
     L += _foreign_checklist(result)
     L += _reading_section(result)
+    if "learned_vs_offline" in result:
+        from .learned import markdown as learned_markdown
+        L += learned_markdown(result["learned_vs_offline"])
     L.append("## Method")
     L.append("")
     L.append("* **Nominal model** = what the gateway assumes: Sin-Cos `Sin = A sin th, Cos = A cos th`; tone-wheel "

@@ -556,6 +556,15 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                 result["vehicle"] = {}
             result["vehicle"][va.kind] = shared
             vctx.append((va, vsel, vspectra))
+    if not map_file:
+        # the gateway's own WHEEL_DIAG (recorded outputs) against this analysis' fit of the same effects
+        from .learned import compare, gateway_learned
+        from .report import calibration_dict
+        section = compare(gateway_learned(frames, db, inp.t0), calibration_dict(result, sensor_ctx, vctx)[0])
+        result["learned_vs_offline"] = section
+        say(f"online calibration: {section['summary']}")
+        for w, e in section["wheels"].items():
+            say(f"{w} learned by the gateway vs found offline: {e['verdict']}")
     result["method"] = {"blocks": int(n_blocks), "train": "even blocks", "heldout": "odd blocks",
                         "block_edges": [float(x) for x in edges]}
     result["elapsed_s"] = time.monotonic() - t_start
