@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import gc
 import logging
 import time
 
@@ -254,6 +255,11 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     last_input = last_handled = None     # monotonic instants: a frame once inputs flowed / any frame
     internal_errors = link_down_errors = 0
     link_errors_streak = 0
+    # Everything built so far (numba, scipy, cantools, the engine: ~10^6 objects) lives as long as the daemon:
+    # out of the cyclic collector's sight, whose full passes over it were 5-16 % of the loop's CPU and
+    # multi-millisecond stalls of a tick; what the loop allocates later is still collected.
+    gc.collect()
+    gc.freeze()
     core.start_clock(time.time())   # outputs flow from start-up, flagged, even before any input arrives
     wd_interval = sd.watchdog_interval()
     watchdog = WatchdogPolicy(wd_interval) if wd_interval else None
@@ -373,6 +379,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                 core.report_tx_dropped(send.dropped)
                 sd.status(status_line(core, send))
     finally:
+        gc.unfreeze()                   # an embedding process (the tests) gets its collector back as it was
         stop_watch.cancel()
         wake.close()
         sd.stopping("stopping")

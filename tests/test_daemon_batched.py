@@ -7,6 +7,7 @@ a live run gives exactly the outputs of the replay of its ``--record``; a burst 
 bus still emits (invalid) outputs by the timer; the raw reader gives what python-can's ``capture_message`` does.
 """
 import asyncio
+import gc
 import math
 import os
 import socket
@@ -137,6 +138,7 @@ async def live_run(tmp_path, kind, frames, config, *, paced=True, queued=False, 
 
     def on_outputs(msgs):
         now = time.time()
+        core.frozen_while_serving = gc.get_freeze_count()
         core.handed += [(now, m) for m in msgs]
     if queued:
         send(frames)
@@ -246,6 +248,8 @@ async def test_quiet_bus_still_emits_invalid_outputs_by_the_timer(tmp_path):
     assert set(steps) == {1}, steps
     assert core.stats.timer_outputs > 0
     assert len(ecu.received) == len(out)
+    # the long-lived heap is out of the cyclic collector's sight while serving, and given back after
+    assert core.frozen_while_serving > 10_000 and gc.get_freeze_count() == 0
 
 
 # ---------------------------------------------------------------- the raw reader against python-can's own
@@ -286,6 +290,7 @@ def test_raw_reader_gives_what_capture_message_gives(fields):
         for name in ("arb_id", "is_ext", "is_remote", "is_error", "is_fd", "brs", "esi", "is_rx", "dlc", "dlen",
                      "data"):
             assert np.array_equal(getattr(a[0], name), getattr(b[0], name)), name
+        sent_from = time.time()
         for r in raws:
             raw_peer.send(r)
         want = []
@@ -294,12 +299,14 @@ def test_raw_reader_gives_what_capture_message_gives(fields):
             m.channel = "can0"         # SocketcanBus.recv: "default to our own channel"
             want.append(m)
         table, empty = FrameReader(raw_bus.socket, "can0").drain()
+        drained_at = time.time()
         got = table.to_messages()
         assert empty and len(got) == len(want)
         assert all(not row[n:].any() for row, n in zip(table.data, table.dlen))   # FrameTable: zero padded
         for g, w in zip(got, want):
             assert message_key(g)[1:] == message_key(w)[1:]
-            assert abs(g.timestamp - w.timestamp) < 0.05        # two sends, two stamps: close, not equal
+            # two sends, two stamps, not equal: each is the kernel's, taken between the send and the drain
+            assert sent_from - 1e-3 <= g.timestamp <= drained_at
         # the same stamp bytes give the same float as python-can's sum
         again = SeqpacketBus.pair("can0")
         try:
