@@ -287,3 +287,30 @@ def test_a_replaced_tone_wheel_restarts_learning_and_raises_sensor_changed():
     assert res[True][0] >= 1 and res[True][1] >= 1 and Fault.SENSOR_CHANGED.value in set(res[True][3].tolist())
     assert res[False][0] == 0 and res[False][1] == 0
     assert res[True][2] < 3e-4 < res[False][2]      # relearned the new wheel; without the rule still the old one
+
+
+def test_a_reversal_keeps_the_tooth_index():
+    """Forward at 30 rad/s, through zero to -30 rad/s (the Sin-Cos speed gives the direction; the pick-up counts
+    up either way): the phase is checked by correlation and found, the table learned forward is applied backward
+    - nothing restarts or is withdrawn, learning goes on."""
+    from gateway.sim.scenarios import FINE_RATE, Scenario, WheelMotion
+    t = np.arange(int(10.0 * FINE_RATE) + 1) / FINE_RATE
+    omega = np.where(t < 4.0, 30.0, np.where(t < 5.0, 30.0 - 60.0 * (t - 4.0), -30.0))
+    sc = Scenario("reversal", 10.0, {"FL": WheelMotion(t, omega, np.gradient(omega, t))}, np.abs(omega) * 0.3, t,
+                  {"FL": float("nan")})
+    cfg, core = engine("sincos+encoder", estimator="mt")
+    sens = sensors_for(cfg, TEETH)
+    frames = generate_frames(sc, sens, seed=3)
+    core.on_frames([m for m in frames if m.timestamp - frames[0].timestamp < 4.0])
+    _, _, _, pi = learned(core)
+    before = counters(pi)
+    assert pi[P.PI_APPLY] == 1 and pi[P.PI_DIR] == 1
+    core.on_frames([m for m in frames if m.timestamp - frames[0].timestamp >= 4.0])
+    table, sigma, _, pi = learned(core)
+    after = counters(pi)
+    assert pi[P.PI_DIR] == -1 and pi[P.PI_APPLY] == 1
+    assert after["restarts"] == 0 and after["resynchronised"] == 1 and after["withdrawn"] == 0
+    assert after["resync_failed"] == 0
+    assert after["revolutions_learned"] >= before["revolutions_learned"] + 10
+    truth = aligned(table, true_table(sens["FL"].encoder))
+    assert np.all(np.abs(table - truth) < 5 * sigma)

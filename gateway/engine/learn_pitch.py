@@ -84,6 +84,9 @@ WORSE_REVS = 2
 PROVE_REVS = 2
 HOLDOFF_REVS = 10
 MIN_COMPARISONS = 4            # pairs per revolution for a verdict
+DECISIVE = 0.25                # a revolution is judged only where the table changes the speeds by at least
+                               # this (squared) of their disagreement without it: else the reference's own
+                               # error (its instant, strong acceleration, a reversal) would decide by chance
 COUNT_MODULUS = 65536              # ICD: EdgeCount is 16 bit, FrameTime 24 bit of 1 us
 TIME_MODULUS = 16.777216
 JUMP_EDGES = 3                 # edges a frame may bring beyond 1.25 x what the speed explains
@@ -108,7 +111,9 @@ PF_E_RAW, PF_E_COR = PF_PREV_FT + 1, PF_PREV_FT + 2        # verdict sums (witho
 PF_W_RAW, PF_W_COR = PF_PREV_FT + 3, PF_PREV_FT + 4        # previous beside speeds (smoothness)
 PF_RMS, PF_ECC, PF_CHI2, PF_SIGMA_MAX, PF_FIT_RMS = range(PF_PREV_FT + 5, PF_PREV_FT + 10)   # report
 PF_OMEGA = PF_PREV_FT + 10        # speed over the newest two pairs (rad/s; NaN: none)
-PF_K_JUMP = PF_PREV_FT + 11       # thresholds (inf: the rule is off, which only the tests do)
+PF_OUT_LE = PF_PREV_FT + 11       # the edge time handed to the estimator at the previous frame
+PF_E_D = PF_PREV_FT + 12          # verdict: sum of the squared differences the table makes
+PF_K_JUMP = PF_PREV_FT + 13       # thresholds (inf: the rule is off, which only the tests do)
 PF_WORSE_MARGIN = PF_K_JUMP + 1
 PF_SIZE = PF_WORSE_MARGIN + 1
 
@@ -132,7 +137,8 @@ PI_WORSE, PI_BETTER, PI_JUMP, PI_ALARM, PI_HOLDOFF = 14, 15, 16, 17, 18
 PI_V_N, PI_V_EDGES, PI_V_SC = 19, 20, 21     # verdict: comparisons, edges since the last one, 1: vs Sin-Cos
 PI_W_VALID = 22                   # previous beside speeds valid
 PI_ENABLED = 23
-PI_CNT = 24
+PI_OUT_COUNT = 24                 # the edge count handed to the estimator at the previous frame
+PI_CNT = 25
 COUNTER_NAMES = ("revolutions_learned", "revolutions_rejected", "compared", "withdrawn", "restarts",
                  "resynchronised", "resync_failed")
 C_LEARNED, C_REJECTED, C_COMPARED, C_WITHDRAWN, C_RESTARTS, C_RESYNCED, C_RESYNC_FAILED = range(7)
@@ -195,6 +201,7 @@ def pitch_init(pf, pi):
     pf[PF_WORSE_MARGIN] = WORSE_MARGIN
     pi[PI_DIR] = 1
     pi[PI_ENABLED] = 1
+    pi[PI_OUT_COUNT] = -1
     pitch_restart(pf, pi)
 
 
@@ -275,6 +282,20 @@ def _phase_search(pf, pi, ppr):
     else:
         pi[PI_CNT + C_RESYNC_FAILED] += 1
         pi[PI_STATE] = STATE_LEARNING
+        pitch_restart(pf, pi)
+
+
+@njit
+def _lose_phase(pf, pi, ppr):
+    """The tooth phase is uncertain: re-find it by correlation with a significant table, else learn anew."""
+    _clear_window(pi)
+    if pi[PI_SEARCH] >= 0 or _significant(pf, pi, ppr):
+        pi[PI_SEARCH] = 0
+        pi[PI_STATE] = STATE_SEARCH
+        for k in range(ppr):
+            pf[PF_ZS + k] = 0.0
+            pf[PF_ZN + k] = 0.0
+    else:
         pitch_restart(pf, pi)
 
 
@@ -395,17 +416,18 @@ def _process_window(pf, pi, ppr, pitch):
 def _verdict(pf, pi, ppr):
     """Once per revolution of comparisons: the candidate table against none (module docstring)."""
     n = pi[PI_V_N]
-    e_raw, e_cor = pf[PF_E_RAW], pf[PF_E_COR]
+    e_raw, e_cor, e_d = pf[PF_E_RAW], pf[PF_E_COR], pf[PF_E_D]
     pi[PI_V_N] = 0
     pi[PI_V_EDGES] = 0
     pf[PF_E_RAW] = 0.0
     pf[PF_E_COR] = 0.0
+    pf[PF_E_D] = 0.0
     if pi[PI_HOLDOFF] > 0:
         pi[PI_HOLDOFF] -= 1
         if pi[PI_HOLDOFF] == 0 and pi[PI_STATE] == STATE_WITHDRAWN:
             pi[PI_STATE] = STATE_LEARNING
         return
-    if n < MIN_COMPARISONS or not _significant(pf, pi, ppr):
+    if n < MIN_COMPARISONS or not _significant(pf, pi, ppr) or e_d < DECISIVE * e_raw:
         return
     pi[PI_CNT + C_COMPARED] += 1
     if e_cor > (1.0 + pf[PF_WORSE_MARGIN]) * e_raw:
@@ -433,9 +455,10 @@ def learn_pitch(pf, pi, ppr, edge_count, last_edge_time, frame_time, omega, bloc
     when it is applied. ``omega`` = the encoder's previous speed (NaN: none), ``blocked`` = a fault other
     than SENSOR_CHANGED is active, ``sc_speed`` = the wheel's valid Sin-Cos speed (NaN: none), ``resync`` =
     the sensor ECU restarted (its edge count says nothing about the old one).
-    Returns (last_edge_time, frame_time, alarm): alarm = raise SENSOR_CHANGED."""
+    Returns (last_edge_time, frame_time, edge_count, alarm) for the estimator: an edge whose ideal instant is
+    after the frame is not counted yet (the previous one is handed on); alarm = raise SENSOR_CHANGED."""
     if pi[PI_ENABLED] == 0 or ppr < PPR_MIN or ppr > PPR_MAX:
-        return last_edge_time, frame_time, False
+        return last_edge_time, frame_time, edge_count, False
     pitch = TWO_PI / ppr
     pi[PI_ENC] = ppr
     edges = 1 if pi[PI_RN] == 0 else 0
@@ -454,16 +477,7 @@ def learn_pitch(pf, pi, ppr, edge_count, last_edge_time, frame_time, omega, bloc
                                             edges > 1.25 * expected + JUMP_EDGES)
     if jump:
         # the tooth phase is lost (ECU restart, frames lost beyond what the speed explains): re-find it
-        # by correlation with a significant table, else learn anew
-        _clear_window(pi)
-        if pi[PI_SEARCH] >= 0 or _significant(pf, pi, ppr):
-            pi[PI_SEARCH] = 0
-            pi[PI_STATE] = STATE_SEARCH
-            for k in range(ppr):
-                pf[PF_ZS + k] = 0.0
-                pf[PF_ZN + k] = 0.0
-        else:
-            pitch_restart(pf, pi)
+        _lose_phase(pf, pi, ppr)
         edges = 1
     pi[PI_PREV_VALID] = 1
     pi[PI_PREV_COUNT] = edge_count
@@ -475,9 +489,11 @@ def learn_pitch(pf, pi, ppr, edge_count, last_edge_time, frame_time, omega, bloc
         if sc_speed == sc_speed and abs(sc_speed) > 0.5:
             d = 1 if sc_speed > 0.0 else -1
         if d != pi[PI_DIR]:
-            pi[PI_POS] += d * (edges - 1)    # the first edge after a reversal is the boundary crossed last
+            # the first edge after a reversal is the boundary crossed last - but the Sin-Cos sign comes late at
+            # the turning point, where the edges that decide it are: the phase is checked again
+            pi[PI_POS] += d * (edges - 1)
             pi[PI_DIR] = d
-            _clear_window(pi)
+            _lose_phase(pf, pi, ppr)
         else:
             pi[PI_POS] += d * edges
         pos = pi[PI_POS]
@@ -504,10 +520,12 @@ def learn_pitch(pf, pi, ppr, edge_count, last_edge_time, frame_time, omega, bloc
                 if sc == sc:
                     pf[PF_E_RAW] += (w_raw - sc) ** 2
                     pf[PF_E_COR] += (w_cor - sc) ** 2
+                    pf[PF_E_D] += (w_cor - w_raw) ** 2
                     pi[PI_V_N] += 1
                 elif pi[PI_W_VALID] == 1:
                     pf[PF_E_RAW] += (w_raw - pf[PF_W_RAW]) ** 2
                     pf[PF_E_COR] += (w_cor - pf[PF_W_COR]) ** 2
+                    pf[PF_E_D] += (w_cor - w_raw - pf[PF_W_COR] + pf[PF_W_RAW]) ** 2
                     pi[PI_V_N] += 1
                 pf[PF_W_RAW], pf[PF_W_COR] = w_raw, w_cor
                 pi[PI_W_VALID] = 1
@@ -536,5 +554,16 @@ def learn_pitch(pf, pi, ppr, edge_count, last_edge_time, frame_time, omega, bloc
             pi[PI_RING_POS + q] = pos
             pi[PI_R0], pi[PI_RN] = r0, n + 1
     pi[PI_APPLY] = 1 if pi[PI_PROVEN] == 1 and _significant(pf, pi, ppr) else 0
+    count_out = edge_count
     le, ft = correct_encoder(pf[PF_ENC:], pi[PI_ENC:], pi[PI_POS] % ppr, last_edge_time, frame_time, omega)
-    return le, ft, pi[PI_ALARM] > 0
+    if pi[PI_APPLY] == 1 and le >= ft and edges >= 1 and math.isfinite(omega) and \
+            last_edge_time - pf[PF_TABLE + pi[PI_POS] % ppr] / abs(omega) > ft:
+        # the ideal edge comes after the frame (correct_encoder clamped it to the frame time, a speed spike):
+        # hand on what the ideal wheel gives - the edge before, at its time if known, else one pitch earlier
+        ideal = last_edge_time - pf[PF_TABLE + pi[PI_POS] % ppr] / abs(omega)
+        before = pf[PF_OUT_LE] if pi[PI_OUT_COUNT] == edge_count - 1 else ideal - pitch / abs(omega)
+        if pi[PI_OUT_COUNT] == edge_count - 1 or (pi[PI_OUT_COUNT] < edge_count - 1 and before > pf[PF_OUT_LE]):
+            count_out, le = edge_count - 1, before
+    pi[PI_OUT_COUNT] = count_out
+    pf[PF_OUT_LE] = le
+    return le, ft, count_out, pi[PI_ALARM] > 0

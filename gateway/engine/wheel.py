@@ -330,12 +330,12 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     # follows the Sin-Cos calibration's switch (one switch for the online calibration)
     fc = fault_code(wf, t)
     wi[WI_PITCH + PI_ENABLED] = wi[WI_LEARN + LI_ENABLED]
-    le, ft, changed = learn_pitch(wf[WF_PITCH:], wi[WI_PITCH:], wi[WI_PPR], edge_count, le, ft, wf[WF_EN_OMEGA],
-                                  fc != 0 and fc != F_SENSOR_CHANGED, wf[WF_SC_EST + EST_SPEED] if
-                                  wi[WI_SC_VALID] == 1 else np.nan, resync)
+    le, ft, n, changed = learn_pitch(wf[WF_PITCH:], wi[WI_PITCH:], wi[WI_PPR], edge_count, le, ft, wf[WF_EN_OMEGA],
+                                     fc != 0 and fc != F_SENSOR_CHANGED, wf[WF_SC_EST + EST_SPEED] if
+                                     wi[WI_SC_VALID] == 1 else np.nan, resync)
     if changed:
         raise_fault(wf, wi, F_SENSOR_CHANGED, t)
-    new = encoder_update(kind, enf, eni, edge_count, le, ft, est)
+    new = encoder_update(kind, enf, eni, n, le, ft, est)
     wi[WI_EN_NEW] = 1 if new else 0
     if new:
         _copy(est, wf, WF_EN_EST)
