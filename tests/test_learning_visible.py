@@ -83,6 +83,25 @@ def test_diag_carries_the_learned_model_and_learning_goes_from_learning_to_appli
     assert all(abs(x["Amplitude"] - 4.5 * 1.015) < 0.15 for _, x in d)
 
 
+def test_with_a_calibration_file_the_diag_is_the_sensor_as_corrected():
+    """A --calibration that corrects part of the sensor (offset 0.05 of 0.08 V, gain ratio 1.01 of 1.03, 1 of 2
+    deg): the learned model is composed with it, so the DIAG states the whole sensor (not the 0.03 V left)."""
+    from gateway.calibration import SinCosCorrection, WheelCalibration
+    cal = {"FL": WheelCalibration("FL", sincos=SinCosCorrection(offset_sin=0.05, gain_ratio=1.01,
+                                                                quadrature=math.radians(1.0)))}
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL")})
+    core = GatewayCore(cfg, calibration=cal)
+    LearningStore(core, "/nonexistent-learning-dir", enabled=True)
+    f = frames_for(cfg, 3.0, EFFECTS)
+    d = diag_frames(core.on_frames(f), f[0].timestamp)
+    assert abs(wheel_report(core, "FL")["learned"]["offset_sin"] - 0.03) < 0.003     # what learning corrects
+    late = [x for t, x in d if t > 2.0]
+    assert late and all(x["LearnState"] == 2 for x in late)
+    for x in late:
+        for p in MODEL:
+            assert abs(x[p] - TRUTH[p]) <= 2 * LSB[p] + 1e-9, (p, x[p])
+
+
 def test_before_two_revolutions_the_diag_is_the_window_fit():
     """The first frame (one revolution learned, at 100 rad/s): no learned model yet, so the window fit, as
     without learning, bit for bit but for LearnState."""
@@ -104,7 +123,7 @@ def test_a_sensor_step_shows_withdrawn_then_applied_again():
     cfg, core = engine()
     f = frames_for(cfg, 4.0, {**EFFECTS, "sincos.step_at": STEP_AT, "sincos.step_offset_sin": 0.05}, seed=4)
     d = diag_frames(core.on_frames(f), f[0].timestamp)
-    before = [x for t, x in d if 1.0 < t < STEP_AT]
+    before = [x for t, x in d if STEP_AT - 0.5 < t < STEP_AT]
     assert before and all(x["LearnState"] == 2 and abs(x["OffsetSin"] - 0.08) <= 0.004 for x in before)
     withdrawn = [(t, x) for t, x in d if x["LearnState"] == 3]
     assert withdrawn and all(t > STEP_AT for t, _ in withdrawn)
@@ -305,3 +324,6 @@ def test_a_wrong_learned_model_is_reported_as_differing(recorded):
     cal = {"wheels": {"FL": {"sincos": {"offset_sin": 0.08, "gain_ratio": 1.03, "quadrature": math.radians(2)}}}}
     v = compare(learned, cal)["wheels"]["FL"]
     assert v["verdict"].startswith("differ: OffsetSin by +0.01"), v["verdict"]
+    v = compare(learned, cal, analysed=set())
+    assert v["wheels"]["FL"]["verdict"] == "no offline Sin-Cos fit of this wheel to compare with"
+    assert "offline" not in v["wheels"]["FL"]

@@ -134,10 +134,10 @@ def main() -> None:
         out.append(sg("FaultCode", 58, 4, False, 1, 0, 0, 15, "", "LOGGER"))
         out.append(sg("LearnState", 62, 2, False, 1, 0, 0, 3, "", "LOGGER"))
         out.append("")
-        comments.append(f'CM_ BO_ {did} "Online sensor model and health of wheel {wheel}, 10 Hz. Model: Sin = A(1+GainSin)sin(theta)+OffsetSin, Cos = A(1+GainCos)cos(theta+QuadratureError)+OffsetCos, of the samples after the calibration file (if any). Amplitude and ResidualRms: ellipse fit of the last 100 ms of samples as the gateway uses them (after the online correction).";')
+        comments.append(f'CM_ BO_ {did} "Online sensor model and health of wheel {wheel}, 10 Hz. Model: Sin = A(1+GainSin)sin(theta)+OffsetSin, Cos = A(1+GainCos)cos(theta+QuadratureError)+OffsetCos. Amplitude and ResidualRms: ellipse fit of the last 100 ms of samples as the gateway uses them (after the calibration file and the online correction).";')
         comments.append(f'CM_ SG_ {did} Amplitude "Mean Sin-Cos radius. Raw 1023 = not available (no Sin-Cos sensor or no samples).";')
         for sig in ("OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError"):
-            comments.append(f'CM_ SG_ {did} {sig} "The learned model of the online calibration once it has learned 2 electrical revolutions since its last restart (LearnState 1-3), else (LearnState 0, or too early) the ellipse fit of the last 100 ms of samples without the online correction.";')
+            comments.append(f'CM_ SG_ {did} {sig} "The sensor as the gateway corrects it: the learned model of the online calibration composed with the calibration file, once it has learned 2 electrical revolutions since its last restart (LearnState 1-3); else (LearnState 0, or too early) the ellipse fit of the last 100 ms of samples after the calibration file, without the online correction.";')
         comments.append(f'CM_ SG_ {did} ResidualRms "RMS of the Sin-Cos samples about the fitted ellipse (what the online correction leaves).";')
         comments.append(f'CM_ SG_ {did} FaultCode "Most severe active fault of this wheel; codes in README (0 = none).";')
         comments.append(f'CM_ SG_ {did} LearnState "Online calibration: 0 off (offsets etc. are the window fit), 1 learning (nothing applied yet, or a candidate on probation), 2 applied (the learned correction is in the output), 3 withdrawn (hold-off after a withdrawal, or re-learning after SENSOR_CHANGED). Logs from before this signal read 0.";')

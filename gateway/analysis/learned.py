@@ -5,9 +5,9 @@ carries each wheel's WHEEL_DIAG: with ``LearnState`` 2 (applied) its OffsetSin .
 online calibration's learned model of the Sin-Cos sensor (gateway/engine/run.py, ``learned_sensor_model``).
 The offline side is the analysis' own fit of the same effects (its calibration: offsets, gain ratio,
 quadrature; an effect it did not select counts as absent, 0), converted to WHEEL_DIAG's parameters (gains
-relative to the mean amplitude, in %; quadrature in degrees). The learned model is that of the samples
-after a ``--calibration`` the recorded run applied, the offline fit that of the raw samples: compare logs
-recorded without one.
+relative to the mean amplitude, in %; quadrature in degrees). Both describe the raw sensor: the gateway
+composes what it learned with a ``--calibration`` the recorded run applied (its offsets, gains and
+quadrature; not its harmonics or expected radius, which WHEEL_DIAG does not carry).
 """
 from __future__ import annotations
 
@@ -82,11 +82,15 @@ def offline_model(sec: dict | None, at_s: float | None = None) -> dict:
 NO_LEARNED_STATE = "no learned state in this log"
 
 
-def compare(learned: dict, calibration: dict) -> dict:
+def compare(learned: dict, calibration: dict, analysed=None) -> dict:
     """report.json's ``learned_vs_offline``: per wheel, learned (gateway) vs offline (analysis), the difference per
-    parameter and a verdict; ``summary`` says whether the log had a learned state at all."""
+    parameter and a verdict; ``summary`` says whether the log had a learned state at all. ``analysed``: the
+    wheels whose Sin-Cos the analysis fitted (None: all)."""
     out = {}
     for w, g in learned.items():
+        if "learned" in g and analysed is not None and w not in analysed:
+            out[w] = {**g, "verdict": "no offline Sin-Cos fit of this wheel to compare with"}
+            continue
         if "learned" not in g:
             out[w] = {**g, "verdict": "no learned state in this log (LearnState never 2: "
                                       + ", ".join(f"{k} {v}" for k, v in g["learn_states"].items()) + ")"}
@@ -101,8 +105,10 @@ def compare(learned: dict, calibration: dict) -> dict:
                    "differ: " + ", ".join(f"{p} by {diff[p]:+.4g} {UNITS[p]} (tolerance {TOLERANCE[p]:g})"
                                           for p in beyond)) + note
         out[w] = {**g, "offline": off, "difference": diff, "tolerance": dict(TOLERANCE), "verdict": verdict}
-    n = sum("learned" in e for e in out.values())
-    return {"summary": f"{n} wheel(s) with a learned state compared" if n else NO_LEARNED_STATE, "wheels": out}
+    n = sum("offline" in e for e in out.values())
+    any_learned = any("learned" in e for e in out.values())
+    return {"summary": f"{n} wheel(s) with a learned state compared" if any_learned else NO_LEARNED_STATE,
+            "wheels": out}
 
 
 def markdown(section: dict) -> list[str]:
@@ -112,7 +118,7 @@ def markdown(section: dict) -> list[str]:
         L += ["No learned state in this log (no WHEEL_DIAG frame with LearnState 2 'applied': record the "
               "gateway's outputs with learning on, `run --record`).", ""]
     for w, e in section["wheels"].items():
-        if "learned" not in e:
+        if "offline" not in e:
             L += [f"{w}: {e['verdict']}.", ""]
             continue
         L.append(f"{w}: the gateway applied its learned correction from {e['first_applied_t']:.2f} s; the last "

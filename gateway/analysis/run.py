@@ -560,7 +560,8 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
         # the gateway's own WHEEL_DIAG (recorded outputs) against this analysis' fit of the same effects
         from .learned import compare, gateway_learned
         from .report import calibration_dict
-        section = compare(gateway_learned(frames, db, inp.t0), calibration_dict(result, sensor_ctx, vctx)[0])
+        section = compare(gateway_learned(frames, db, inp.t0), calibration_dict(result, sensor_ctx, vctx)[0],
+                          {w for (w, kind) in sensor_ctx if kind == "sincos"})
         result["learned_vs_offline"] = section
         say(f"online calibration: {section['summary']}")
         for w, e in section["wheels"].items():

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from .. import calibration as C
 from . import decode as D
 from . import encode as E
 from . import learn as L
@@ -51,7 +52,8 @@ GF_DUE_AT = 3
 GF_REF_T = 4
 GF_REF_SPEED = 5         # m/s, NaN = not available
 GF_PERIOD_BITS = 6
-GF_SIZE = 7
+GF_CAL_MODEL = 7         # 5 per wheel: its calibration's Sin-Cos model at the newest sample (note_calibration)
+GF_SIZE = GF_CAL_MODEL + 5 * N_WHEELS
 GI_RECEIVED = 0
 GI_ACCEPTED = 1
 GI_IGNORED = 2
@@ -86,6 +88,7 @@ def new_global_state():
     gf[GF_LAST_TIMER_OUTPUT] = -np.inf
     gf[GF_DUE_AT] = np.inf
     gf[GF_REF_SPEED] = np.nan
+    gf[GF_CAL_MODEL:] = np.nan          # no Sin-Cos sample yet: WHEEL_DIAG composes nothing
     gi = np.zeros(GI_SIZE, np.int64)
     return gf, gi
 
@@ -197,7 +200,7 @@ def _speed_frames(gi, wf, wi, last_out, etab, es, w, T, stamp, out_ts, out_id, o
 
 
 @njit
-def _diag_frame(gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, out_id, out_data, n):
+def _diag_frame(gf, gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, out_id, out_data, n):
     code = W.fault_code(wf[w], T)
     if code != gi[GI_LAST_FAULT + w]:
         _event(gi, events, T, EV_FAULT, w, code)
@@ -205,7 +208,7 @@ def _diag_frame(gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, 
     gi[GI_SENT + 3] += 1
     W.sensor_model(wf[w], wi[w], model, work)
     if model[0] == model[0]:             # samples in the window: the learned model, where there is one
-        learned_sensor_model(wf[w], wi[w], model)
+        learned_sensor_model(gf, wf[w], wi[w], w, model)
     aid = E.encode_diag(etab, es, w, model, code, learn_state(wi[w]), out_data[n])
     return _put(out_ts, out_id, n, stamp, aid)
 
@@ -227,19 +230,45 @@ def learn_state(wi) -> int:
 
 
 @njit
-def learned_sensor_model(wf, wi, model) -> bool:
+def note_calibration(gf, w, calf):
+    """Wheel ``w``'s calibration's Sin-Cos model as it stands at the newest sample (offsets with their drift,
+    channel gains, quadrature with its delay part) into gf[GF_CAL_MODEL + 5 w:], for WHEEL_DIAG (no calf there)."""
+    b = GF_CAL_MODEL + 5 * w
+    elapsed = calf[C.SC_T_LAST] - calf[C.SC_T_BASE] - calf[C.SC_T_REF]
+    if not math.isfinite(elapsed):
+        elapsed = 0.0                      # no sample yet: the offsets as given
+    gf[b] = calf[C.SC_OFFSET_SIN] + calf[C.SC_RATE_SIN] * elapsed
+    gf[b + 1] = calf[C.SC_OFFSET_COS] + calf[C.SC_RATE_COS] * elapsed
+    gf[b + 2], gf[b + 3] = calf[C.SC_GAIN_SIN], calf[C.SC_GAIN_COS]
+    gf[b + 4] = calf[C.SC_QUADRATURE] + calf[C.SC_CHANNEL_DELAY] * calf[C.SC_OMEGA]
+
+
+@njit
+def learned_sensor_model(gf, wf, wi, w, model) -> bool:
     """WHEEL_DIAG's OffsetSin .. QuadratureError (model slots 1-5) from the online calibration's learned model
-    of the calibrated samples, once it has learned MIN_REVS revolutions; False (model untouched: the window
-    fit) before, or with learning off."""
+    (of the calibrated samples) composed with the calibration: the sensor as the gateway corrects it, once
+    MIN_REVS revolutions are learned; False (model untouched: the window fit) before, or with learning off."""
     if wi[W.WI_LEARN + L.LI_ENABLED] == 0 or wi[W.WI_LEARN + L.LI_REVS] < L.MIN_REVS:
         return False
     p = W.WF_LEARN + L.LF_P               # offset_sin, offset_cos (V), gain_sin, gain_cos (1), quadrature (rad)
     for k in range(5):
         if not math.isfinite(wf[p + k]):
             return False
-    model[1], model[2] = wf[p], wf[p + 1]
-    model[3], model[4] = 100.0 * wf[p + 2], 100.0 * wf[p + 3]     # %
-    model[5] = math.degrees(wf[p + 4])
+    o_s, o_c, g_s, g_c, q = wf[p], wf[p + 1], wf[p + 2], wf[p + 3], wf[p + 4]
+    b = GF_CAL_MODEL + 5 * w
+    k_s, k_c, q_c = gf[b + 2], gf[b + 3], gf[b + 4]
+    if k_s > 0.0 and k_c > 0.0 and (k_s != 1.0 or k_c != 1.0 or q_c != 0.0 or gf[b] != 0.0 or gf[b + 1] != 0.0):
+        # undo the calibration's steps on the learned model: s = s_cal / k_s + o_s, and the cosine channel
+        # before its quadrature step c_cal cos q_c - s_cal sin q_c (to first order in the two quadratures)
+        o_c = gf[b + 1] + (o_c * math.cos(q_c) - o_s * math.sin(q_c)) / k_c
+        o_s = gf[b] + o_s / k_s
+        a_s, a_c = (1.0 + g_s) / k_s, (1.0 + g_c) / k_c
+        mean = 0.5 * (a_s + a_c)
+        g_s, g_c = a_s / mean - 1.0, a_c / mean - 1.0
+        q += q_c
+    model[1], model[2] = o_s, o_c
+    model[3], model[4] = 100.0 * g_s, 100.0 * g_c     # %
+    model[5] = math.degrees(q)
     return True
 
 
@@ -340,7 +369,8 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limi
         elif best_kind == K_LOCK:
             n = _lock_frame(gi, wf, wi, last_out, etab, es, best_w, T, stamp, True, out_ts, out_id, out_data, n)
         elif best_kind == K_DIAG:
-            n = _diag_frame(gi, wf, wi, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id, out_data, n)
+            n = _diag_frame(gf, gi, wf, wi, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id, out_data,
+                            n)
         else:
             n = _status_frame(gf, gi, wf, counts, etab, es, faults, T, stamp, out_ts, out_id, out_data, n)
     _set_due_at(gf, gi, rates)
@@ -445,6 +475,7 @@ def on_frame(gf, gi, wf, wi, last_out, rates, est_f, est_i, est_off,
                             est_i[est_off[w, 10]:est_off[w, 11]], est, t, int(rec[D.REC_INDEX]),
                             rec[D.REC_SIN0], rec[D.REC_COS0], rec[D.REC_SIN1], rec[D.REC_COS1], int(rec[D.REC_STATUS]),
                             int(rec[D.REC_GAP]), rec[D.REC_RESYNC] != 0.0)
+                note_calibration(gf, w, est_f[est_off[w, 8]:est_off[w, 9]])
             else:
                 a, b, c, d = est_off[w, 4], est_off[w, 5], est_off[w, 6], est_off[w, 7]
                 W.on_encoder(wf[w], wi[w], est_f[a:b], est_i[c:d], est_f[est_off[w, 12]:est_off[w, 13]],
