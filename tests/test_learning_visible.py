@@ -200,6 +200,12 @@ def test_learning_off_gives_learn_state_0_and_the_window_fit_exactly():
     assert n >= 14
 
 
+def test_an_encoder_only_wheel_has_no_learn_state():
+    cfg, core = engine(sensors="encoder")
+    d = diag_frames(core.on_frames(frames_for(cfg, 1.0)), 0.0)
+    assert d and all(x["LearnState"] == 0 for _, x in d)
+
+
 def test_a_dbc_without_learn_state_still_sends_diag():
     """A DBC from before LearnState (FaultCode 6 bits): the compiled encoder sends without it."""
     import cantools

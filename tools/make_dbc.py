@@ -140,7 +140,7 @@ def main() -> None:
             comments.append(f'CM_ SG_ {did} {sig} "The sensor as the gateway corrects it: the learned model of the online calibration composed with the calibration file, once it has learned 2 electrical revolutions since its last restart (LearnState 1-3); else (LearnState 0, or too early) the ellipse fit of the last 100 ms of samples after the calibration file, without the online correction.";')
         comments.append(f'CM_ SG_ {did} ResidualRms "RMS of the Sin-Cos samples about the fitted ellipse (what the online correction leaves).";')
         comments.append(f'CM_ SG_ {did} FaultCode "Most severe active fault of this wheel; codes in README (0 = none).";')
-        comments.append(f'CM_ SG_ {did} LearnState "Online calibration: 0 off (offsets etc. are the window fit), 1 learning (nothing applied yet, or a candidate on probation), 2 applied (the learned correction is in the output), 3 withdrawn (hold-off after a withdrawal, or re-learning after SENSOR_CHANGED). Logs from before this signal read 0.";')
+        comments.append(f'CM_ SG_ {did} LearnState "Online calibration of the Sin-Cos sensor: 0 off (learning switched off, or no Sin-Cos sensor; offsets etc. are the window fit), 1 learning (nothing applied yet, or a candidate on probation), 2 applied (the learned correction is in the output), 3 withdrawn (hold-off after a withdrawal, or re-learning after SENSOR_CHANGED). Logs from before this signal read 0.";')
         values.append(f'VAL_ {did} LearnState 3 "Withdrawn" 2 "Applied" 1 "Learning" 0 "Off" ;')
         for sig, raw in (("Amplitude", 1023), ("OffsetSin", -128), ("OffsetCos", -128), ("GainSin", -128),
                          ("GainCos", -128), ("QuadratureError", -128), ("ResidualRms", 255)):

@@ -218,10 +218,10 @@ LEARN_OFF, LEARN_LEARNING, LEARN_APPLIED, LEARN_WITHDRAWN = range(4)   # WHEEL_D
 
 @njit
 def learn_state(wi) -> int:
-    """WHEEL_DIAG.LearnState of a wheel from its online calibration's state (gateway.engine.learn)."""
+    """WHEEL_DIAG.LearnState of a wheel from its online Sin-Cos calibration's state (gateway.engine.learn)."""
     b = W.WI_LEARN
-    if wi[b + L.LI_ENABLED] == 0:
-        return LEARN_OFF
+    if wi[b + L.LI_ENABLED] == 0 or wi[W.WI_HAS_SC] == 0:
+        return LEARN_OFF                  # switched off, or no Sin-Cos sensor to learn
     if wi[b + L.LI_ALARM] != 0 or wi[b + L.LI_STATE] == L.STATE_WITHDRAWN:
         return LEARN_WITHDRAWN            # hold-off after a withdrawal, or re-learning after SENSOR_CHANGED
     if wi[b + L.LI_PROVEN] != 0 and wi[b + L.LI_APPLYING] != 0:
