@@ -5,6 +5,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from gateway.codec import load_dbc
 from gateway.config import GatewayConfig, WheelSpec
@@ -289,7 +291,7 @@ def test_a_replaced_tone_wheel_restarts_learning_and_raises_sensor_changed():
     assert res[True][2] < 3e-4 < res[False][2]      # relearned the new wheel; without the rule still the old one
 
 
-def test_a_reversal_keeps_the_tooth_index():
+def test_a_reversal_keeps_the_table_aligned():
     """Forward at 30 rad/s, through zero to -30 rad/s (the Sin-Cos speed gives the direction; the pick-up counts
     up either way): the phase is checked by correlation and found, the table learned forward is applied backward
     - nothing restarts or is withdrawn, learning goes on."""
@@ -314,3 +316,69 @@ def test_a_reversal_keeps_the_tooth_index():
     assert after["revolutions_learned"] >= before["revolutions_learned"] + 10
     truth = aligned(table, true_table(sens["FL"].encoder))
     assert np.all(np.abs(table - truth) < 5 * sigma)
+
+
+# ---------------------------------------------------------------- the kernel alone (property)
+def synthetic_frames(table, omega, duration, frame_period=0.005):
+    """ENC frames of a wheel at constant ``omega`` whose tooth j sits at j pitch + table[j mod ppr]: (edge count,
+    last edge time, frame time), times quantised to the ECU's 1 us."""
+    ppr = len(table)
+    pitch = 2 * math.pi / ppr
+    n = int(omega * duration / pitch) + 2
+    j = np.arange(n)
+    edges = np.floor((j * pitch + table[j % ppr]) / omega * 1e6) * 1e-6 + 0.01
+    ft = np.arange(0.012, duration, frame_period)
+    count = np.searchsorted(edges, ft, side="right")
+    last = np.where(count > 0, edges[np.maximum(count - 1, 0)], 0.0)
+    return count, last, ft
+
+
+def run_kernel(table, omega, duration):
+    pf, pi = np.zeros(P.PF_SIZE), np.zeros(P.PI_SIZE, np.int64)
+    P.pitch_init(pf, pi)
+    ppr = len(table)
+    for c, le, ft in zip(*synthetic_frames(table, omega, duration)):
+        P.learn_pitch(pf, pi, ppr, int(c), float(le), float(ft), omega, False, math.nan, False)
+    return pf, pi
+
+
+def frame_speed_rmse(table, omega, correction, shift):
+    """RMS error of the speed between consecutive frames with their edge times corrected by ``correction``
+    (indexed as the kernel numbers the teeth: sim tooth j is its j - shift)."""
+    ppr = len(table)
+    count, last, ft = synthetic_frames(table, omega, 10 * 2 * math.pi / omega)
+    j = count - 1                                   # the sim's index of each frame's last edge
+    le = last - correction[(j - shift) % ppr] / omega
+    ok = np.diff(count) > 0
+    w = np.diff(count)[ok] * (2 * math.pi / ppr) / np.diff(le)[ok]
+    return math.sqrt(float(np.mean((w - omega) ** 2)))
+
+
+@settings(max_examples=12, deadline=None)
+@given(st.floats(0.005, 0.03), st.floats(0.0, 0.005), st.floats(0.0, 6.28), st.floats(15.0, 120.0),
+       st.integers(0, 10_000))
+@example(0.015625, 0.0039, 0.0, 52.0, 0)      # 1.99 edges per frame: every 2nd tooth seen for revolutions
+@example(0.015625, 0.0039, 0.0, 112.0, 0)     # 4.28: the 11th harmonic aliased to a constant
+def test_any_tooth_table_is_learned_and_removes_the_speed_error(pitch_rms, ecc, phase, omega, seed):
+    """Per tooth within 6 sigma - except, near a whole number of edges per frame (52 rad/s: 2), the table's
+    harmonic that the frames alias to a constant (every 2nd tooth seen for a few revolutions): the fit cannot
+    see it then, nor can the estimator at that speed - so the property that holds at every speed is the
+    speed error between frames, at least 90 % removed (beyond what the 1 us quantisation leaves)."""
+    k = np.arange(PPR)
+    table = np.random.default_rng(seed).normal(0.0, pitch_rms, PPR) * PITCH + ecc * np.sin(k * PITCH + phase)
+    table -= table.mean()
+    pf, pi = run_kernel(table, omega, 50 * 2 * math.pi / omega)
+    learned_table = pf[P.PF_TABLE:P.PF_TABLE + PPR].copy()
+    assert pi[P.PI_APPLY] == 1 and counters(pi)["withdrawn"] == 0 and counters(pi)["restarts"] == 0
+    shift = max(range(PPR), key=lambda s: float(np.dot(learned_table, np.roll(table, -s))))
+    raw = frame_speed_rmse(table, omega, np.zeros(PPR), 0)
+    floor = frame_speed_rmse(table, omega, table, 0)          # the true table: quantisation alone
+    corrected = frame_speed_rmse(table, omega, learned_table, shift)
+    assert corrected < floor + 0.1 * raw, (raw, floor, corrected)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.floats(10.0, 200.0))
+def test_an_ideal_tone_wheel_is_never_corrected(omega):
+    pf, pi = run_kernel(np.zeros(PPR), omega, 40 * 2 * math.pi / omega)
+    assert pi[P.PI_APPLY] == 0 and pi[P.PI_PROVEN] == 0 and counters(pi)["revolutions_learned"] >= 20

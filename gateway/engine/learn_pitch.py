@@ -50,6 +50,12 @@ once the table is significant, a revolution whose residuals are on average more 
 expected scatter (plus ``JUMP_FLOOR``), ``JUMP_REVS`` in a row, restarts learning (counter ``restarts``) and
 the wheel step raises SENSOR_CHANGED for ``ALARM_REVS`` revolutions.
 
+Limit: near a whole number of edges per frame (52 rad/s at 48 ppr: 1.99), or generally where the frames'
+sampling aliases a harmonic of the table to a constant (112 rad/s: the 11th), that harmonic is unobservable
+for as long as the speed stays there and converges only slowly (2-4e-4 rad after 50 revolutions, beyond the
+sigmas); the estimator at that speed samples the teeth the same way and barely sees it either (the speed error
+between frames is still more than 90 % removed: tests/test_learning_tonewheel.py, the property test).
+
 State: the wheel's ``wf[WF_PITCH:]`` (``PF_*``) and ``wi[WI_PITCH:]`` (``PI_*``); the slots below
 ``PF_SAVED_END`` / ``PI_SAVED_END`` are persisted by ``gateway.learning_state``. Learning needs
 8 <= ppr <= ``PPR_MAX``. Per ENC frame with a new edge: about 30 flops; once per revolution a fit over the
