@@ -1,6 +1,6 @@
 """The online Sin-Cos calibration (gateway/engine/learn.py) against the goals of issue 13, on the simulator.
 
-    .venv/bin/python benchmarks/learning.py [--quick] [--json PATH]
+    .venv/bin/python benchmarks/learning.py [--quick] [--json PATH]   (--quick: 30 and 100 rad/s only)
 
 Every case runs the simulated front-left wheel (Sin-Cos + 48-tooth tone wheel, default phase-fit estimator)
 through the whole engine (``GatewayCore.on_frames``) from a cold start, no calibration file, and compares the
@@ -11,8 +11,11 @@ each scenario, used for every run of it). RMSE in rad/s.
   20 .. 30 with learning, without, and of the clean sensor (goal: with learning <= 1.10 x clean); and the
   convergence curve: the first revolution from which every later window is within 10 % of the clean
   sensor's same window; and the worst window of (with learning) / (without).
-- ``full_effects``: the same at 30 rad/s with everything the issue lists: + 3rd harmonic 1 %, tooth pitch
-  errors 2 % and eccentricity 0.003 rad (neither is learned online yet).
+- ``effects``: one effect at a time and the issue's whole list, the same metrics: ``harmonic`` (3rd harmonic
+  1 % alone, 30 rad/s), ``delay_ramp`` (a 50 us channel delay while the wheel accelerates 10 -> 100 rad/s over
+  the 30 revolutions; with the delay learned, the quadrature follows the speed), ``teeth`` (tooth pitch errors
+  2 % + eccentricity 0.003 rad alone, 30 rad/s), and ``full`` (offset 0.08 V + gain 3 % + quadrature 2 deg +
+  3rd harmonic 1 % + the teeth) at 10, 30 and 100 rad/s.
 - ``torsional``: clean sensor, 60 rad/s with a true 14 Hz oscillation of 3 rad/s: RMSE with learning over
   without (goal: changes by less than 2 %), and what was applied.
 - ``step``: the cold-start effects, then offset +0.05 V at t = 5 s, at 30 rad/s: revolutions after the step
@@ -44,12 +47,16 @@ from gateway.learning_state import LearningStore, wheel_report  # noqa: E402
 from gateway.outputs import decode_outputs  # noqa: E402
 from gateway.sim import generate_frames, make_scenario  # noqa: E402
 from gateway.sim.ecu import sensors_for  # noqa: E402
+from gateway.sim.scenarios import WheelMotion  # noqa: E402
 
 WHEEL = "FL"
 EFFECTS = {"sincos.offset_sin": 0.08, "sincos.gain_sin": 1.03, "sincos.quadrature": math.radians(2.0)}
 STEP = {"sincos.step_at": 5.0, "sincos.step_offset_sin": 0.05}
 #: the issue's whole list: what the ellipse cannot describe (3rd harmonic) and the tone wheel's teeth too
 FULL = {**EFFECTS, "sincos.harmonic3": 0.01, "encoder.pitch_error": 0.02, "encoder.eccentricity": 0.003}
+HARMONIC = {"sincos.harmonic3": 0.01}
+DELAY = {"sincos.channel_delay": 50e-6}
+TEETH = {"encoder.pitch_error": 0.02, "encoder.eccentricity": 0.003}
 GOAL_REVS, GOAL_WITHIN, GOAL_TORSIONAL, GOAL_NEVER_WORSE = 20, 1.10, 0.02, 1.05
 
 
@@ -115,9 +122,23 @@ def converged_at(on, clean, start=0) -> int | None:
     return None
 
 
-def cold(speed: float, revs_total: int = 30, effects=None) -> dict:
+def ramp(v0: float, v1: float, revs_total: int):
+    """The wheel accelerating uniformly from v0 to v1 rad/s over revs_total revolutions (and 0.5 more at v1)."""
+    angle = revs_total * 2 * math.pi
+    accel = (v1 ** 2 - v0 ** 2) / (2 * angle)
+    t_ramp = (v1 - v0) / accel
+    duration = t_ramp + 0.5 * 2 * math.pi / v1
+    sc = make_scenario("constant", duration, speed=v0)
+    t = np.arange(0.0, duration + 5e-4, 5e-4)
+    omega = np.minimum(v0 + accel * t, v1)
+    for pos in sc.wheels:
+        sc.wheels[pos] = WheelMotion(t, omega, np.where(t < t_ramp, accel, 0.0))
+    return sc
+
+
+def cold(speed: float, revs_total: int = 30, effects=None, scenario=None) -> dict:
     duration = max(2.0, (revs_total + 0.5) * 2 * math.pi / speed)
-    sc = make_scenario("constant", duration, speed=speed)
+    sc = scenario if scenario is not None else make_scenario("constant", duration, speed=speed)
     clean = run_case(sc, None, True)
     delay = fit_delay(sc, clean[0], clean[1], clean[5])
     effects = effects or EFFECTS
@@ -192,26 +213,41 @@ def cpu(duration: float = 10.0, repeat: int = 5) -> dict:
             "frames_per_s_of_bus": len(frames) / duration}
 
 
+def fmt(v) -> str:
+    """A learned value for the printout ('-': not learned, e.g. a delay at a constant speed)."""
+    return "-" if v is None else f"{v:.4g}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="30 and 100 rad/s only for the cold start")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     speeds = (30.0, 100.0) if args.quick else (10.0, 30.0, 100.0)
-    res = {"cold": [cold(s) for s in speeds], "full_effects": cold(30.0, effects=FULL), "torsional": torsional(),
-           "step": step(), "cpu": cpu()}
+    res = {"cold": [cold(s) for s in speeds],
+           "effects": {"harmonic": cold(30.0, effects=HARMONIC),
+                       "delay_ramp": cold(10.0, effects=DELAY, scenario=ramp(10.0, 100.0, 30)),
+                       "teeth": cold(30.0, effects=TEETH),
+                       **{f"full_{s:.0f}": cold(s, effects=FULL) for s in speeds}},
+           "torsional": torsional(), "step": step(), "cpu": cpu()}
     for c in res["cold"]:
         print(f"cold start {c['speed']:5.0f} rad/s: RMSE rev 20-30 clean {c['rmse_clean']:.4f}, learning "
               f"{c['rmse_learning']:.4f} ({c['ratio_to_clean']:.3f} x clean), no learning {c['rmse_no_learning']:.4f};"
               f" within 10 % from revolution {c['revolutions_to_10pct']}, worst window "
               f"{c['worst_ratio_to_uncorrected']:.3f} x uncorrected; goal {'met' if c['goal_met'] else 'NOT met'}")
-        print(f"    learned {', '.join(f'{k} {v:.4g}' for k, v in c['learned']['learned'].items())}; "
+        print(f"    learned {', '.join(f'{k} {fmt(v)}' for k, v in c['learned']['learned'].items())}; "
               f"state {c['learned']['state']}, counters {c['learned']['counters']}")
-    c = res["full_effects"]
-    print(f"all the issue's effects (+ 3rd harmonic 1 %, teeth 2 % + eccentricity 0.003 rad), 30 rad/s: RMSE rev "
-          f"20-30 clean {c['rmse_clean']:.4f}, learning {c['rmse_learning']:.4f} ({c['ratio_to_clean']:.3f} x clean), "
-          f"no learning {c['rmse_no_learning']:.4f}; applied {c['learned']['applied'] or 'nothing'}, withdrawn "
-          f"{c['learned']['counters']['withdrawn']}; goal {'met' if c['goal_met'] else 'NOT met (the harmonic is not learned)'}")
+    for name, c in res["effects"].items():
+        print(f"{name:>10} {c['speed']:5.0f} rad/s: RMSE rev 20-30 clean {c['rmse_clean']:.4f}, learning "
+              f"{c['rmse_learning']:.4f} ({c['ratio_to_clean']:.3f} x clean), no learning {c['rmse_no_learning']:.4f};"
+              f" within 10 % from revolution {c['revolutions_to_10pct']}; applied "
+              f"{', '.join(c['learned']['applied']) or 'nothing'}, withdrawn {c['learned']['counters']['withdrawn']};"
+              f" goal {'met' if c['goal_met'] else 'NOT met'}")
+        lr = c["learned"]["learned"]
+        print(f"    learned harmonic {fmt(lr['harmonic3_re'])} + j {fmt(lr['harmonic3_im'])} %, channel delay "
+              f"{fmt(lr['channel_delay'])} us; windows of {c['window_revolutions']} rev., learning / clean: "
+              + " ".join("-" if a is None or b is None else f"{a / b:.2f}"
+                         for a, b in zip(c["curve"]["learning"], c["curve"]["clean"])))
     t = res["torsional"]
     print(f"torsional 14 Hz, clean sensor: RMSE no learning {t['rmse_no_learning']:.4f}, learning "
           f"{t['rmse_learning']:.4f} ({100 * t['change']:+.2f} %), applied {t['learned']['applied'] or 'nothing'};"

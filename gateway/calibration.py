@@ -343,6 +343,10 @@ def _static_and_dynamic(f, i, s, c):
     return s, c
 
 
+#: steps 3-4 alone, the online calibration's way of applying what it learned (gateway/engine/learn.py)
+correct_quadrature_delay_harmonics = _static_and_dynamic
+
+
 @njit_noalloc
 def _correct_sincos_arrays(f, i, t, s, c, segment, out_s, out_c):
     for k in range(len(s)):

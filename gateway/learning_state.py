@@ -56,18 +56,25 @@ def _finite(x: float):
 
 
 def wheel_report(engine, pos: str) -> dict:
-    """State, learned parameters (V, %, deg) with their sigmas, the candidate correction's parameters and those
-    applied (the candidate once the verdict has proven it), and the counters of one wheel."""
+    """State, learned parameters (V, %, deg; the 3rd harmonic in % of the amplitude, the channel delay in us and
+    the quadrature at standstill it implies, in deg) with their sigmas, the candidate correction's parameters
+    and those applied (the candidate once the verdict has proven it), and the counters of one wheel."""
     lf, li = wheel_arrays(engine, pos)
     p, s = lf[L.LF_P:L.LF_P + 6].tolist(), lf[L.LF_PS:L.LF_PS + 5].tolist()
-    unit = (1.0, 1.0, 100.0, 100.0, math.degrees(1.0))
-    tgt = lf[L.LF_TARGET:L.LF_TARGET + 6]
+    p += lf[L.LF_HP:L.LF_HP + 2].tolist() + lf[L.LF_DP:L.LF_DP + 2].tolist()
+    s += lf[L.LF_HPS:L.LF_HPS + 2].tolist() + lf[L.LF_DPS:L.LF_DPS + 2].tolist()
+    names = (*L.PARAM_NAMES, "harmonic3_re", "harmonic3_im", "quadrature_at_standstill", "channel_delay")
+    unit = (1.0, 1.0, 100.0, 100.0, math.degrees(1.0), 100.0, 100.0, math.degrees(1.0), 1e6)
+    tgt = lf[L.LF_TARGET:L.LF_TARGET + L.NCORR]
     candidate = [n for j, n in enumerate(L.PARAM_NAMES) if tgt[j] != L.IDENTITY[j]]
+    candidate += ["channel_delay"] if tgt[L.CR_TAU] != 0.0 else []
+    candidate += ["harmonic3"] if tgt[L.CR_HRE] != 0.0 or tgt[L.CR_HIM] != 0.0 else []
+    idx = (0, 1, 2, 3, 4, 6, 7, 8, 9)      # p[5] is the amplitude
     return {
         "enabled": bool(li[L.LI_ENABLED]), "state": L.STATE_NAMES[int(li[L.LI_STATE])],
         "revolutions": int(li[L.LI_REVS]),
-        "learned": {n: _finite(p[j] * unit[j]) for j, n in enumerate(L.PARAM_NAMES)},
-        "sigma": {n: _finite(s[j] * unit[j]) for j, n in enumerate(L.PARAM_NAMES)},
+        "learned": {n: _finite(p[k] * unit[j]) for j, (n, k) in enumerate(zip(names, idx))},
+        "sigma": {n: _finite(s[j] * unit[j]) for j, n in enumerate(names)},
         "candidate": candidate, "applied": candidate if li[L.LI_PROVEN] else [],
         "counters": {n: int(li[L.LI_CNT + j]) for j, n in enumerate(L.COUNTER_NAMES)},
     }
@@ -130,7 +137,7 @@ class LearningStore:
             li[:L.LI_SAVED_END] = li_saved
             li[L.LI_ENABLED] = 1
             if li[L.LI_PROVEN]:
-                lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]   # in use from the first sample
+                lf[L.LF_APPLIED:L.LF_APPLIED + L.NCORR] = lf[L.LF_TARGET:L.LF_TARGET + L.NCORR]   # in use at once
                 li[L.LI_APPLYING] = 1
             loaded.append(pos)
             r = wheel_report(self.engine, pos)

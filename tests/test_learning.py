@@ -12,12 +12,14 @@ from gateway.core import GatewayCore
 from gateway.engine import learn as L
 from gateway.faults import Fault
 from gateway.learning_state import LearningStore, wheel_arrays, wheel_report
+from gateway.outputs import decode_outputs
 from gateway.sim import faults as inject
 from gateway.sim import generate_frames, make_scenario
 from gateway.sim.ecu import sensors_for
 from gateway.sim.scenarios import WheelMotion
 
 EFFECTS = {"sincos.offset_sin": 0.08, "sincos.gain_sin": 1.03, "sincos.quadrature": math.radians(2.0)}
+HARMONIC = {**EFFECTS, "sincos.harmonic3": 0.01}
 
 
 def engine(sensors="sincos+encoder", periods=1, learning=True, tmp=None, calibration=None):
@@ -45,6 +47,45 @@ def test_learns_offset_gain_and_quadrature_with_their_uncertainty():
     assert r["state"] == "converged"
     assert set(r["applied"]) == {"offset_sin", "gain_sin", "gain_cos", "quadrature"}   # offset_cos is 0: not
     assert r["counters"]["revolutions_learned"] >= 8 and r["counters"]["withdrawn"] == 0
+
+
+def test_learns_the_3rd_harmonic_beside_the_other_effects_and_reports_it():
+    """The issue's Sin-Cos effects with a 1 % 3rd harmonic: the harmonic is learned as one (the gains as the
+    sensor's 1.48 %, not the ellipse's 0.48 %), applied, and the speed error is that of the clean sensor."""
+    cfg, core, _ = engine()
+    f = frames_for(cfg, duration=3.0, effects=HARMONIC)
+    outs = core.on_frames(f)
+    r = wheel_report(core, "FL")
+    # + 0.06 %: second order, the harmonic times the 2 deg quadrature (0.035 %) and the 1.5 % gain
+    assert abs(r["learned"]["harmonic3_re"] - 1.0) < 3 * r["sigma"]["harmonic3_re"] + 0.06, r
+    assert abs(r["learned"]["harmonic3_im"]) < 3 * r["sigma"]["harmonic3_im"] + 0.06, r
+    assert set(r["applied"]) == {"offset_sin", "gain_sin", "gain_cos", "quadrature", "harmonic3"}
+    lf, _ = wheel_arrays(core, "FL")
+    assert abs(1 / lf[L.LF_TARGET + 2] - 1 - 0.01478) < 0.001       # the sensor's gain, harmonic apart
+    clean = GatewayCore(cfg)
+    LearningStore(clean, "/nonexistent-learning-dir")
+    t0 = f[0].timestamp
+    rmse = {}
+    for name, o in (("learned", outs), ("clean", clean.on_frames(frames_for(cfg, duration=3.0)))):
+        c = decode_outputs(o)["FL"]
+        m = (c["t"] - t0 > 2.0) & np.isfinite(c["speed"])
+        rmse[name] = math.sqrt(float(np.mean((c["speed"][m] - 30.0) ** 2)))
+    assert rmse["learned"] < 1.10 * rmse["clean"], rmse
+
+
+def test_learns_a_channel_delay_on_a_speed_ramp():
+    """50 us channel delay, the wheel accelerating 10 -> 150 rad/s: learned as a delay (not a quadrature that
+    lags the speed), within 3 sigma, and applied."""
+    cfg, core, _ = engine()
+    t = np.linspace(0.0, 6.0, 6001)
+    omega = 10.0 + 140.0 * t / 6.0
+    sc = make_scenario("constant", 6.0, speed=10.0)
+    for pos in sc.wheels:
+        sc.wheels[pos] = WheelMotion(t, omega, np.full_like(t, 140.0 / 6.0))
+    core.on_frames(generate_frames(sc, sensors_for(cfg, {"sincos.channel_delay": 50e-6}), seed=3))
+    r = wheel_report(core, "FL")
+    assert abs(r["learned"]["channel_delay"] - 50.0) < 3 * r["sigma"]["channel_delay"], r
+    assert r["sigma"]["channel_delay"] < 10.0 and "channel_delay" in r["applied"], r
 
 
 def test_the_uncertainty_is_honest_over_seeds():
@@ -135,8 +176,10 @@ def test_periods_two_learns_per_electrical_revolution():
 
 # ---------------------------------------------------------------- state files
 def test_state_is_saved_atomically_and_loaded_into_a_new_engine(tmp_path):
+    """With the 3rd harmonic too: its sums and the delay regression's are saved slots (the delay regression has
+    its revolutions but no spread of speed at 30 rad/s: no delay)."""
     cfg, core, store = engine(tmp=tmp_path)
-    f = frames_for(cfg, duration=2.0, effects=EFFECTS)
+    f = frames_for(cfg, duration=2.0, effects=HARMONIC)
     core.on_frames(f)
     store.save()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["learning-FL.json"]   # no temporary file left
@@ -147,9 +190,12 @@ def test_state_is_saved_atomically_and_loaded_into_a_new_engine(tmp_path):
     lf1, li1 = wheel_arrays(core, "FL")
     lf2, li2 = wheel_arrays(core2, "FL")
     np.testing.assert_array_equal(lf1[:L.LF_SAVED_END], lf2[:L.LF_SAVED_END])
-    np.testing.assert_array_equal(lf2[L.LF_APPLIED:L.LF_APPLIED + 6], lf1[L.LF_TARGET:L.LF_TARGET + 6])
+    np.testing.assert_array_equal(lf2[L.LF_APPLIED:L.LF_APPLIED + L.NCORR], lf1[L.LF_TARGET:L.LF_TARGET + L.NCORR])
+    loaded = wheel_report(core2, "FL")
+    assert loaded["applied"] == wheel_report(core, "FL")["applied"] and "harmonic3" in loaded["applied"]
+    assert abs(loaded["learned"]["harmonic3_re"] - 1.0) < 0.1 and lf2[L.LF_D + L.D_N] > 5
     # the restarted gateway goes on from what it knew (the same sensor: no restart, no fault)
-    core2.on_frames(frames_for(cfg, duration=0.5, effects=EFFECTS, seed=9))
+    core2.on_frames(frames_for(cfg, duration=0.5, effects=HARMONIC, seed=9))
     r = wheel_report(core2, "FL")
     assert r["counters"]["restarts"] == 0 and r["state"] == "converged"
     assert r["revolutions"] == wheel_report(core, "FL")["revolutions"] + r["counters"]["revolutions_learned"]

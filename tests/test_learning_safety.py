@@ -60,7 +60,7 @@ def test_a_correction_worse_than_none_is_withdrawn(sensors, verdict):
         cfg, core = engine(sensors)
         lf, li = wheel_arrays(core, "FL")
         lf[:L.LF_SAVED_END], li[:L.LI_SAVED_END] = saved_f, saved_i
-        lf[L.LF_APPLIED:L.LF_APPLIED + 6] = lf[L.LF_TARGET:L.LF_TARGET + 6]
+        lf[L.LF_APPLIED:L.LF_APPLIED + L.NCORR] = lf[L.LF_TARGET:L.LF_TARGET + L.NCORR]
         li[L.LI_APPLYING] = 1
         lf[L.LF_K_JUMP] = math.inf            # this test is about the other rule
         if not rule:
@@ -153,19 +153,21 @@ def test_abs_cycling_raises_nothing_on_clean_sensors():
 
 
 # ---------------------------------------------------------------- never worse, whatever the sensor has
-NOT_AN_ELLIPSE = {"harmonic3": {"FL.sincos.harmonic3": 0.01}, "eccentric_magnet": {"FL.sincos.amplitude_revolution": 0.02}}
+NOT_AN_ELLIPSE = {"eccentric_magnet": {"FL.sincos.amplitude_revolution": 0.02}}
 AFFINE = {"offset_gain_quadrature": EFFECTS, "channel_delay": {"FL.sincos.channel_delay": 2e-4}}
+HARMONIC = {"harmonic3": {"FL.sincos.harmonic3": 0.01}}
 
 
 @pytest.mark.parametrize("sensors", ["sincos+encoder", "sincos"])
-@pytest.mark.parametrize("name", sorted({**NOT_AN_ELLIPSE, **AFFINE}))
+@pytest.mark.parametrize("name", sorted({**NOT_AN_ELLIPSE, **AFFINE, **HARMONIC}))
 def test_never_worse_than_without_learning_on_an_abs_stop(sensors, name):
     """The ABS stop (slip cycling, 500-1500 rad/s^2) with each effect: learning never makes the speed error
-    against the truth worse; what the ellipse model describes it reduces, what it does not (a 3rd harmonic
-    looks like a gain mismatch, an eccentric magnet like an offset) it withdraws without applying it."""
+    against the truth worse; what the model describes it reduces, what it does not (an eccentric magnet looks
+    like an offset) it withdraws without applying it. A 3rd harmonic (to the ellipse a gain mismatch) is
+    learned from the angle, which the slip cycling disturbs: never worse, better where it is applied."""
     cfg = GatewayConfig(wheels={"FL": WheelSpec("FL", sensors=sensors)})
     sc = make_scenario("abs")
-    eff = {**NOT_AN_ELLIPSE, **AFFINE}[name]
+    eff = {**NOT_AN_ELLIPSE, **AFFINE, **HARMONIC}[name]
     f = generate_frames(sc, sensors_for(cfg, {k.replace("FL.", "") if k.startswith("FL.") else k: v
                                               for k, v in eff.items()}), seed=2)
     rmse = {}
@@ -182,5 +184,8 @@ def test_never_worse_than_without_learning_on_an_abs_stop(sensors, name):
     if name in NOT_AN_ELLIPSE:
         assert r["applied"] == [] and r["counters"]["withdrawn"] >= 1
         assert rmse[True] == rmse[False]
+    elif name in HARMONIC:
+        assert rmse[True] <= rmse[False], rmse
+        assert set(r["applied"]) <= {"harmonic3"} or "harmonic3" in r["applied"], r   # no gain in its place
     else:
         assert rmse[True] < 0.8 * rmse[False], rmse
