@@ -189,3 +189,28 @@ def test_never_worse_than_without_learning_on_an_abs_stop(sensors, name):
         assert set(r["applied"]) <= {"harmonic3"} or "harmonic3" in r["applied"], r   # no gain in its place
     else:
         assert rmse[True] < 0.8 * rmse[False], rmse
+
+
+# ---------------------------------------------------------------- replay = live
+def test_the_harmonic_and_delay_state_is_in_the_arrays_whatever_the_chunking():
+    """A speed ramp with a 3rd harmonic and a channel delay (both applied, with the calibration kernel's speed
+    tracker): the whole log at once and in chunks of 37 frames give the same outputs byte for byte."""
+    from gateway.sim.scenarios import WheelMotion
+    cfg = GatewayConfig(wheels={"FL": WheelSpec("FL")})
+    t = np.linspace(0.0, 4.0, 4001)
+    sc = make_scenario("constant", 4.0, speed=20.0)
+    for pos in sc.wheels:
+        sc.wheels[pos] = WheelMotion(t, 20.0 + 30.0 * t, np.full_like(t, 30.0))
+    f = generate_frames(sc, sensors_for(cfg, {**EFFECTS, "sincos.harmonic3": 0.01, "sincos.channel_delay": 50e-6}),
+                        seed=5)
+    outs = []
+    for chunk in (len(f), 37):
+        core = GatewayCore(cfg)
+        LearningStore(core, "/nonexistent-learning-dir")
+        got = []
+        for k in range(0, len(f), chunk):
+            got += [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(f[k:k + chunk])]
+        outs.append(got)
+        r = wheel_report(core, "FL")
+    assert {"harmonic3", "channel_delay"} <= set(r["applied"]), r
+    assert outs[0] == outs[1]
