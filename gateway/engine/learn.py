@@ -23,7 +23,9 @@ Uncertainty: ``cov(x) ~ s^2 N^-1`` with ``s^2`` the weighted residual variance o
 under forgetting: the weights are <= 1), propagated to each physical parameter with a finite-difference
 Jacobian of the conic -> (offsets, gains, quadrature) conversion (the conversion ``ellipse_fit_ring`` also
 does for WHEEL_DIAG). A parameter is applied only when it is significant, ``|p| > K_SIG sigma`` and larger
-than what matters for the speed (``MIN_EFFECT``), and only after ``MIN_REVS`` accepted revolutions; the
+than what matters for the speed (``MIN_EFFECT``), and only after ``MIN_HARMONIC_REVS`` accepted revolutions
+(the harmonic must be known before the gains and the quadrature can be, and a partial candidate, the offsets
+alone beside a large gain ripple, can be judged worse than none); the
 applied correction moves to a new value over about half an electrical revolution (a step of the corrected
 angle would be a speed spike in the estimator).
 
@@ -37,7 +39,9 @@ Safety (each rule has a test, tests/test_learning_safety.py):
   a speed ripple, real motion adds to both alike). Not the radius: geometry alone cannot tell a 90 mV offset
   from a 2 % once-per-revolution amplitude (an eccentric magnet, P = 1), nor a gain mismatch from a 3rd
   harmonic (to first order both give the same curve; their angle errors differ in sign). The candidate is
-  applied to the output only after ``PROVE_REVS`` revolutions in a row better than none. A candidate
+  applied to the output only after ``PROVE_REVS`` revolutions in a row better than none; a revolution whose
+  angle is more than ``ANGLE_CALM`` RMS from a smooth motion (ABS cycling) cannot prove it (the comparison
+  then measures the motion), only find it worse. A candidate
   (applied or not) worse than none by ``WORSE_MARGIN`` for ``WORSE_REVS`` revolutions in a row is withdrawn
   at once (counter ``withdrawn``), learning restarts, and nothing is applied for ``HOLDOFF_REVS``
   revolutions (doubled with each further withdrawal).
@@ -98,7 +102,7 @@ MIN_EFFECT = (0.001, 0.001, 0.0003, 0.0003, 0.0003)   # V, V, 1, 1, rad: below, 
                             # is < 0.01 rad/s per 100 rad/s, under the noise; a clean sensor is left alone
 MIN_HARMONIC = 0.0005       # relative 3rd-harmonic amplitude (re, im): its angle error is about twice a gain's
 MIN_DELAY = 1e-6            # s: 0.0003 rad of quadrature at 300 rad/s
-MIN_REVS = 2                # revolutions learned before anything is applied
+MIN_REVS = 2                # revolutions learned before SENSOR_CHANGED clears and the state may be converged
 MIN_HARMONIC_REVS = 4       # revolutions (effective ones for the harmonic) before anything is applied: the
                             # harmonic's scatter is a sigma then (the ellipse alone takes it for gains)
 ANGLE_QUIET = 0.01          # rad: a revolution whose angle the smooth motion leaves more than this RMS (a torsional
