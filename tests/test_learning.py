@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from gateway.codec import default_dbc_path, load_dbc
 from gateway.config import GatewayConfig, WheelSpec
 from gateway.core import GatewayCore
 from gateway.engine import learn as L
@@ -152,14 +153,18 @@ def test_learning_off_changes_nothing():
 
 def test_a_clean_sensor_is_left_alone():
     """Four clean wheels: whatever noise makes of the learned values stays below what is applied, so the
-    outputs are those of a gateway without learning, byte for byte (a replay from a cold start reproduces them)."""
+    outputs are those of a gateway without learning, byte for byte (a replay from a cold start reproduces them)
+    - all but WHEEL_DIAG, which says that learning is on and carries the learned model
+    (tests/test_learning_visible.py: within a resolution step of the window fit)."""
     cfg = GatewayConfig()
     f = generate_frames(make_scenario("constant", 4.0, speed=60.0), sensors_for(cfg), seed=8)
+    diag = {load_dbc(default_dbc_path()).get_message_by_name(f"WHEEL_DIAG_{pos}").frame_id for pos in cfg.wheels}
     outs = {}
     for learning in (True, False):
         core = GatewayCore(cfg)
         LearningStore(core, "/nonexistent-learning-dir", enabled=learning)
-        outs[learning] = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(f)]
+        outs[learning] = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in core.on_frames(f)
+                          if m.arbitration_id not in diag]
         if learning:
             for pos in cfg.wheels:
                 r = wheel_report(core, pos)
