@@ -185,13 +185,15 @@ _SOL_SOCKET, _MSG_DONTROUTE, _MSG_DONTWAIT = int(socket.SOL_SOCKET), int(socket.
 _STAMP_LEN = socket.CMSG_LEN(_TIMESPEC.size)     # ancillary data that holds a whole timespec
 
 
-def _recvmmsg():
+def _libc_call(name: str):
+    """libc's ``recvmmsg`` or ``sendmmsg`` (int fd, struct mmsghdr *, unsigned n, int flags[, timeout]), or None."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        f = libc.recvmmsg
+        f = getattr(libc, name)
     except (OSError, AttributeError):
         return None
-    f.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_void_p)
+    f.argtypes = (ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int) + (
+        (ctypes.c_void_p,) if name == "recvmmsg" else ())
     f.restype = ctypes.c_int
     return f
 
@@ -243,7 +245,7 @@ class FrameReader:
         self._cm_ts = self._ctl[:, cm:cm + 16].view(np.int64)
         self._controllen[:] = _ANCILLARY
         self._hdr_ptr = ctypes.addressof(self._hdr)
-        self._mm = _recvmmsg() if batched and isinstance(sock, socket.socket) else None
+        self._mm = _libc_call("recvmmsg") if batched and isinstance(sock, socket.socket) else None
         self._dissect(0, *self._columns(0))     # load (or compile) the kernel now, not on the first drain
 
     def fileno(self) -> int:
@@ -321,40 +323,67 @@ class FrameReader:
 
 class FrameWriter:
     """Writes output frames to a kernel CAN socket as ``struct can_frame`` records straight from the engine's
-    arrays (``OutputFrames``: ids, payloads, lengths): one ``send`` with MSG_DONTWAIT per frame (CAN_RAW takes
-    one frame per call), no ``can.Message`` and no python-can ``send`` per frame. A refused frame (transmit
-    queue full, link down) is reported back, never waited for."""
+    arrays (``OutputFrames``: ids, payloads, lengths), no ``can.Message`` and no python-can ``send`` per frame.
+    One compiled kernel (``engine.decode.pack_can_frames``) fills a record buffer allocated once, and one
+    ``sendmmsg(2)`` (ctypes; each record its own datagram, as CAN_RAW takes one frame per message) hands them
+    all to the kernel with MSG_DONTWAIT; without it (a socket-like object in tests, no such call) Python's
+    ``send`` per record. A refused frame (transmit queue full, link down) is reported back, never waited for,
+    and the frames after it are still offered."""
 
-    def __init__(self, sock: socket.socket):
+    def __init__(self, sock: socket.socket, limit: int = DRAIN_LIMIT, batched: bool = True):
         self.sock = sock
-
-    @staticmethod
-    def records(out) -> np.ndarray:
-        """(n, CAN_MTU) classic frames: can_id (standard ids, no flags), len, data zero padded beyond it."""
-        n = len(out)
-        rec = np.zeros((n, CAN_MTU), np.uint8)
-        rec[:, :4] = np.ascontiguousarray(out.arb_id, "=u4").view(np.uint8).reshape(n, 4)
-        rec[:, 4] = out.length
-        rec[:, 8:] = out.data[:, :8]
-        rec[:, 8:][np.arange(8)[None, :] >= np.asarray(out.length)[:, None]] = 0
-        return rec
+        self.limit = n = limit
+        self.rec = np.zeros((n, CAN_MTU), np.uint8)
+        self._can_id = self.rec.view(np.uint32)[:, 0]
+        self._flat = memoryview(self.rec.reshape(-1))
+        self._iov = (_Iovec * n)()
+        self._hdr = (_Mmsghdr * n)()
+        base = self.rec.ctypes.data
+        for i in range(n):
+            self._iov[i].iov_base = base + i * CAN_MTU
+            self._iov[i].iov_len = CAN_MTU
+            self._hdr[i].msg_hdr.msg_iov = ctypes.addressof(self._iov[i])
+            self._hdr[i].msg_hdr.msg_iovlen = 1
+        self._hdr_ptr, self._hdr_size = ctypes.addressof(self._hdr), ctypes.sizeof(_Mmsghdr)
+        self._mm = _libc_call("sendmmsg") if batched and isinstance(sock, socket.socket) else None
+        empty = np.zeros(0, np.int64)
+        D.pack_can_frames(empty, empty, np.zeros((0, 8), np.uint8), 0, self.rec, self._can_id)   # load it now
 
     def write(self, out) -> tuple[np.ndarray, list[OSError]]:
         """(mask of the frames the socket took, the errors of those it refused, in order)."""
         n = len(out)
         taken = np.ones(n, bool)
         errors: list[OSError] = []
-        if not n:
-            return taken, errors
-        buf = memoryview(self.records(out).tobytes())
-        send = self.sock.send
-        for k in range(n):
-            try:
-                send(buf[CAN_MTU * k:CAN_MTU * (k + 1)], _MSG_DONTWAIT)
-            except OSError as exc:
-                taken[k] = False
-                errors.append(exc)
+        ids, lengths, data = out.arb_id, np.asarray(out.length, np.int64), out.data
+        for off in range(0, n, self.limit):
+            c = min(n - off, self.limit)
+            D.pack_can_frames(ids[off:off + c], lengths[off:off + c], data[off:off + c], c, self.rec, self._can_id)
+            j = 0
+            while j < c:
+                sent = self._send(j, c - j)
+                if sent > 0:
+                    j += sent
+                else:                          # record j refused (its errno), the ones after it offered again
+                    taken[off + j] = False
+                    errors.append(self._error)
+                    j += 1
         return taken, errors
+
+    def _send(self, first: int, count: int) -> int:
+        """Records ``first``.. offered to the socket: how many it took in order (0: the first refused)."""
+        if self._mm is not None:
+            k = self._mm(self.sock.fileno(), self._hdr_ptr + first * self._hdr_size, count, _MSG_DONTWAIT)
+            if k > 0:
+                return k
+            err = ctypes.get_errno() if k < 0 else errno.EAGAIN
+            self._error = OSError(err, os.strerror(err))
+            return 0
+        try:
+            self.sock.send(self._flat[CAN_MTU * first:CAN_MTU * (first + 1)], _MSG_DONTWAIT)
+            return 1
+        except OSError as exc:
+            self._error = exc
+            return 0
 
 
 def frame_writer(bus) -> FrameWriter | None:

@@ -361,3 +361,45 @@ def test_link_down_during_a_drain_keeps_the_frames_read_before_it():
     finally:
         bus.shutdown()
         peer.close()
+
+
+# ---------------------------------------------------------------- the raw writer against python-can's own
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 0x7FF), st.integers(0, 8), st.binary(min_size=8, max_size=8)),
+                min_size=1, max_size=300))
+def test_raw_writer_sends_what_python_can_would(frames):
+    """``FrameWriter`` (one sendmmsg of records packed by a compiled kernel; Python's send per record where
+    there is no sendmmsg) puts on the socket exactly python-can's ``build_can_frame`` of each output frame,
+    in order, payload zero padded beyond its length - more frames than its buffer holds included."""
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    from gateway.engine.api import OutputFrames
+    from gateway.socketcan import FrameWriter
+
+    ids = np.array([f[0] for f in frames], np.int64)
+    lengths = np.array([f[1] for f in frames], np.int64)
+    data = np.frombuffer(b"".join(f[2] for f in frames), np.uint8).reshape(-1, 8).copy()
+    out = OutputFrames(np.zeros(len(frames)), ids, data, lengths)
+    # python-can also copies the DLC (0-8) into len8_dlc (byte 7), which the kernel reads only for DLC 9-15 at
+    # length 8; the writer leaves it 0, as <linux/can.h> asks
+    want = [build_can_frame(can.Message(arbitration_id=a, data=d[:n], is_extended_id=False)) for a, n, d in frames]
+    want = [w[:7] + b"\x00" + w[8:] for w in want]
+    for batched in (True, False):
+        bus, peer = SeqpacketBus.pair("can0")
+        peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        try:
+            writer = FrameWriter(bus.socket, limit=64, batched=batched)
+            assert (writer._mm is not None) == batched
+            taken, errors = writer.write(out)
+            assert taken.all() and not errors
+            peer.setblocking(False)
+            got = []
+            try:
+                while True:
+                    got.append(peer.recv(72))
+            except BlockingIOError:
+                pass
+            assert got == want
+        finally:
+            bus.shutdown()
+            peer.close()

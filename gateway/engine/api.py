@@ -210,8 +210,8 @@ class Engine:
 
     def process_table(self, table):
         """A ``FrameTable`` (a log chunk, a socket drain) in arrival order: the outputs as (ts, arb_id, data)."""
-        flags = (table.is_ext.astype(np.int64) * D.FLAG_EXTENDED | table.is_remote.astype(np.int64) * D.FLAG_REMOTE
-                 | table.is_error.astype(np.int64) * D.FLAG_ERROR | table.is_fd.astype(np.int64) * D.FLAG_FD)
+        flags = np.empty(len(table), np.int64)
+        D.fold_flags(table.is_ext, table.is_remote, table.is_error, table.is_fd, flags)
         data = table.data if table.data.shape[1] == 8 else np.ascontiguousarray(table.data[:, :8])
         return self.feed(np.ascontiguousarray(table.ts, np.float64), np.ascontiguousarray(table.arb_id, np.int64),
                          flags, np.ascontiguousarray(table.dlc, np.int64), np.ascontiguousarray(table.dlen, np.int64),

@@ -558,3 +558,37 @@ def dissect_records(rec, can_id, size, msg_flags, ctl_len, ctl_level, ctl_type, 
             for j in range(64):
                 data64[k, j] = rec[k, 8 + j] if j < nb else 0
     return m, any_fd
+
+
+@njit
+def fold_flags(is_ext, is_remote, is_error, is_fd, out):
+    """A frame table's boolean columns as the engine's per-frame flag word (``FLAG_*``, as ``message_flags``):
+    one pass, where numpy takes eleven array operations."""
+    for k in range(len(out)):
+        f = 0
+        if is_ext[k]:
+            f |= FLAG_EXTENDED
+        if is_remote[k]:
+            f |= FLAG_REMOTE
+        if is_error[k]:
+            f |= FLAG_ERROR
+        if is_fd[k]:
+            f |= FLAG_FD
+        out[k] = f
+
+
+@njit
+def pack_can_frames(arb_id, length, data, n, rec, can_id):
+    """The first ``n`` output frames as classic ``struct can_frame`` records in ``rec`` (N, CAN_MTU): can_id
+    (standard ids, no flags; written through ``can_id``, the uint32 view of each record's first word, so in
+    the host's byte order as the kernel reads it), len, three pad bytes, the payload zero padded beyond
+    ``length``."""
+    for k in range(n):
+        can_id[k] = arb_id[k]
+        ln = length[k]
+        rec[k, 4] = ln
+        rec[k, 5] = 0
+        rec[k, 6] = 0
+        rec[k, 7] = 0
+        for j in range(8):
+            rec[k, 8 + j] = data[k, j] if j < ln else 0
