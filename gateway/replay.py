@@ -1,7 +1,8 @@
 """Offline replay: the daemon's engine over a recorded log, as fast as it goes.
 
-The log is read into columns (``gateway.offline.read_table``: the fast candump reader for ``.log``,
-python-can's readers otherwise) and fed to the very engine the daemon runs (``GatewayCore``), in
+The log is read into columns (``gateway.offline.read_tables``: the fast candump reader for ``.log``, in
+pieces parsed by a reader thread while the engine works on the previous one; python-can's readers
+otherwise) and fed to the very engine the daemon runs (``GatewayCore``), in
 chunks: every frame preceded by the daemon's quiet-bus timer rule, so the outputs are those the daemon
 would have sent, stamped when it would have sent them. The chunk size changes nothing but speed (the
 engine's chunk invariance, tested); ``chunk=1`` is the frame-by-frame drive of a live daemon.
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from .config import GatewayConfig
 from .core import GatewayCore
-from .offline import read_table, write_outputs
+from .offline import read_tables, write_outputs
 from .offline.frames import LogFormatError, expected_format, read_messages
 
 CHUNK = 65536   # frames per engine call: large enough that the call costs nothing, small enough for the cache
@@ -47,25 +48,35 @@ def replay_log(input_log, output_log, config: GatewayConfig, calibration=None, *
     if int(chunk) < 1:
         raise ValueError(f"chunk must be >= 1 frame, got {chunk!r}")
     t0 = time.perf_counter()
-    tab = read_table(input_log)
+    tables = read_tables(input_log)          # pieces, parsed by a reader thread while the engine works
+    first = next(tables, None)
     t1 = time.perf_counter()
     core = GatewayCore(config, calibration=calibration)
     core.set_learning(learning)
     t2 = time.perf_counter()
-    parts = [core.process_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
+    parts, frames, channel, waited, engine_s = [], 0, None, 0.0, 0.0
+    tab = first
+    while tab is not None:
+        if channel is None and len(tab):
+            c0 = tab.channels[int(tab.chan[0])]
+            channel = c0 if c0 is not None else "can0"
+        e0 = time.perf_counter()
+        # the engine's chunk invariance: a piece boundary is one more chunk boundary, the outputs are the same
+        parts += [core.process_table(tab.take(slice(k, k + chunk))) for k in range(0, len(tab), int(chunk))]
+        frames += len(tab)
+        e1 = time.perf_counter()
+        tab = next(tables, None)
+        engine_s, waited = engine_s + e1 - e0, waited + time.perf_counter() - e1
     t3 = time.perf_counter()
-    if len(tab):
-        c0 = tab.channels[int(tab.chan[0])]
-        channel = c0 if c0 is not None else "can0"
-    else:
-        channel = "can0"
     ts, ids, data = _concat(parts)
     lengths = core.output_lengths(ids)
     counters = _usable(core.counters(), input_log, output_log, allow_empty)
-    write_outputs(ts, ids, data, lengths, output_log, channel)
+    write_outputs(ts, ids, data, lengths, output_log, channel or "can0")
     t4 = time.perf_counter()
-    info.update(path="engine", chunk=int(chunk), frames=len(tab), outputs=len(ts),
-                stages={"reading": t1 - t0, "engine_setup": t2 - t1, "engine": t3 - t2, "writing": t4 - t3})
+    # "reading": the time the engine waited for the reader (the first piece, then what it did not hide)
+    info.update(path="engine", chunk=int(chunk), frames=frames, outputs=len(ts),
+                stages={"reading": t1 - t0 + waited, "engine_setup": t2 - t1, "engine": engine_s,
+                        "writing": t4 - t3})
     return counters
 
 

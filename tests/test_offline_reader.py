@@ -209,3 +209,35 @@ def test_frame_table_round_trip():
             can.Message(timestamp=4.5, arbitration_id=0x10, is_fd=True, bitrate_switch=True, data=bytes(range(12)),
                         channel="a")]
     assert [message_key(m) for m in FrameTable.from_messages(msgs).to_messages()] == [message_key(m) for m in msgs]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(VARIETY.splitlines()), st.integers(1, 150)), min_size=0, max_size=12),
+       st.integers(1, 200), st.booleans())
+def test_the_log_in_pieces_is_the_whole_log(tmp_path_factory, runs, piece, newline_at_end):
+    """``read_tables`` (pieces of a few lines, parsed by a reader thread ahead of the consumer) gives the very
+    frames ``read_candump`` gives for the whole file, in order - runs of one layout cut anywhere, python-can's
+    lines, empty lines, a last line without its newline."""
+    from gateway.offline import candump, read_tables
+
+    lines = [line for line, k in runs for _ in range(k)]    # runs of >= 64 equal lines take the fast path
+    p = tmp_path_factory.mktemp("pieces") / "x.log"
+    p.write_text("\n".join(lines) + ("\n" if newline_at_end and lines else ""))
+    whole = [message_key(m) for m in read_candump(p).to_messages()]
+    parts = [message_key(m) for t in candump.iter_candump(p, lines=piece) for m in t.to_messages()]
+    assert parts == whole
+    threaded = [message_key(m) for t in read_tables(p, read_ahead=1, lines=piece) for m in t.to_messages()]
+    assert threaded == whole
+
+
+def test_a_bad_line_in_a_later_piece_names_its_own_line_number(tmp_path):
+    from gateway.offline import candump, read_tables
+
+    p = tmp_path / "bad.log"
+    p.write_text("(0.0) can0 100#00 R\n" * 300 + "(0.1) can0 123#GG R\n" + "(0.2) can0 100#00 R\n" * 5)
+    with pytest.raises(LogFormatError, match=r"bad\.log:301: "):
+        list(candump.iter_candump(p, lines=64))
+    with pytest.raises(LogFormatError, match=r"bad\.log:301: "):
+        list(read_tables(p))
+    with pytest.raises(FileNotFoundError):
+        list(read_tables(tmp_path / "missing.log"))

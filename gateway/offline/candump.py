@@ -153,7 +153,7 @@ class _Group:
                     dlen=dlen, is_remote=is_remote, is_rx=is_rx)
 
 
-def _python_lines(path, raw: bytes, starts, ends, line_idx, enc: str) -> list:
+def _python_lines(path, raw: bytes, starts, ends, line_idx, enc: str, line0: int = 0) -> list:
     """python-can's own parsing of individual lines (its result is the reference); a line it cannot parse is a
     ``LogFormatError`` naming the file, the line number and python-can's reason."""
     from can.io.canutils import CanutilsLogReader
@@ -164,7 +164,7 @@ def _python_lines(path, raw: bytes, starts, ends, line_idx, enc: str) -> list:
             text = b.decode(enc)
             msgs = list(CanutilsLogReader(io.StringIO(text)))
         except Exception as exc:     # python-can raises ValueError, IndexError ... for a malformed line
-            raise line_error(path, i + 1, exc, EXPECTED[".log"], b.decode(enc, "replace")) from None
+            raise line_error(path, line0 + i + 1, exc, EXPECTED[".log"], b.decode(enc, "replace")) from None
         out.append(msgs[0] if msgs else None)
     return out
 
@@ -216,14 +216,35 @@ def _parse_block(M: np.ndarray, line_idx: np.ndarray, enc: str, parts: list, ord
     slow[line_idx[todo]] = True
 
 
-def read_candump(path, encoding: str | None = None) -> FrameTable:
-    """All frames of a candump -L log, exactly as python-can's ``CanutilsLogReader`` reads them."""
+def _file_lines(path):
+    """(raw bytes after universal-newline translation, the bytes as an array, line starts, line ends)."""
     raw = Path(path).read_bytes()
     if b"\r" in raw:                 # universal newlines, as a text-mode file gives them to python-can
         raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    enc = encoding or locale.getpreferredencoding(False)
     buf = np.frombuffer(raw, np.uint8)
     starts, ends = _lines(buf)
+    return raw, buf, starts, ends
+
+
+def read_candump(path, encoding: str | None = None) -> FrameTable:
+    """All frames of a candump -L log, exactly as python-can's ``CanutilsLogReader`` reads them."""
+    raw, buf, starts, ends = _file_lines(path)
+    return _table_of_lines(path, raw, buf, starts, ends, encoding or locale.getpreferredencoding(False), 0)
+
+
+def iter_candump(path, encoding: str | None = None, lines: int = 262_144):
+    """``read_candump`` in pieces of ``lines`` lines, in file order: the same frames, as consecutive
+    ``FrameTable``s (each with its own ``channels`` list), so that a consumer can work on one piece while
+    the next is parsed. The file is read at once; an unreadable line raises when its piece is reached."""
+    raw, buf, starts, ends = _file_lines(path)
+    enc = encoding or locale.getpreferredencoding(False)
+    for l0 in range(0, len(starts), lines):
+        yield _table_of_lines(path, raw, buf, starts[l0:l0 + lines], ends[l0:l0 + lines], enc, l0)
+
+
+def _table_of_lines(path, raw: bytes, buf: np.ndarray, starts, ends, enc: str, line0: int) -> FrameTable:
+    """The frames of the lines ``starts``/``ends`` (offsets into ``buf``; ``line0`` lines of the file before
+    them, for the line numbers of errors)."""
     if len(starts) == 0:
         return FrameTable.empty()
     lengths = ends - starts
@@ -260,7 +281,7 @@ def read_candump(path, encoding: str | None = None) -> FrameTable:
     # python-can for the rest
     slow_idx = np.flatnonzero(slow)
     if len(slow_idx):
-        msgs = _python_lines(path, raw, starts, ends, slow_idx, enc)
+        msgs = _python_lines(path, raw, starts, ends, slow_idx, enc, line0)
         got = [i for i, m in zip(slow_idx, msgs) if m is not None]
         if got:
             parts.append(FrameTable.from_messages([m for m in msgs if m is not None]))
