@@ -1,12 +1,13 @@
-"""The online Sin-Cos calibration's switches, report and state files (the kernels: ``gateway.engine.learn``).
+"""The online calibration's switches, report and state files (the kernels: ``gateway.engine.learn`` for the
+Sin-Cos sensors, ``gateway.engine.learn_pitch`` for the tone wheels' tooth tables).
 
 Learning is on by default, with its safety rules (README, "Online calibration"). ``LearningStore`` attaches to
 an engine right after it is built (before any frame):
 
 - ``enabled=False`` (``run --no-learning``) switches the kernels off: the samples pass unchanged;
 - ``load()`` puts back each wheel's learned state from ``learning-<POS>.json`` in the state directory when the
-  file matches the configuration (wheel, sensors, periods, and the ``--calibration`` correction the samples
-  get before learning: the learned parameters are relative to it); a file that does not match, or that cannot
+  file matches the configuration (wheel, sensors, periods, ppr, and the ``--calibration`` corrections the samples
+  and edge times get before learning: the learned parameters are relative to them); a file that does not match, or that cannot
   be read, is left alone and named in the log - learning starts from nothing;
 - ``reset()`` (``run --reset-learning``) deletes the files and forgets;
 - ``save()`` writes every wheel's file atomically (a temporary file in the same directory, fsync, rename):
@@ -29,10 +30,12 @@ import numpy as np
 
 from .codec import WHEELS
 from .engine import learn as L
+from .engine import learn_pitch as P
+from .engine.learn_pitch import pitch_arrays, pitch_report
 from .engine import wheel as W
 
 log = logging.getLogger("gateway")
-FORMAT = 1
+FORMAT = 2   # 2: with the tone wheel's tooth table
 SAVE_PERIOD_S = 60.0
 
 
@@ -87,9 +90,10 @@ class LearningStore:
         self.engine = engine
         self.directory = Path(directory)
         self.enabled = enabled
-        self.positions = [pos for pos, spec in engine.specs.items() if spec.has_sincos]
+        self.positions = [pos for pos, spec in engine.specs.items() if spec.has_sincos or spec.has_encoder]
         self._last_save = None
         self._withdrawn = {pos: 0 for pos in self.positions}
+        self._withdrawn_tables = {pos: 0 for pos in self.positions}
         self.fingerprints = {pos: self._fingerprint(pos) for pos in self.positions}
         for pos in self.positions:
             lf, li = wheel_arrays(engine, pos)
@@ -101,8 +105,10 @@ class LearningStore:
         e, w, spec = self.engine, WHEELS.index(pos), self.engine.specs[pos]
         off = e.est_off[w]
         h = hashlib.sha1(e.est_f[off[8]:off[9]].tobytes() + e.est_i[off[10]:off[11]].tobytes()).hexdigest()[:16]
+        he = hashlib.sha1(e.est_f[off[12]:off[13]].tobytes() + e.est_i[off[14]:off[15]].tobytes()).hexdigest()[:16]
         return {"wheel": pos, "sensors": spec.sensors, "periods": int(spec.periods), "calibration": h,
-                "slots": [L.LF_SAVED_END, L.LI_SAVED_END]}
+                "ppr": int(spec.ppr), "encoder_calibration": he,
+                "slots": [L.LF_SAVED_END, L.LI_SAVED_END, P.PF_SAVED_END, P.PI_SAVED_END]}
 
     def path(self, pos: str) -> Path:
         return self.directory / f"learning-{pos}.json"
@@ -121,8 +127,10 @@ class LearningStore:
                 doc = json.loads(p.read_text())
                 lf_saved = np.asarray(doc["lf"], float)
                 li_saved = np.asarray(doc["li"], np.int64)
+                pf_saved, pi_saved = np.asarray(doc["pf"], float), np.asarray(doc["pi"], np.int64)
                 fp = doc["fingerprint"]
-                if doc.get("format") != FORMAT or len(lf_saved) != L.LF_SAVED_END or len(li_saved) != L.LI_SAVED_END:
+                if doc.get("format") != FORMAT or len(lf_saved) != L.LF_SAVED_END or len(li_saved) != L.LI_SAVED_END \
+                        or len(pf_saved) != P.PF_SAVED_END or len(pi_saved) != P.PI_SAVED_END:
                     raise ValueError("format or size differs")
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 log.warning("%s: learned calibration not loaded (%s); learning from nothing", p, exc)
@@ -139,7 +147,15 @@ class LearningStore:
             if li[L.LI_PROVEN]:
                 lf[L.LF_APPLIED:L.LF_APPLIED + L.NCORR] = lf[L.LF_TARGET:L.LF_TARGET + L.NCORR]   # in use at once
                 li[L.LI_APPLYING] = 1
+            pf, pi = pitch_arrays(self.engine, pos)
+            pf[:P.PF_SAVED_END], pi[:P.PI_SAVED_END] = pf_saved, pi_saved
             loaded.append(pos)
+            if self.engine.specs[pos].has_encoder:
+                tw = pitch_report(self.engine, pos)
+                log.info("%s learned tooth table loaded from %s: %s after %d revolutions, %s", pos, p, tw["state"],
+                         tw["revolutions"], "applied" if tw["applied"] else "not applied")
+            if not self.engine.specs[pos].has_sincos:
+                continue
             r = wheel_report(self.engine, pos)
             log.info("%s learned calibration loaded from %s: %s after %d revolutions, applied: %s", pos, p,
                      r["state"], r["revolutions"], ", ".join(r["applied"]) or "nothing")
@@ -152,6 +168,7 @@ class LearningStore:
             periods, enabled = lf[L.LF_PERIODS], li[L.LI_ENABLED]
             L.learn_init(lf, li)
             lf[L.LF_PERIODS], li[L.LI_ENABLED] = periods, enabled
+            P.pitch_init(*pitch_arrays(self.engine, pos))
             try:
                 self.path(pos).unlink()
                 log.info("%s learned calibration reset (%s deleted)", pos, self.path(pos))
@@ -172,7 +189,10 @@ class LearningStore:
             lf, li = wheel_arrays(self.engine, pos)
             doc = {"format": FORMAT, "fingerprint": self.fingerprints[pos],
                    "lf": lf[:L.LF_SAVED_END].tolist(), "li": li[:L.LI_SAVED_END].tolist(),
-                   "report": wheel_report(self.engine, pos)}
+                   "pf": pitch_arrays(self.engine, pos)[0][:P.PF_SAVED_END].tolist(),
+                   "pi": pitch_arrays(self.engine, pos)[1][:P.PI_SAVED_END].tolist(),
+                   "report": wheel_report(self.engine, pos) if self.engine.specs[pos].has_sincos else None,
+                   "tone_wheel": pitch_report(self.engine, pos) if self.engine.specs[pos].has_encoder else None}
             text = json.dumps(doc, allow_nan=True)
             try:
                 fd, tmp = tempfile.mkstemp(prefix=f".learning-{pos}.", dir=self.directory)
@@ -217,6 +237,12 @@ class LearningStore:
                             pos, "tone wheel" if self.engine.specs[pos].has_encoder else "speed's smoothness", k)
                 n += k - self._withdrawn[pos]
                 self._withdrawn[pos] = k
+            k = int(pitch_arrays(self.engine, pos)[1][P.PI_CNT + P.C_WITHDRAWN])
+            if k > self._withdrawn_tables[pos]:
+                log.warning("%s learned tooth table withdrawn (worse than none against the %s); %d so far", pos,
+                            "Sin-Cos speed" if self.engine.specs[pos].has_sincos else "speed's smoothness", k)
+                n += k - self._withdrawn_tables[pos]
+                self._withdrawn_tables[pos] = k
         return n
 
 

@@ -251,7 +251,9 @@ def test_one_sensor_wheels(sensors, tmp_path):
     cfg, core, store = engine(sensors=sensors, tmp=tmp_path)
     core.on_frames(frames_for(cfg, duration=1.0, effects=EFFECTS if sensors == "sincos" else {}))
     store.save()
-    assert store.positions == (["FL"] if sensors == "sincos" else [])
+    assert store.positions == ["FL"]      # the tone wheel's tooth table is learned and saved too
+    doc = json.loads((tmp_path / "learning-FL.json").read_text())
+    assert (doc["report"] is None) == (sensors == "encoder") and (doc["tone_wheel"] is None) == (sensors == "sincos")
 
 
 def test_withdrawals_are_logged_once_each(tmp_path, caplog):

@@ -318,6 +318,29 @@ def test_a_reversal_keeps_the_table_aligned():
     assert np.all(np.abs(table - truth) < 5 * sigma)
 
 
+# ---------------------------------------------------------------- persistence and report
+def test_state_file_round_trip_and_ppr_mismatch(tmp_path):
+    cfg, core = engine(directory=tmp_path)
+    _, _, frames = sim(cfg, 3.0, 60.0, TEETH)
+    core.on_frames(frames)
+    store = LearningStore(core, tmp_path)
+    store.save()
+    table = learned(core)[0]
+    cfg2, core2 = engine(directory=tmp_path)
+    store2 = LearningStore(core2, tmp_path)
+    assert store2.load() == ["FL"]
+    t2, _, _, pi2 = learned(core2)
+    assert np.array_equal(t2, table) and pi2[P.PI_APPLY] == 1
+    # another ppr: not loaded
+    cfg3 = GatewayConfig(wheels={"FL": WheelSpec("FL", sensors="encoder", ppr=60)})
+    core3 = GatewayCore(cfg3)
+    assert LearningStore(core3, tmp_path).load() == []
+    r = pitch_report(core, "FL")
+    assert set(r) >= {"state", "applied", "table_rms_rad", "eccentricity_rad", "counters"}
+    assert r["counters"]["withdrawn"] == 0 and r["counters"]["restarts"] == 0
+    assert core.counters()["wheels"]["FL"]["tone_wheel_learning"] == r
+
+
 # ---------------------------------------------------------------- the kernel alone (property)
 def synthetic_frames(table, omega, duration, frame_period=0.005):
     """ENC frames of a wheel at constant ``omega`` whose tooth j sits at j pitch + table[j mod ppr]: (edge count,
