@@ -195,11 +195,9 @@ def step(speed: float = 30.0, duration: float = 12.0) -> dict:
             "learned": on[2], "goal_met": revs is not None and revs <= GOAL_REVS and worst <= GOAL_NEVER_WORSE}
 
 
-def cpu(duration: float = 10.0, repeat: int = 5) -> dict:
-    """Engine CPU per input frame, four wheels with both sensors and the effects, learning on and off
-    alternately on the same frames (the best of ``repeat``: the least disturbed by other load)."""
-    cfg = GatewayConfig()
-    frames = generate_frames(make_scenario("constant", duration, speed=60.0), sensors_for(cfg, EFFECTS), seed=3)
+def engine_cpu_on_off(cfg, frames, repeat: int) -> tuple[float, float]:
+    """Engine CPU per input frame (us) with learning off and on, alternately on the same frames: the best of
+    ``repeat`` each (the least disturbed by other load)."""
     res = {"off": [], "on": []}
     for _ in range(repeat):
         for learning in (False, True):
@@ -209,7 +207,15 @@ def cpu(duration: float = 10.0, repeat: int = 5) -> dict:
             t0 = time.process_time()
             core.on_frames(frames)
             res["on" if learning else "off"].append((time.process_time() - t0) / len(frames) * 1e6)
-    return {"us_per_frame_off": min(res["off"]), "us_per_frame_on": min(res["on"]), "frames": len(frames),
+    return min(res["off"]), min(res["on"])
+
+
+def cpu(duration: float = 10.0, repeat: int = 5) -> dict:
+    """Engine CPU per input frame, four wheels with both sensors and the effects, learning on and off."""
+    cfg = GatewayConfig()
+    frames = generate_frames(make_scenario("constant", duration, speed=60.0), sensors_for(cfg, EFFECTS), seed=3)
+    off, on = engine_cpu_on_off(cfg, frames, repeat)
+    return {"us_per_frame_off": off, "us_per_frame_on": on, "frames": len(frames),
             "frames_per_s_of_bus": len(frames) / duration}
 
 

@@ -27,7 +27,6 @@ import json
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learning import engine_cpu_on_off  # noqa: E402  (the same measurement as the Sin-Cos benchmark's)
 
 from gateway.config import GatewayConfig, WheelSpec  # noqa: E402
 from gateway.core import GatewayCore  # noqa: E402
@@ -126,16 +128,8 @@ def cpu(duration: float = 6.0, repeat: int = 3) -> dict:
     out = {}
     for label, cfg in (("encoder_only", config(wheels=("FL", "FR", "RL", "RR"))), ("both_sensors", GatewayConfig())):
         frames = generate_frames(make_scenario("constant", duration, speed=60.0), sensors_for(cfg, TEETH), seed=3)
-        res = {"off": [], "on": []}
-        for _ in range(repeat):
-            for learning in (False, True):
-                core = GatewayCore(cfg)
-                with tempfile.TemporaryDirectory() as d:
-                    LearningStore(core, d, enabled=learning)
-                t0 = time.process_time()
-                core.on_frames(frames)
-                res["on" if learning else "off"].append((time.process_time() - t0) / len(frames) * 1e6)
-        out[label] = {"us_per_frame_off": min(res["off"]), "us_per_frame_on": min(res["on"]), "frames": len(frames),
+        off, on = engine_cpu_on_off(cfg, frames, repeat)
+        out[label] = {"us_per_frame_off": off, "us_per_frame_on": on, "frames": len(frames),
                       "frames_per_s_of_bus": len(frames) / duration}
     d = out["encoder_only"]
     out["goal_met"] = d["us_per_frame_on"] - d["us_per_frame_off"] <= GOAL_CPU_US
