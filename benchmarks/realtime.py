@@ -30,8 +30,10 @@ interface in the same run (default: virtual).
 The core is ``GatewayCore(GatewayConfig())`` (defaults: Sin-Cos + encoder on four wheels,
 all outputs at default rates); the baseline is ``naive_gateway.NaiveGateway`` and the floor
 ``naive_gateway.FloorGateway`` (counts frames, keeps the gateway's tick schedule so the shell wakes
-as often) under the same ``serve``. Each runs after a warm-up of ``WARMUP`` s of traffic, over
-``--seconds`` (default 60, ``--quick`` 10) of traffic.
+as often) under the same ``serve``; ``gateway-no-learning`` is the gateway again with its
+online calibration off (``--no-learning``), so the cost of learning is measured in the same run.
+Each runs after a warm-up of ``WARMUP`` s of traffic, over ``--seconds`` (default 60, ``--quick``
+10) of traffic.
 
 What is counted
 ---------------
@@ -451,6 +453,7 @@ def machine() -> dict:
 
 KEYS = ("interface", "cpu_fraction", "engine_us_per_frame", "latency_p50_ms", "latency_p99_ms", "latency_max_ms",
         "frames_in", "frames_out", "frames_lost", "rss_mb")
+NO_LEARNING = "gateway-no-learning"   # target: the gateway with its online calibration off, in the same run
 GOALS = {"cpu_fraction": 0.10, "vs_floor": 2.0, "latency_p99_ms": 1.0, "engine_us_per_frame": 3.0, "frames_lost": 0}
 
 
@@ -479,7 +482,9 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
         res = {}
         for target in targets:
             log(f"{target} on {iface}: {seconds:g} s of traffic after {WARMUP:g} s warm-up ...")
-            res[target] = r = run_one(target, seconds, iface, chan(iface, target), seed, Path(tmp), learning)
+            # "gateway-no-learning": the same daemon with its online calibration off (issue 13: on vs off)
+            kind, learn = ("gateway", False) if target == NO_LEARNING else (target, learning)
+            res[target] = r = run_one(kind, seconds, iface, chan(iface, target), seed, Path(tmp), learn)
             log(f"  cpu {100 * r['cpu_fraction']:.1f} % of a core (engine {100 * r['cpu_fraction_core']:.1f} %, "
                 f"{r['engine_us_per_frame']:.1f} us per frame median), latency p50 {r['latency_p50_ms']:.3f} "
                 f"p99 {r['latency_p99_ms']:.3f} max {r['latency_max_ms']:.2f} ms, processing p99 "
@@ -510,6 +515,9 @@ def run(seconds: float = 60.0, interface: str = "virtual", channel: str | None =
     }
     if "floor" in res:
         out["ratios"]["cpu_fraction_vs_floor"] = g["cpu_fraction"] / res["floor"]["cpu_fraction"]
+    if NO_LEARNING in res:
+        out["no_learning"] = _row(res[NO_LEARNING])
+        out["ratios"]["cpu_fraction_learning_on_vs_off"] = g["cpu_fraction"] / res[NO_LEARNING]["cpu_fraction"]
     out["goals"] = {
         "cpu_fraction_le_0.10": g["cpu_fraction"] <= GOALS["cpu_fraction"],
         "cpu_fraction_le_2x_floor": ("floor" in res and g["cpu_fraction"] <= GOALS["vs_floor"]
@@ -538,8 +546,9 @@ def main(argv=None) -> None:
                     "on an AF_UNIX SEQPACKET pair, read as SocketCAN is)")
     ap.add_argument("--second-row", choices=("virtual", "socketpair", "socketcan", "none"), default="virtual",
                     help="the gateway and the floor again on this interface (default: python-can's virtual bus)")
-    ap.add_argument("--targets", default="gateway,naive,floor",
-                    help="daemons to measure, in order (default gateway,naive,floor; the goals need all three)")
+    ap.add_argument("--targets", default=f"gateway,{NO_LEARNING},naive,floor",
+                    help=f"daemons to measure, in order (default gateway,{NO_LEARNING},naive,floor; the goals "
+                    "need gateway, naive and floor)")
     ap.add_argument("--no-learning", action="store_true",
                     help="the gateway without its online Sin-Cos calibration (on by default, as in the daemon)")
     ap.add_argument("--channel")
