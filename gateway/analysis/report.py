@@ -409,7 +409,7 @@ def _foreign_checklist(result):
              ("; ".join(bad) if bad else "all checks consistent") + ".")
     rc = vr.get("reference_check")
     if rc:
-        L.append(f"5. **Reference**: " + (f"derived from the wheels ({rc['scale']:.4f} x the {rc['wheels']} mean, "
+        L.append("5. **Reference**: " + (f"derived from the wheels ({rc['scale']:.4f} x the {rc['wheels']} mean, "
                  f"{'declared' if rc.get('declared') else 'found'}): a common scale is the speedometer's, no "
                  "radius_scale written" if rc["from_wheels"] else
                  f"an independent measurement (best match {rc['scale']:.4f} x the {rc['wheels']} mean, shared noise "

@@ -16,9 +16,8 @@ import numpy as np
 
 from ..codec import SINCOS_RATE, WHEELS, load_dbc
 from ..config import WheelSpec, parse_wheel_spec
-from ..estimators import ESTIMATORS
 from .common import block_edges, choose_blocks, rms
-from .effects import REGISTRY, ToneWheelEffect, effects_for
+from .effects import ToneWheelEffect, effects_for
 from .io import gateway_inputs, read_frames
 from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_map
 from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
