@@ -285,7 +285,8 @@ class Engine:
         if math.isfinite(now):
             s = self.dec_state
             m = R.timer_outputs(self.gf, self.gi, self.wf, self.wi, self.last_out, self.rates, s.counts,
-                                self.enc_tables, self.enc_state, self.events, self.scratch, float(now), self.out_ts,
+                                self.enc_tables, self.enc_state, self.events, self.scratch, self.est_f, self.est_off,
+                                float(now), self.out_ts,
                                 self.out_id, self.out_data, 0)
             self._drain_events()
         return self._outputs(self.out_ts[:m].copy(), self.out_id[:m].copy(), self.out_data[:m].copy())

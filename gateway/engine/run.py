@@ -52,8 +52,7 @@ GF_DUE_AT = 3
 GF_REF_T = 4
 GF_REF_SPEED = 5         # m/s, NaN = not available
 GF_PERIOD_BITS = 6
-GF_CAL_MODEL = 7         # 5 per wheel: its calibration's Sin-Cos model at the newest sample (note_calibration)
-GF_SIZE = GF_CAL_MODEL + 5 * N_WHEELS
+GF_SIZE = 7
 GI_RECEIVED = 0
 GI_ACCEPTED = 1
 GI_IGNORED = 2
@@ -88,7 +87,6 @@ def new_global_state():
     gf[GF_LAST_TIMER_OUTPUT] = -np.inf
     gf[GF_DUE_AT] = np.inf
     gf[GF_REF_SPEED] = np.nan
-    gf[GF_CAL_MODEL:] = np.nan          # no Sin-Cos sample yet: WHEEL_DIAG composes nothing
     gi = np.zeros(GI_SIZE, np.int64)
     return gf, gi
 
@@ -200,7 +198,7 @@ def _speed_frames(gi, wf, wi, last_out, etab, es, w, T, stamp, out_ts, out_id, o
 
 
 @njit
-def _diag_frame(gf, gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_ts, out_id, out_data, n):
+def _diag_frame(gi, wf, wi, calf, etab, es, events, model, work, w, T, stamp, out_ts, out_id, out_data, n):
     code = W.fault_code(wf[w], T)
     if code != gi[GI_LAST_FAULT + w]:
         _event(gi, events, T, EV_FAULT, w, code)
@@ -208,7 +206,7 @@ def _diag_frame(gf, gi, wf, wi, etab, es, events, model, work, w, T, stamp, out_
     gi[GI_SENT + 3] += 1
     W.sensor_model(wf[w], wi[w], model, work)
     if model[0] == model[0]:             # samples in the window: the learned model, where there is one
-        learned_sensor_model(gf, wf[w], wi[w], w, model)
+        learned_sensor_model(calf, wf[w], wi[w], model)
     aid = E.encode_diag(etab, es, w, model, code, learn_state(wi[w]), out_data[n])
     return _put(out_ts, out_id, n, stamp, aid)
 
@@ -230,24 +228,12 @@ def learn_state(wi) -> int:
 
 
 @njit
-def note_calibration(gf, w, calf):
-    """Wheel ``w``'s calibration's Sin-Cos model as it stands at the newest sample (offsets with their drift,
-    channel gains, quadrature with its delay part) into gf[GF_CAL_MODEL + 5 w:], for WHEEL_DIAG (no calf there)."""
-    b = GF_CAL_MODEL + 5 * w
-    elapsed = calf[C.SC_T_LAST] - calf[C.SC_T_BASE] - calf[C.SC_T_REF]
-    if not math.isfinite(elapsed):
-        elapsed = 0.0                      # no sample yet: the offsets as given
-    gf[b] = calf[C.SC_OFFSET_SIN] + calf[C.SC_RATE_SIN] * elapsed
-    gf[b + 1] = calf[C.SC_OFFSET_COS] + calf[C.SC_RATE_COS] * elapsed
-    gf[b + 2], gf[b + 3] = calf[C.SC_GAIN_SIN], calf[C.SC_GAIN_COS]
-    gf[b + 4] = calf[C.SC_QUADRATURE] + calf[C.SC_CHANNEL_DELAY] * calf[C.SC_OMEGA]
-
-
-@njit
-def learned_sensor_model(gf, wf, wi, w, model) -> bool:
+def learned_sensor_model(calf, wf, wi, model) -> bool:
     """WHEEL_DIAG's OffsetSin .. QuadratureError (model slots 1-5) from the online calibration's learned model
-    (of the calibrated samples) composed with the calibration: the sensor as the gateway corrects it, once
-    MIN_REVS revolutions are learned; False (model untouched: the window fit) before, or with learning off."""
+    (of the calibrated samples) composed with the calibration ``calf`` as it stands at the newest sample
+    (offsets with their drift, channel gains, quadrature with its delay part): the sensor as the gateway
+    corrects it, once MIN_REVS revolutions are learned; False (model untouched: the window fit) before, or
+    with learning off."""
     if wi[W.WI_LEARN + L.LI_ENABLED] == 0 or wi[W.WI_LEARN + L.LI_REVS] < L.MIN_REVS:
         return False
     p = W.WF_LEARN + L.LF_P               # offset_sin, offset_cos (V), gain_sin, gain_cos (1), quadrature (rad)
@@ -255,13 +241,18 @@ def learned_sensor_model(gf, wf, wi, w, model) -> bool:
         if not math.isfinite(wf[p + k]):
             return False
     o_s, o_c, g_s, g_c, q = wf[p], wf[p + 1], wf[p + 2], wf[p + 3], wf[p + 4]
-    b = GF_CAL_MODEL + 5 * w
-    k_s, k_c, q_c = gf[b + 2], gf[b + 3], gf[b + 4]
-    if k_s > 0.0 and k_c > 0.0 and (k_s != 1.0 or k_c != 1.0 or q_c != 0.0 or gf[b] != 0.0 or gf[b + 1] != 0.0):
+    elapsed = calf[C.SC_T_LAST] - calf[C.SC_T_BASE] - calf[C.SC_T_REF]
+    if not math.isfinite(elapsed):
+        elapsed = 0.0                      # no sample yet: the offsets as given
+    c_s = calf[C.SC_OFFSET_SIN] + calf[C.SC_RATE_SIN] * elapsed
+    c_c = calf[C.SC_OFFSET_COS] + calf[C.SC_RATE_COS] * elapsed
+    k_s, k_c = calf[C.SC_GAIN_SIN], calf[C.SC_GAIN_COS]
+    q_c = calf[C.SC_QUADRATURE] + calf[C.SC_CHANNEL_DELAY] * calf[C.SC_OMEGA]
+    if k_s > 0.0 and k_c > 0.0 and (k_s != 1.0 or k_c != 1.0 or q_c != 0.0 or c_s != 0.0 or c_c != 0.0):
         # undo the calibration's steps on the learned model: s = s_cal / k_s + o_s, and the cosine channel
         # before its quadrature step c_cal cos q_c - s_cal sin q_c (to first order in the two quadratures)
-        o_c = gf[b + 1] + (o_c * math.cos(q_c) - o_s * math.sin(q_c)) / k_c
-        o_s = gf[b] + o_s / k_s
+        o_c = c_c + (o_c * math.cos(q_c) - o_s * math.sin(q_c)) / k_c
+        o_s = c_s + o_s / k_s
         a_s, a_c = (1.0 + g_s) / k_s, (1.0 + g_c) / k_c
         mean = 0.5 * (a_s + a_c)
         g_s, g_c = a_s / mean - 1.0, a_c / mean - 1.0
@@ -326,7 +317,7 @@ def begin(gf, gi, wf, rates, t):
 
 
 @njit
-def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limit, stamp_delay,
+def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_f, est_off, limit, stamp_delay,
         out_ts, out_id, out_data, n):
     """Every output with its tick <= limit, in (tick, kind, wheel) order, stamped at the tick + stamp_delay
     (timer, stamp_delay >= 0) or at ``limit`` (a frame, stamp_delay < 0). Returns the new output count."""
@@ -369,8 +360,9 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, limi
         elif best_kind == K_LOCK:
             n = _lock_frame(gi, wf, wi, last_out, etab, es, best_w, T, stamp, True, out_ts, out_id, out_data, n)
         elif best_kind == K_DIAG:
-            n = _diag_frame(gf, gi, wf, wi, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id, out_data,
-                            n)
+            calf = est_f[est_off[best_w, 8]:est_off[best_w, 9]]
+            n = _diag_frame(gi, wf, wi, calf, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id,
+                            out_data, n)
         else:
             n = _status_frame(gf, gi, wf, counts, etab, es, faults, T, stamp, out_ts, out_id, out_data, n)
     _set_due_at(gf, gi, rates)
@@ -403,7 +395,7 @@ def process_frames(gf, gi, wf, wi, last_out, rates,
         # the quiet-bus timer rule, as the daemon's timer would have applied it before this frame arrived
         if gf[GF_START] == gf[GF_START] and math.isfinite(t):
             n0 = n_out
-            n_out = due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch,
+            n_out = due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_f, est_off,
                         to_microseconds(t) - GRACE, GRACE, out_ts, out_id, out_data, n_out)
             if n_out > n0:
                 gi[GI_TIMER_OUTPUTS] += n_out - n0
@@ -416,14 +408,14 @@ def process_frames(gf, gi, wf, wi, last_out, rates,
 
 
 @njit
-def timer_outputs(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, now,
+def timer_outputs(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_f, est_off, now,
                   out_ts, out_id, out_data, n_out):
     """The quiet-bus timer at bus time ``now``: outputs whose tick passed more than GRACE ago."""
     if not (gf[GF_START] == gf[GF_START]) or not math.isfinite(now):
         return n_out
     n0 = n_out
-    n_out = due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, to_microseconds(now) - GRACE,
-                GRACE, out_ts, out_id, out_data, n_out)
+    n_out = due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_f, est_off,
+                to_microseconds(now) - GRACE, GRACE, out_ts, out_id, out_data, n_out)
     if n_out > n0:
         gi[GI_TIMER_OUTPUTS] += n_out - n0
         gf[GF_LAST_TIMER_OUTPUT] = out_ts[n_out - 1]
@@ -475,7 +467,6 @@ def on_frame(gf, gi, wf, wi, last_out, rates, est_f, est_i, est_off,
                             est_i[est_off[w, 10]:est_off[w, 11]], est, t, int(rec[D.REC_INDEX]),
                             rec[D.REC_SIN0], rec[D.REC_COS0], rec[D.REC_SIN1], rec[D.REC_COS1], int(rec[D.REC_STATUS]),
                             int(rec[D.REC_GAP]), rec[D.REC_RESYNC] != 0.0)
-                note_calibration(gf, w, est_f[est_off[w, 8]:est_off[w, 9]])
             else:
                 a, b, c, d = est_off[w, 4], est_off[w, 5], est_off[w, 6], est_off[w, 7]
                 W.on_encoder(wf[w], wi[w], est_f[a:b], est_i[c:d], est_f[est_off[w, 12]:est_off[w, 13]],
@@ -486,5 +477,5 @@ def on_frame(gf, gi, wf, wi, last_out, rates, est_f, est_i, est_off,
             if W.update_lock(wf[w], wi[w], t, ref, o):
                 _event(gi, events, t, EV_LOCK, w, wi[w, W.WI_LOCKED])
                 n_out = _lock_frame(gi, wf, wi, last_out, etab, es, w, t, t, False, out_ts, out_id, out_data, n_out)
-    return due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, t, -1.0,
+    return due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_f, est_off, t, -1.0,
                out_ts, out_id, out_data, n_out)
