@@ -187,10 +187,10 @@ class LearningStore:
             return
         for pos in self.positions:
             lf, li = wheel_arrays(self.engine, pos)
+            pf, pi = pitch_arrays(self.engine, pos)
             doc = {"format": FORMAT, "fingerprint": self.fingerprints[pos],
                    "lf": lf[:L.LF_SAVED_END].tolist(), "li": li[:L.LI_SAVED_END].tolist(),
-                   "pf": pitch_arrays(self.engine, pos)[0][:P.PF_SAVED_END].tolist(),
-                   "pi": pitch_arrays(self.engine, pos)[1][:P.PI_SAVED_END].tolist(),
+                   "pf": pf[:P.PF_SAVED_END].tolist(), "pi": pi[:P.PI_SAVED_END].tolist(),
                    "report": wheel_report(self.engine, pos) if self.engine.specs[pos].has_sincos else None,
                    "tone_wheel": pitch_report(self.engine, pos) if self.engine.specs[pos].has_encoder else None}
             text = json.dumps(doc, allow_nan=True)

@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from ..codec import WHEELS
+from ..engine.run import LEARN_APPLIED, LEARN_LEARNING, LEARN_OFF, LEARN_WITHDRAWN
 from .io import decode_message
 
 PARAMS = ("OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError")
@@ -23,8 +24,7 @@ UNITS = {"OffsetSin": "V", "OffsetCos": "V", "GainSin": "%", "GainCos": "%", "Qu
 # agreement: two DIAG resolutions (2 mV, 0.1 %, 0.1 deg) plus what about 10 revolutions of online memory and
 # the offline fit's scatter leave on a well-driven log (measured: within half of these on the simulator)
 TOLERANCE = {"OffsetSin": 0.005, "OffsetCos": 0.005, "GainSin": 0.3, "GainCos": 0.3, "QuadratureError": 0.3}
-APPLIED = 2
-STATE_NAMES = {0: "off", 1: "learning", 2: "applied", 3: "withdrawn"}
+STATE_NAMES = {LEARN_OFF: "off", LEARN_LEARNING: "learning", LEARN_APPLIED: "applied", LEARN_WITHDRAWN: "withdrawn"}
 
 
 def gateway_learned(frames, db, t0: float) -> dict:
@@ -42,13 +42,13 @@ def gateway_learned(frames, db, t0: float) -> dict:
             continue
         d = decode_message(m, fr)
         state = d["LearnState"].astype(int)
-        counts = {STATE_NAMES[k]: int(np.sum(state == k)) for k in range(4) if np.any(state == k)}
+        counts = {name: int(np.sum(state == k)) for k, name in STATE_NAMES.items() if np.any(state == k)}
         entry = {"diag_frames": int(len(state)), "learn_states": counts}
-        applied = np.flatnonzero(state == APPLIED)
+        applied = np.flatnonzero(state == LEARN_APPLIED)
         if len(applied):
             last = int(applied[-1])
             first = last
-            while first > 0 and state[first - 1] == APPLIED:
+            while first > 0 and state[first - 1] == LEARN_APPLIED:
                 first -= 1
             first_ever = int(applied[0])
             entry.update({
@@ -56,7 +56,7 @@ def gateway_learned(frames, db, t0: float) -> dict:
                 "last_t": float(fr.t[last] - t0),
                 "converged_t": float(fr.t[first] - t0),          # this run of "applied" began
                 "first_applied_t": float(fr.t[first_ever] - t0),
-                "withdrawn_after_applied": bool(np.any(state[first_ever:] == 3)),
+                "withdrawn_after_applied": bool(np.any(state[first_ever:] == LEARN_WITHDRAWN)),
             })
         out[w] = entry
     return out
