@@ -48,20 +48,36 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     frames = generate_frames(sc, sensors_for(cfg), seed=seed)
     channel = f"demo-{os.getpid()}"
     core = GatewayCore(cfg)
+    # Compiled before the ECUs start: on a first run after an install the compile takes about a minute,
+    # and sensor frames sent meanwhile would queue up unread, leaving the whole table empty.
+    click.echo("demo: preparing the engine (compiled on the first run after an install, about a minute; "
+               "loaded from the cache after that) ...")
+    click.echo(f"demo: engine ready in {core.warm_up():.1f} s")
     db = core.db
     ecu_bus = can.Bus(interface="virtual", channel=channel)
     gw_bus = can.Bus(interface="virtual", channel=channel, can_filters=acceptance_filters(db))
     mon_bus = can.Bus(interface="virtual", channel=channel)
     seen: list[can.Message] = []
-    latest: dict[str, dict] = {}
+    latest: dict[str, dict] = {}      # per output message: its decoded signals and "_t", the scenario time it arrived
     out_ids = {m.frame_id: m for m in db.messages if m.senders == ["GATEWAY"]}
+    # An output's instant is the scenario time of the newest sensor frame sent before it: the monitor sees
+    # the bus in send order, and the ECUs send ``frames`` in order. (Pairing by a clock put each output
+    # beside a later truth whenever the ECUs' pacing or the monitor's queue ran behind.)
+    clock = {"inputs": 0, "now": -math.inf}
 
     def monitor(msg):
         seen.append(msg)
         m = out_ids.get(msg.arbitration_id)
-        if m is not None:
-            latest[m.name] = {k: (math.nan if str(v) == "NotAvailable" else float(getattr(v, "value", v)))
-                              for k, v in m.decode(msg.data).items()}
+        if m is None:
+            clock["inputs"] += 1
+            clock["now"] = frames[min(clock["inputs"], len(frames)) - 1].timestamp
+            return
+        if clock["inputs"] >= len(frames):
+            return      # after the sensors stopped every output rightly reads "not available": keep the last ones
+        sig = {k: (math.nan if str(v) == "NotAvailable" else float(getattr(v, "value", v)))
+               for k, v in m.decode(msg.data).items()}
+        sig["_t"] = clock["now"]
+        latest[m.name] = sig
 
     loop = asyncio.get_running_loop()
     mon = can.Notifier(mon_bus, [monitor], loop=loop)
@@ -72,10 +88,20 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     click.echo(f"demo: scenario '{scenario}', {sc.duration:g} s, {len(frames)} sensor frames on virtual channel {channel}")
     start = time.monotonic()
     ecus = asyncio.create_task(send_frames_async(ecu_bus, frames))
-    while not ecus.done():
-        await asyncio.sleep(0.25 if tty else 0.5)
-        _table(sc, latest, time.monotonic() - start, cfg, tty, note)
-    await asyncio.sleep(0.02)
+    while True:
+        await asyncio.wait([ecus], timeout=0.25 if tty else 0.5)
+        if ecus.done() or time.monotonic() - start >= sc.duration:
+            break
+        _table(sc, latest, clock["now"], cfg, tty, note)
+    await ecus
+    for _ in range(300):        # let the monitor catch up with the bus (at most 3 s)
+        if clock["inputs"] >= len(frames):
+            break
+        await asyncio.sleep(0.01)
+    for _ in range(100):        # and the gateway with its socket, so that no sent frame goes unread
+        if core.counters()["received"] >= len(frames):
+            break
+        await asyncio.sleep(0.01)
     _table(sc, latest, sc.duration, cfg, False, note)
     stop.set()
     code = await gw
@@ -114,14 +140,17 @@ def delay_note(cfg) -> str:
 
 
 def _table(sc, latest, t, cfg, redraw, note=""):
-    t = min(t, sc.duration)
-    lines = [f"t = {t:5.2f} s   vehicle {float(sc.vehicle_speed_at(t)):5.1f} m/s",
+    """One table: each wheel's latest outputs, each beside the simulator's truth at that output's instant
+    (the scenario time of the newest sensor frame before it); ``t`` is the newest sensor frame's."""
+    t = min(max(t, 0.0), sc.duration)
+    lines = [f"t = {t:5.2f} s   vehicle {float(sc.vehicle_speed_at(t)):5.1f} m/s   (truth: at each output's instant)",
              "wheel  speed rad/s (truth)   accel rad/s^2 (truth)   Q  locked  slip %"]
     for w in cfg.wheels:
         s = latest.get(f"WHEEL_SPEED_{w}", {})
         a = latest.get(f"WHEEL_ACCEL_{w}", {})
         lk = latest.get(f"WHEEL_LOCK_{w}", {})
-        _, wt, at = sc.wheels[w].at(t)
+        wt = sc.wheels[w].at(min(s.get("_t", t), sc.duration))[1]
+        at = sc.wheels[w].at(min(a.get("_t", t), sc.duration))[2]
         sp = s.get("Speed", math.nan)
         slip = lk.get("Slip", math.nan)
         lines.append(f"{w:5}  {sp:8.2f} ({float(wt):8.2f})   {a.get('Accel', math.nan):9.1f} ({float(at):9.1f})"
