@@ -87,18 +87,22 @@ async def _demo(cfg, scenario, duration, out, seed) -> bool:
     note = delay_note(cfg)
     click.echo(f"demo: scenario '{scenario}', {sc.duration:g} s, {len(frames)} sensor frames on virtual channel {channel}")
     start = time.monotonic()
+    shown = False
     ecus = asyncio.create_task(send_frames_async(ecu_bus, frames))
     while True:
         await asyncio.wait([ecus], timeout=0.25 if tty else 0.5)
         if ecus.done() or time.monotonic() - start >= sc.duration:
             break
-        _table(sc, latest, clock["now"], cfg, tty, note)
+        if all(latest.get(f"WHEEL_SPEED_{w}", {}).get("Quality", 3) <= 1 for w in cfg.wheels) or shown:
+            # the first table once every wheel has a usable speed: a table of "nan" tells a newcomer nothing
+            _table(sc, latest, clock["now"], cfg, tty, note)
+            shown = True
     await ecus
-    for _ in range(300):        # let the monitor catch up with the bus (at most 3 s)
+    for _ in range(1000):       # let the monitor catch up with the bus (at most 10 s: a loaded machine)
         if clock["inputs"] >= len(frames):
             break
         await asyncio.sleep(0.01)
-    for _ in range(100):        # and the gateway with its socket, so that no sent frame goes unread
+    for _ in range(1000):       # and the gateway with its socket, so that no sent frame goes unread
         if core.counters()["received"] >= len(frames):
             break
         await asyncio.sleep(0.01)
