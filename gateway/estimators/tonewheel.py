@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
 from .base import EncoderEstimator, Estimate, KernelState, ms, no_choosable_delay
@@ -63,7 +62,7 @@ from .kinds import EST_ACCEL, EST_RADIUS, EST_SIZE, EST_SPEED, EST_STALE, EST_T,
 FRAME_PERIOD = 0.005   # s, ENC frame period of the ICD
 
 #: the decorator of every encoder kernel: compiled once, kept on disk (NUMBA_DISABLE_JIT=1: plain Python)
-njit = numba.njit(cache=True, nogil=True)
+from ..engine._jit import njit  # noqa: E402
 
 
 def _check_calc_frames(calc_frames, minimum=1):
