@@ -11,6 +11,7 @@ from gateway.codec import WHEELS
 from gateway.sim import make_scenario
 from gateway.sim.scenarios import Scenario, WheelMotion, _grid
 
+from .conftest import SHARED
 from .test_analysis_effects import simulate, sweep
 
 NOTHING = "Nothing left to explain"
@@ -49,3 +50,21 @@ def test_torsional_wheel_oscillation_is_named_as_motion(tmp_path):
             e["unexplained"]
     vs_ref = res["wheels"]["FL"]["wheel_speed_vs_ref"]
     assert vs_ref["unexplained"].startswith(NOTHING), vs_ref["unexplained"]
+
+
+CLEAN_SWEEP = SHARED / "data" / "clean-sweep-30s" / "clean-sweep-30s.log"
+
+
+@pytest.mark.skipif(not CLEAN_SWEEP.exists(), reason="clean-sweep-30s not found (set GATEWAY_SHARED)")
+def test_clean_sweep_from_another_simulator_ends_in_nothing_left_to_explain(tmp_path):
+    """A clean wheel from a simulator that is not ours (issue 19): a drive-away 5 -> 120 -> 5 rad/s with a
+    2 rad/s, 0.7 Hz ripple. With knots one revolution (at most 250 ms) apart the reference could not follow
+    the ripple at low speed and its misfit was reported as lines at 3.3-3.7 Hz, 332 "EMI" outliers and a
+    speed dependence. Every section must end in "nothing left to explain", and the slow stretches, where
+    the reference follows the motion, must be named as what the log cannot separate."""
+    res = analyze(CLEAN_SWEEP, tmp_path / "report", plots=False, wheel_specs=["FL:sensors=sincos+encoder"])
+    _all_clean(res)
+    assert set(res["wheels"]["FL"]) >= {"sincos", "encoder"}
+    enc = res["wheels"]["FL"]["encoder"]
+    assert enc["ambiguity"] is not None and enc["ambiguity"]["speed_min"] < 10.0, enc["ambiguity"]
+    assert "What this log cannot separate" in enc["unexplained"]

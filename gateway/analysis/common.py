@@ -94,11 +94,142 @@ def fit_spline(t: np.ndarray, y: np.ndarray, interior: np.ndarray, w: np.ndarray
         return make_lsq_spline(t, y, tt, k=k, w=w)
 
 
-def motion_reference(t, angle, period, min_dt=0.01, max_dt=0.25):
-    """Spline of angle vs time (see module doc) -> (spline, knots)."""
+MOTION_MAX_DT = 0.25     # s: the longest knot interval of a reference (slow wheels, stops)
+# A wheel whose speed changes within a revolution (a drive-away with a 0.7 Hz ripple at 5 rad/s, stop-and-go)
+# is not followed by knots a revolution (or MOTION_MAX_DT) apart: the misfit reached the residual as lines,
+# outliers and a speed dependence (issue 19). Such a piece gets knots at most FOLLOW_DT apart, each interval
+# with FOLLOW_MIN_POINTS samples, when they explain significantly more than every angle-locked error could.
+FOLLOW_DT = 0.05
+FOLLOW_MIN_POINTS = 3
+FOLLOW_P = 1e-6          # F-test level: a clean constant-speed log keeps its one-period knots
+FOLLOW_MIN_RATIO = 1.1   # ... and the finer knots must lower the residual power by at least 10 %
+
+
+def _drifting(t, B):
+    """B and B x t (from the piece's middle): an angle-locked error whose size drifts along the piece (a
+    thermal offset drift) must not be taken for motion either."""
+    tc = (np.asarray(t, float) - 0.5 * (t[0] + t[-1]))[:, None]
+    return np.hstack([B, B * tc])
+
+
+def locked_orders(orders: int):
+    """Angle-locked error basis of the orders 1..``orders`` of the angle (cos, sin columns, each also
+    drifting linearly in time): what any sensor error locked to the angle can look like (Sin-Cos: offsets
+    order 1, gains/quadrature 2, harmonics 2-4)."""
+    def basis(t, angle):
+        m = np.arange(1, orders + 1)
+        a = np.asarray(angle, float)[:, None] * m
+        return _drifting(t, np.hstack([np.cos(a), np.sin(a)]))
+    basis.key = ("orders", orders)
+    return basis
+
+
+def locked_teeth(ppr: int):
+    """Angle-locked error basis of a tone wheel: one column per tooth but the first (a per-tooth table
+    holds every order up to ppr / 2, eccentricity included; the constant belongs to the spline), each also
+    drifting linearly in time."""
+    def basis(t, angle):
+        tooth = np.mod(np.rint(np.asarray(angle, float) * ppr / (2 * np.pi)).astype(np.int64), ppr)
+        B = np.zeros((len(tooth), ppr - 1))
+        rows = np.flatnonzero(tooth > 0)
+        B[rows, tooth[rows] - 1] = 1.0
+        return _drifting(t, B)
+    basis.key = ("teeth", ppr)
+    return basis
+
+
+LOW_ORDERS = locked_orders(4)
+LOCKED_MIN_REVS = 4.0    # periods of angle a piece must travel for its angle-locked errors to be told from motion
+
+
+def _joint_rss(ts, y, knots, B):
+    """Residual power and parameter count of the joint LS of a spline on ``knots`` and the columns B."""
+    Y = y[:, None] if B is None else np.column_stack([y, B])
+    R = Y - fit_spline(ts, Y, knots)(ts)
+    r = R[:, 0]
+    p = len(knots) + 4
+    if B is not None and B.shape[1]:
+        r = r - R[:, 1:] @ lstsq(R[:, 1:], r)
+        p += B.shape[1]
+    return float(r @ r), p
+
+
+def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=True):
+    """Interior knots (from ``t[0]``) of the motion reference of one piece: one ``period`` of angle apart
+    (at most MOTION_MAX_DT), so that errors locked to the angle stay in the residual; or, where the wheel
+    demonstrably moves faster than those follow, at most FOLLOW_DT apart. "Demonstrably" is judged with
+    every angle-locked error the sensor could have fitted alongside (``locked(angle)`` -> columns), so that
+    such an error is never taken for motion: an F-test of the finer against the coarser knots. Where the
+    finer knots are chosen, errors at the low orders are left to the faster parts of the log (the joint
+    fits see there is nothing to tell them from motion here). With ``cache`` (a dict of the sensor's
+    analysis) the choice is kept per piece, so that every model compared on a piece is measured against a
+    reference on the same knots. ``follow=False``: the one-period knots only."""
+    t = np.asarray(t, float)
+    if not follow:
+        return angle_knots(t - t[0], angle, period, min_dt, MOTION_MAX_DT)
+    key = (len(t), float(t[0]), float(t[-1]), float(period), float(min_dt), getattr(locked, "key", None))
+    if cache is not None and key in cache:
+        return cache[key]
+    t = t - t[0]
+    slow = angle_knots(t, angle, period, min_dt, MOTION_MAX_DT)
+    chosen = slow
+    n = len(t)
+    # only where one period takes longer than two fine intervals: faster wheels are followed by their
+    # period knots already, and finer knots there would take what an angle-locked error does over time
+    coarse = np.diff(np.concatenate(([0.0], slow, [t[-1]]))).max() > 2 * FOLLOW_DT
+    fast = angle_knots(t, angle, period, min_dt, FOLLOW_DT, FOLLOW_MIN_POINTS) if coarse else slow
+    if len(fast) > len(slow) + 2 and n > len(fast) + 30:
+        from scipy.stats import f as f_dist
+        # over a few revolutions an angle-locked error is one more smooth function of time, as free as the
+        # motion itself: no protection to give (the piece is named as what the log cannot separate)
+        revolutions = float(np.abs(np.diff(angle)).sum()) / (2 * np.pi)
+        B = locked(t, angle) if locked is not None and revolutions >= LOCKED_MIN_REVS else None
+        if B is not None and n < len(fast) + 4 + B.shape[1] + 30:
+            # a short piece (a wheel braking to a stop): too few samples for the whole angle-locked basis
+            # (a tooth table); its low orders are what finer knots could take for motion
+            B = LOW_ORDERS(t, angle)
+        rss_s, p_s = _joint_rss(t, angle, slow, B)
+        rss_f, p_f = _joint_rss(t, angle, fast, B)
+        if rss_f > 0 and p_f > p_s and n > p_f:
+            F = (rss_s - rss_f) / (p_f - p_s) / (rss_f / (n - p_f))
+            if f_dist.sf(F, p_f - p_s, n - p_f) < FOLLOW_P and rss_s > FOLLOW_MIN_RATIO * rss_f:
+                chosen = fast
+    if cache is not None:
+        cache[key] = chosen
+        if chosen is not slow:     # what the report says the data cannot separate (``followed_motion``)
+            # the speeds it spans, from the angle travelled over 0.1 s windows (robust to sample noise)
+            idx = np.unique(np.searchsorted(t, np.arange(0.0, t[-1], 0.1)))
+            w = np.abs(np.diff(angle[idx])) / np.maximum(np.diff(t[idx]), 1e-9) if len(idx) > 1 else \
+                np.array([abs(angle[-1] - angle[0]) / max(t[-1], 1e-9)])
+            cache.setdefault("followed", {})[key[1:3]] = (float(t[-1]), float(w.min()), float(w.max()))
+    return chosen
+
+
+def followed_motion(cache, periods: int = 1) -> dict | None:
+    """Where ``reference_knots`` chose knots that follow the motion: total seconds, the speeds they span
+    (mechanical rad/s), and the highest angle order the reference follows at the slowest of them (an error
+    locked to the angle at or below that order is not told from motion there)."""
+    got = (cache or {}).get("followed")
+    if not got:
+        return None
+    secs = sum(v[0] for v in got.values())
+    lo, hi = min(v[1] for v in got.values()) / periods, max(v[2] for v in got.values()) / periods
+    # a cubic spline on knots FOLLOW_DT apart follows up to about 1 / (2 FOLLOW_DT) Hz
+    order = math.pi / (FOLLOW_DT * max(lo, 0.5)) / periods
+    return {"seconds": secs, "speed_min": lo, "speed_max": hi, "pieces": len(got),
+            "max_order": order, "knot_interval_s": FOLLOW_DT}
+
+
+def motion_reference(t, angle, period, min_dt=0.01, max_dt=None, locked=None, cache=None, follow=True):
+    """Spline of angle vs time (see module doc) -> (spline, knots). ``max_dt`` fixes the knots' longest
+    interval; without it they are chosen by ``reference_knots`` (``locked``: the sensor's angle-locked
+    basis, ``cache``: where the choice per piece is kept)."""
     t = np.asarray(t, float)
     ts = t - t[0]
-    knots = angle_knots(ts, angle, period, min_dt, max_dt)
+    if max_dt is None:
+        knots = reference_knots(t, angle, period, min_dt, locked, cache, follow)
+    else:
+        knots = angle_knots(ts, angle, period, min_dt, max_dt)
     spl = fit_spline(ts, angle, knots)
     return _Shifted(spl, t[0]), knots + t[0]
 

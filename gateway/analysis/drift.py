@@ -21,7 +21,7 @@ from scipy.stats import chi2
 
 from ..codec import SINCOS_RATE
 from ..estimators import ESTIMATORS
-from .common import heldout_test, motion_reference, rms
+from .common import heldout_test, rms
 from .effects import SinCosEffect, register
 from .selection import MIN_GAIN, MIN_Z, WALD_P
 
@@ -113,7 +113,7 @@ def _speed_rms(an, corr, line, part="test"):
     errs = []
     for p in an.pieces(part):
         s_ref, c_ref, t = _drift_corrected(an, corr, p, line[1])
-        spl, _ = motion_reference(t, np.unwrap(np.arctan2(s_ref, c_ref)), 2 * np.pi)
+        spl = an.reference(t, np.unwrap(np.arctan2(s_ref, c_ref)))
         if line[0] is None:
             s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
         else:
@@ -185,7 +185,7 @@ def remove_from_structure(an, sel, inp, item) -> dict:
     for p in an.pieces("test"):
         s, c, t = _drift_corrected(an, corr, p, line)
         phi = np.unwrap(np.arctan2(s, c))
-        spl, _ = motion_reference(t, phi, 2 * np.pi)
+        spl = an.reference(t, phi)
         keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
         th = spl(t)
         ar, r = phi - th, np.hypot(s, c)

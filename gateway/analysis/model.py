@@ -24,8 +24,8 @@ from scipy.optimize import least_squares
 from ..calibration import EncoderCorrection, SinCosCorrection
 from ..codec import SINCOS_RATE
 from ..estimators import ESTIMATORS, DEFAULT_ENCODER, DEFAULT_SINCOS, sensor_of
-from .common import (Piece, angle_knots, batch_ids, fit_spline, ls_covariance, lstsq, make_pieces,
-                     motion_reference, rms)
+from .common import (Piece, angle_knots, batch_ids, fit_spline, locked_orders, locked_teeth, ls_covariance,
+                     lstsq, make_pieces, motion_reference, reference_knots, rms)
 from .effects import ClockRate, Effect, SinCosEffect, ToneWheelEffect
 
 TRIM = 0.03   # s trimmed at both ends of every piece for metrics (spline ends, estimator warm-up)
@@ -37,6 +37,9 @@ MOTION_RATIO = 1.5     # measured: 0.1-1.05 on smooth scenarios with or without 
 # knots of the smooth tone-wheel - Sin-Cos angle difference (offset, relative latency): three revolutions, so
 # that it does not take the once-per-revolution eccentricity while the speed varies within a revolution
 PARTNER_DIFF_PERIOD = 6 * np.pi
+# the angle-locked errors a Sin-Cos reference must never take for motion: electrical orders 1-6 (offsets,
+# gains, quadrature, a channel delay and the 3rd harmonic show at orders 1-4 of the angle)
+SINCOS_LOCKED = locked_orders(6)
 CONFIRM_MIN = 0.5      # radial mode with a tone wheel: share of its predicted angle change a correction must find
 CONFIRM_Z = 3.0        # ... at this z; without one, only a share opposite at this z refuses
 
@@ -305,22 +308,35 @@ class SinCosAnalysis(SensorAnalysis):
 
         ``stride`` > 1 fits the spline to every k-th sample (long logs in the selection loop); the
         correction and the unwrapping always see every sample."""
+        follow = self._follows_motion()
         key = (int(p.sel[0]), len(p.sel), stride, corr.offset_sin, corr.offset_cos, corr.gain_ratio,
-               corr.quadrature, corr.channel_delay, corr.amplitude, tuple(corr.harmonics))
+               corr.quadrature, corr.channel_delay, corr.amplitude, tuple(corr.harmonics), follow)
         cache = self.__dict__.setdefault("_ref_cache", {})
         if key in cache:
             return cache[key]
         s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
         phi = np.unwrap(np.arctan2(s, c))
         t = self.t_ecu[p.sel]
-        if stride > 1:
-            spl, _ = motion_reference(t[::stride], phi[::stride], 2 * np.pi)
-        else:
-            spl, _ = motion_reference(t, phi, 2 * np.pi)
+        spl = self.reference(t[::stride], phi[::stride]) if stride > 1 else self.reference(t, phi)
         if len(cache) > 64:
             cache.clear()
         cache[key] = (spl, t, s, c, phi)
         return cache[key]
+
+    def _follows_motion(self) -> bool:
+        """Finer knots where the wheel moves faster than one-period knots follow, except on a motion-limited
+        log (ABS cycling), which is judged against the one-period reference and has its own handling (radius
+        fit, teeth against the Sin-Cos motion, the two sensors' common residual)."""
+        if self.__dict__.get("_judging_motion"):
+            return False
+        return not self.motion_limited
+
+    def reference(self, t, phi):
+        """The zero-phase motion reference of one piece's (corrected) electrical angle ``phi`` at ECU times
+        ``t``: knots one period apart, or finer where the wheel moves faster (``reference_knots``)."""
+        spl, _ = motion_reference(t, phi, 2 * np.pi, locked=SINCOS_LOCKED,
+                                  cache=self.__dict__.setdefault("_knots", {}), follow=self._follows_motion())
+        return spl
 
     def _spline_stride(self, k: int) -> int:
         """Sub-sampling allowed for the spline: keep >= 12 samples per electrical period at the top speed."""
@@ -342,6 +358,7 @@ class SinCosAnalysis(SensorAnalysis):
         as much as along it). Then effects are fitted on the radius alone (``_fit_radial``), which needs no
         motion reference, and each must be confirmed by the angle change it predicts (``confirms``)."""
         if "_motion_limited" not in self.__dict__:
+            self._judging_motion = True      # the ratio is defined against the one-period reference
             corr = self.correction([], None)
             pcs = self.pieces("train")
             ks = self._spline_stride(_stride(pcs))
@@ -356,6 +373,7 @@ class SinCosAnalysis(SensorAnalysis):
             radial = rms(np.concatenate(rad)) if rad else 0.0
             self.motion_ratio = float(tangential / radial) if radial > 0 else 0.0
             self._motion_limited = bool(self.motion_ratio > MOTION_RATIO)
+            self._judging_motion = False
         return self._motion_limited
 
     def _corrected_radius(self, effects, values, part, stride):
@@ -768,6 +786,9 @@ class EncoderAnalysis(SensorAnalysis):
     #: calibrated signal), set by the caller for a motion-limited log: the tone-wheel errors are then measured
     #: against it instead of against a one-revolution spline that ABS cycling swamps
     partner_angle = None
+    #: finer reference knots where the wheel moves faster than one-revolution knots follow; off (set by the
+    #: caller) on a wheel whose Sin-Cos log is motion-limited, which has its own handling
+    follow_motion = True
 
     def _partner_on(self, p):
         """(theta(t_ecu, nu) of the Sin-Cos reference, None) for a piece wholly inside one Sin-Cos span."""
@@ -796,7 +817,8 @@ class EncoderAnalysis(SensorAnalysis):
             th = theta(t)
             d_spl, _ = motion_reference(t, y - th + y[0], PARTNER_DIFF_PERIOD, min_dt=0.05, max_dt=0.5)
             return _SumRef(theta, d_spl, y[0]), t
-        spl, _ = motion_reference(t, y, 2 * np.pi, min_dt=0.02)
+        spl, _ = motion_reference(t, y, 2 * np.pi, min_dt=0.02, locked=locked_teeth(self.ppr),
+                                  cache=self.__dict__.setdefault("_knots", {}), follow=self.follow_motion)
         return spl, t
 
     def fit_signal(self, effects, part="train") -> FitResult:
@@ -816,7 +838,8 @@ class EncoderAnalysis(SensorAnalysis):
                 knots = angle_knots(t - t[0], y, PARTNER_DIFF_PERIOD, 0.05, 0.5)
                 y = y - theta(t)
             else:
-                knots = angle_knots(t - t[0], y, 2 * np.pi, 0.02, 0.25)
+                knots = reference_knots(t, y, 2 * np.pi, 0.02, locked_teeth(self.ppr),
+                                        self.__dict__.setdefault("_knots", {}), self.follow_motion)
             Y = np.column_stack([y, B])
             spl = fit_spline(t - t[0], Y, knots)
             R = Y - spl(t - t[0])

@@ -17,8 +17,7 @@ import math
 
 import numpy as np
 
-MIN_GAIN = 0.02        # held-out relative reduction of the squared disagreement, as for the catalogue
-MIN_Z = 3.0            # consistency over held-out chunks
+from .selection import MIN_GAIN, MIN_Z    # held-out relative reduction and consistency, as for the catalogue
 MIN_T = 5.0            # the lag's own significance (estimate / sigma)
 CHUNKS = 8
 DERIVATIVE_HALF_WIDTH = 0.005   # s: acceleration from the Sin-Cos speed over +-5 ms
