@@ -81,6 +81,11 @@ class Effect:
         not selected and never calibrated; the text says which input looks wrong (sign, unit, scale)."""
         return []
 
+    def implausible_after(self, params: dict[str, float], analysis, test: dict) -> list[str]:
+        """``implausible`` of a trial fit whose own significance test is ``test`` (``passed``, ``wald``,
+        ``wald_limit``, ``gain``, ``min_gain``, ``z``, ``min_z``); effects whose texts blame an input override it."""
+        return self.implausible(params, analysis)
+
     def summary(self, params: dict[str, float], sigma: dict[str, float]) -> str:
         return ", ".join(f"{k} = {_pm(params[k], sigma.get(k, math.nan))} {self.units.get(k, '')}".rstrip()
                          for k in self.param_names(None) if k in params)
@@ -290,6 +295,61 @@ class VehicleEffect(Effect):
     def columns(self, ctx) -> np.ndarray:
         raise NotImplementedError
 
+    def regressors(self, ctx) -> tuple[str, ...]:
+        """The mapped inputs the columns are built from: how they are excited decides what a fit can tell."""
+        return ()
+
+    def out_of_range(self, params: dict[str, float], ctx) -> list[str]:
+        """Which fitted parameters lie outside their physical range, and which input that points to."""
+        return []
+
+    def implausible_after(self, params, ctx, test):
+        return self.implausible(params, ctx, test)
+
+    def implausible(self, params, ctx, test=None):
+        """``out_of_range`` - blaming an input - only from a fit that passes its own test (``test``; None: an
+        effect the selection added) on regressors excited well above their resolution. A regressor that barely
+        leaves its quantisation makes the effect not identifiable whatever the fit says (least squares on it
+        shrinks toward zero, and that shrinkage is no scale error of the input); an out-of-range value from a
+        fit that fails its test blames nothing either. Then one text says why this log cannot tell."""
+        weak = [why for ex in _excitations(ctx, self.regressors(ctx)) for why in [ex.why_not()] if why]
+        problems = self.out_of_range(params, ctx)
+        failed = _failed(test) if problems else []
+        if weak or failed:
+            return [f"{self.name}: not identifiable in this log: " + "; ".join(weak + failed)
+                    + " - not added, no input judged from it"]
+        return problems
+
+
+def _excitations(ctx, roles):
+    """The ``Excitation`` of each mapped role (``VehicleAnalysis.excitation``) that the context knows."""
+    get = getattr(ctx, "excitation", None)
+    found = [get(r) for r in roles] if get is not None else []
+    return [ex for ex in found if ex is not None]
+
+
+def _reliability(ctx, role) -> float:
+    """The share of a regressor's variance that is signal (errors in variables: least squares shrinks the slope
+    by it); 1 when unknown or when nothing of it is signal (then ``why_not`` has said so already)."""
+    ex = _excitations(ctx, (role,))
+    r = ex[0].reliability if ex else 1.0
+    return r if r > 0 else 1.0
+
+
+def _failed(test) -> list[str]:
+    """What of the selection's own test a trial fit did not pass (empty: passed, or a selected effect)."""
+    if test is None or test["passed"]:
+        return []
+    parts = []
+    if test["wald"] < test["wald_limit"]:
+        d = 1 if round(test["wald"], 1) != round(test["wald_limit"], 1) else 3    # never "18.4 < 18.4"
+        parts.append(f"Wald {test['wald']:.{d}f} < {test['wald_limit']:.{d}f}")
+    if test["gain"] < test["min_gain"]:
+        parts.append(f"held-out gain {test['gain']:+.1%} < {test['min_gain']:.0%}")
+    if test["z"] < test["min_z"]:
+        parts.append(f"held-out z {test['z']:.1f} < {test['min_z']:g}")
+    return ["its fit does not pass its own test" + (f" ({', '.join(parts)})" if parts else "")]
+
 
 def _input(ctx, role, fallback):
     """The mapped signal behind a role, for messages that say which input looks wrong."""
@@ -300,6 +360,7 @@ def _input(ctx, role, fallback):
 # plausible ranges of the vehicle effects' physical parameters (issue 11 point 4)
 MAX_RADIUS_CHANGE = 0.08            # rolling radius against the configured one, relative
 TRACK_RANGE = (0.8, 2.5)            # m, passenger cars to trucks
+TYPICAL_TRACK = 1.6                 # m, a passenger car: what a yaw rate's scale is judged against
 WHEELBASE_RANGE = (1.5, 4.5)        # m
 SLIP_RANGE = (-0.002, 0.02)         # 1/(m/s^2): slip grows with the force; a driven tyre 0.1-1 % per m/s^2
 LOAD_RANGE = (-0.001, 0.005)        # 1/(m/s^2): the loaded outer tyre turns faster, ~0.1 % per m/s^2
@@ -334,7 +395,7 @@ class RollingRadius(VehicleEffect):
         return ", ".join(f"{k[6:]} {1e2 * params[k]:+.3f} ± {1e2 * sigma.get(k, math.nan):.3f} %"
                          for k in params if k.startswith("scale_"))
 
-    def implausible(self, params, ctx):
+    def out_of_range(self, params, ctx):
         out = []
         for k, v in params.items():
             if k.startswith("scale_") and abs(v) > MAX_RADIUS_CHANGE:
@@ -367,9 +428,13 @@ class Cornering(VehicleEffect):
         # |V - yaw y_w| with y_w = +-half track (left +): magnitudes, so the sign follows the travel direction
         return ctx.per_axle(0.5 * ctx.side_sign * ctx.yaw * ctx.direction)
 
-    def implausible(self, params, ctx):
+    def regressors(self, ctx):
+        return ("yaw_rate",)
+
+    def out_of_range(self, params, ctx):
         out = []
         yaw = _input(ctx, "yaw_rate", "the yaw rate")
+        shrink = _reliability(ctx, "yaw_rate")
         for k, v in params.items():
             if TRACK_RANGE[0] <= v <= TRACK_RANGE[1]:
                 continue
@@ -379,8 +444,14 @@ class Cornering(VehicleEffect):
                 if -TRACK_RANGE[1] <= v <= -TRACK_RANGE[0]:
                     why += f" - with the sign flipped the track would be a plausible {-v:.2f} m"
             else:
-                why = f"{yaw} is " + (_unit_hint(v / 1.6) or f"off in scale (about {v / 1.6:.2f} x what a 1.6 m "
-                                      "track needs)")
+                # the yaw signal's scale: the track the wheels need with it, undone of the shrinkage its own
+                # quantisation and noise cause (errors in variables), against a typical track
+                track = v / shrink
+                scale = TYPICAL_TRACK / track
+                why = f"{yaw} is " + (_unit_hint(scale) or f"off in scale: it reads about {scale:.2f} x the yaw "
+                                      f"rate the wheels show with a {TYPICAL_TRACK:g} m track")
+                if shrink < 0.999:
+                    why += f" (track {track:.3f} m corrected for the yaw signal's resolution and noise)"
             out.append(f"{k.replace('_', ' ')} {v:.3f} m outside {TRACK_RANGE[0]}-{TRACK_RANGE[1]} m: {why}")
         return out
 
@@ -403,7 +474,10 @@ class SteeredAxlePath(VehicleEffect):
     def columns(self, ctx):
         return ctx.per_axle(ctx.yaw ** 2 / (2 * np.maximum(np.abs(ctx.V), 0.5)))
 
-    def implausible(self, params, ctx):
+    def regressors(self, ctx):
+        return ("yaw_rate",)
+
+    def out_of_range(self, params, ctx):
         d = params.get("path_front", 0.0) - params.get("path_rear", 0.0)
         lo, hi = WHEELBASE_RANGE
         if lo * lo <= d <= hi * hi:
@@ -443,7 +517,10 @@ class LateralLoadTransfer(VehicleEffect):
         # outer side (right in a left turn, yaw > 0 forward) faster: + side x a_lat x V, a_lat = yaw V
         return ctx.per_axle(ctx.side_sign * ctx.yaw * ctx.direction * ctx.V * np.abs(ctx.V))
 
-    def implausible(self, params, ctx):
+    def regressors(self, ctx):
+        return ("yaw_rate",)
+
+    def out_of_range(self, params, ctx):
         lo, hi = LOAD_RANGE
         return [f"{k.replace('_', ' ')} {v:.2e} per m/s^2 outside {lo:g} to {hi:g}: "
                 + ("the inner tyre turning faster: " + _input(ctx, "yaw_rate", "the yaw rate") + " sign looks wrong"
@@ -465,7 +542,10 @@ class SlipVsAccel(VehicleEffect):
     def columns(self, ctx):
         return ctx.per_axle(ctx.V * ctx.ax)
 
-    def implausible(self, params, ctx):
+    def regressors(self, ctx):
+        return ("accel_long",) if getattr(ctx, "ax_source", "") == "accel_long" else ()
+
+    def out_of_range(self, params, ctx):
         lo, hi = SLIP_RANGE
         mapped = getattr(ctx, "ax_source", "") == "accel_long"
         out = []
@@ -485,8 +565,10 @@ class SlipVsAccel(VehicleEffect):
                        "the wheels are slower than the reference while accelerating: the reference or the "
                        "wheel speeds lag (a delay), or front and rear are swapped")
             else:
+                # the slip undone of the shrinkage the acceleration's own quantisation and noise cause
                 why = ((_input(ctx, "accel_long", "the longitudinal acceleration") + " is " +
-                        (_unit_hint(v / 0.005) or "off in scale")) if mapped else "more than tyres slip")
+                        (_unit_hint(v / _reliability(ctx, "accel_long") / 0.005) or "off in scale"))
+                       if mapped else "more than tyres slip")
             out.append(f"{k.replace('_', ' ')} {v:.2e} per m/s^2 outside {lo:g} to {hi:g}: {why}")
         return out
 
@@ -506,7 +588,7 @@ class SignalDelay(VehicleEffect):
     def columns(self, ctx):
         return -ctx.dV[:, None]
 
-    def implausible(self, params, ctx):
+    def out_of_range(self, params, ctx):
         v = params.get("delay", 0.0)
         if abs(v) <= MAX_DELAY:
             return []
@@ -528,7 +610,7 @@ class RadiusGrowth(VehicleEffect):
     def columns(self, ctx):
         return ctx.per_axle(ctx.V ** 3)
 
-    def implausible(self, params, ctx):
+    def out_of_range(self, params, ctx):
         lim = MAX_GROWTH if getattr(ctx, "has_reference", True) else 2 * MAX_GROWTH   # relative: front - rear
         return [f"{k.replace('_', ' ')} {v:.2e} per (m/s)^2 beyond {lim:g} (2 % at 30 m/s): more than a "
                 "tyre grows; a speed signal's scale looks speed-dependent (another signal?)"

@@ -404,9 +404,14 @@ def _foreign_checklist(result):
         first.setdefault((c["input"], c["against"]), c)
     bad = [c["verdict"] for c in first.values() if not c["ok"]]
     rej = sorted({f"`{r['name']}`" for v in veh.values() for r in v.get("implausible", [])})
-    L.append("4. **Plausibility and sign**: every fitted parameter checked against its physical range; " +
-             (f"rejected as implausible: {', '.join(rej)}" if rej else "none outside") + "; inputs: " +
-             ("; ".join(bad) if bad else "all checks consistent") + ".")
+    unid = sorted({t.split(":")[0] for v in veh.values() for t in v.get("not_identifiable", [])})
+    unjudged = [c["verdict"] for c in first.values() if c["ok"] and c.get("judged") is False]
+    L.append("4. **Plausibility and sign**: an input is judged only from a fit that passes its own test on a "
+             "regressor excited well above its resolution; every fitted parameter checked against its physical "
+             "range; " + (f"rejected as implausible: {', '.join(rej)}" if rej else "none outside") +
+             (f"; not identifiable in this log: {', '.join(unid)}" if unid else "") + "; inputs: " +
+             ("; ".join(bad) if bad else "no check found an inconsistency") +
+             (" (not judged: " + "; ".join(unjudged) + ")" if unjudged else "") + ".")
     rc = vr.get("reference_check")
     if rc:
         L.append("5. **Reference**: " + (f"derived from the wheels ({rc['scale']:.4f} x the {rc['wheels']} mean, "
@@ -464,6 +469,8 @@ def _vehicle_checks(v):
         L.append(f"* **Input check** {c['input']} against {c['against']}: correlation {c['correlation']:+.2f}, "
                  f"slope {c['slope']:.3f} - {c['verdict']}" + ("" if c["ok"] else
                  (" (d(speed)/dt used for the slip instead)" if c["input"] == "accel_long" else "")) + ".")
+    for text in v.get("not_identifiable") or []:
+        L.append(f"* **Not identifiable in this log**: {text}.")
     for r in v.get("implausible") or []:
         L.append(f"* **Rejected as physically implausible**: `{r['name']}` (held-out gain {r['heldout_gain']:.1%}): "
                  + "; ".join(r["problems"]) + ". Not added, not in calibration.toml.")

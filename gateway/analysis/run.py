@@ -16,7 +16,7 @@ import numpy as np
 
 from ..codec import SINCOS_RATE, WHEELS, load_dbc
 from ..config import WheelSpec, parse_wheel_spec
-from .common import block_edges, choose_blocks, rms
+from .common import block_edges, choose_blocks, followed_motion, rms
 from .effects import ToneWheelEffect, effects_for
 from .io import gateway_inputs, read_frames
 from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_map
@@ -85,6 +85,18 @@ def _entry(an, sel, log=None):
         unexplained = ("Nothing left to explain: no spectral line in the angle domain (orders up to "
                        f"{8 if an.kind == 'sincos' else min(an.ppr // 2, 24)}) or the time domain above the noise "
                        "floor, and no significant dependence of the residual on speed, acceleration or time.")
+    ambiguity = followed_motion(an.__dict__.get("_knots"), getattr(an, "periods", 1))
+    if ambiguity is not None:
+        ambiguity["text"] = (
+            f"What this log cannot separate: on {ambiguity['seconds']:.1f} s of it (at "
+            f"{ambiguity['speed_min']:.3g}-{ambiguity['speed_max']:.3g} rad/s) the wheel's motion changed "
+            "faster than a reference with knots one revolution apart follows, so the reference follows it "
+            f"(knots {ambiguity['knot_interval_s'] * 1e3:.0f} ms apart). There an error locked to the angle up to "
+            f"about order {ambiguity['max_order']:.0f} {'of the electrical angle' if an.kind == 'sincos' else 'per revolution'} at "
+            f"{ambiguity['speed_min']:.3g} rad/s (fewer at higher speeds) "
+            "looks exactly like true motion: those stretches add nothing to the fit of such an error (the rest of "
+            "the log decides), and no line, outlier or dependence is read from what the reference took as motion.")
+        unexplained += " " + ambiguity["text"]
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
     for extra in (revolution, drift) if an.kind == "sincos" else ():
@@ -121,7 +133,7 @@ def _entry(an, sel, log=None):
                  "wheel would tell them apart). Judge the effects by radius_rms: speed_rms here is dominated by "
                  "the motion the reference misses."))
     return {"effects": effects, "error_before": before, "error_after": after, "unexplained": unexplained,
-            **mode, "findings": _jsonable(findings), "trials": trials, "residual_lag1": stats,
+            **mode, "findings": _jsonable(findings), "trials": trials, "ambiguity": ambiguity, "residual_lag1": stats,
             "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra, inp
 
 
@@ -134,6 +146,77 @@ def _tangential_excess(an, entry, inp):
     omega_e = float(np.sqrt(np.mean(w ** 2))) if len(w) else math.nan
     jitter = excess_rad / omega_e if omega_e > 0 else math.nan
     return {"angle_excess_rad": excess_rad, "omega_e": omega_e, "jitter_us": jitter * 1e6}
+
+
+#: a tone-wheel residual beyond this share of a tooth pitch (RMS) is no tooth error (those are 1-3 % of a
+#: pitch): it is wheel motion the one-revolution reference does not follow (ABS cycling)
+MOTION_PITCH_SHARE = 0.05
+#: speed spread (interquartile / median) under which a log is at constant speed: a line at a fixed
+#: frequency in time and one at a fixed order of the angle are then the same line
+CONSTANT_SPREAD = 0.1
+
+
+def _alone_cannot_tell(an, entry, inp):
+    """A sensor with no partner on its wheel: the findings one sensor cannot tell from true wheel motion
+    move from ``findings`` to ``ambiguous`` (with the reason), and the text says so instead of blaming the
+    sensor. They are, in the angle residual (the Sin-Cos radius, which motion never distorts, keeps all):
+    every finding of a motion-limited log (the residual is the motion the reference misses: a Sin-Cos log
+    in radius mode, a tone wheel off by more than MOTION_PITCH_SHARE of a pitch); a line at a fixed
+    frequency in time (motion - a torsional oscillation - or a disturbance, not an error locked to the
+    angle); and at constant speed a line at a fractional order, which is that same time line."""
+    findings = entry.get("findings") or []
+    if not findings:
+        return
+    res = np.asarray(inp.get("res_angle", []), float)
+    if an.kind == "sincos":
+        limited = entry.get("fit_mode") == "radius"
+        what = "the Sin-Cos angle residual is dominated by wheel motion the one-period reference does not " \
+               "follow (motion-limited log, see the fit mode)"
+    else:
+        pitch = 2 * np.pi / an.ppr
+        share = rms(res) / pitch if len(res) else 0.0
+        limited = share > MOTION_PITCH_SHARE
+        what = (f"the tone-wheel residual is {rms(res):.3g} rad RMS, {share:.0%} of a tooth pitch, far beyond any "
+                "tooth error: wheel motion the one-revolution reference does not follow (ABS cycling, a kerb)")
+    speed = np.abs(np.asarray(inp.get("speed", []), float))
+    med = float(np.median(speed)) if len(speed) else 0.0
+    steady = med > 0 and float(np.subtract(*np.percentile(speed, [75, 25]))) < CONSTANT_SPREAD * med
+    keep, moved = [], []
+    for f in findings:
+        if f.get("channel") != "angle":
+            keep.append(f)
+            continue
+        why = None
+        if limited:
+            why = what
+        elif f["kind"] == "time_line":
+            why = (f"a line at {f['freq']:.2f} Hz in the angle alone is true motion at that frequency (a torsional "
+                   "oscillation) or a disturbance in time, not an error locked to the angle; one sensor cannot "
+                   "tell which")
+        elif f["kind"] == "order_line" and steady and \
+                abs(f["order"] * f.get("periods", 1) - round(f["order"] * f.get("periods", 1))) > 1e-6:
+            hz = f["order"] * f.get("periods", 1) * med / (2 * np.pi)
+            why = (f"at this log's constant speed ({med / f.get('periods', 1) if an.kind == 'sincos' else med:.3g} "
+                   f"rad/s) a line at order {f['order']:g} is one at {hz:.2f} Hz in time: no sensor error is locked "
+                   "to a fraction of a revolution, and one sensor cannot tell true motion at that frequency from a "
+                   "disturbance")
+        if why is None:
+            keep.append(f)
+        else:
+            moved.append({**f, "why": why})
+    if not moved:
+        return
+    entry["findings"], entry["ambiguous"] = keep, _jsonable(moved)
+    reasons = list(dict.fromkeys(f["why"] for f in moved))
+    said = ("What one sensor cannot tell from true wheel motion (a second sensor on this wheel would): " +
+            describe(moved) + " - " + "; ".join(reasons) + ". No sensor effect is read from it.")
+    if keep:
+        entry["unexplained"] = ("Structure remains that no catalogued effect explains: " + describe(keep) +
+                                ". It was not forced into an effect; see the spectra. " + said)
+    else:
+        entry["unexplained"] = ("Nothing left to explain that one sensor can tell from wheel motion: " + said)
+    if entry.get("ambiguity"):
+        entry["unexplained"] += " " + entry["ambiguity"]["text"]
 
 
 def _jsonable(x):
@@ -351,9 +434,14 @@ def _vehicle_entry(va, sel):
             sel.implausible_final[e.name] = bad
         shared.append(item)
     # effects that would have paid but whose parameters are physically impossible: which input looks wrong
-    rejected = {}
+    # (``Effect.implausible_after`` blames an input only from a fit that passed its own test, and says
+    # "not identifiable" otherwise)
+    rejected, unidentified = {}, {}
     for t in sel.trials:
-        if t.implausible and t.gain >= MIN_GAIN and t.effect.name not in rejected:
+        said = [x for x in t.implausible if "not identifiable in this log" in x]
+        if said:        # what this log cannot tell, whatever the trial gained: said once per effect
+            unidentified.setdefault(t.effect.name, said[0])
+        elif t.implausible and t.gain >= MIN_GAIN and t.effect.name not in rejected:
             rejected[t.effect.name] = {"name": t.effect.name, "heldout_gain": t.gain, "z": t.z,
                                        "params": t.params, "problems": t.implausible}
     per_wheel = {}
@@ -377,7 +465,8 @@ def _vehicle_entry(va, sel):
               for t in sel.trials]
     return per_wheel, {"effects": shared, "trials": trials, "reference": va.ref_name,
                        "rows": int(len(va.y)), "wheels": va.wheels,
-                       "implausible": _jsonable(list(rejected.values()))}, spectra
+                       "implausible": _jsonable(list(rejected.values())),
+                       "not_identifiable": [unidentified[k] for k in sorted(unidentified)]}, spectra
 
 
 def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, blocks=None, plots=True,
@@ -446,6 +535,7 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                         built["sincos"].partner_shift = float(d["params"]["sincos_lag_s"])
             for kind, an in built.items():
                 if kind == "encoder" and "sincos" in built and built["sincos"].motion_limited:
+                    an.follow_motion = False
                     # ABS cycling swamps the one-revolution reference: measure the teeth against the
                     # calibrated Sin-Cos motion instead
                     sc_sel = selections[(w, "sincos")]
@@ -477,6 +567,8 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                     continue
                 an, sel = analyses[(w, kind)], selections[(w, kind)]
                 entry, spectra, _ = entries[kind]
+                if len(entries) == 1:
+                    _alone_cannot_tell(an, entry, entries[kind][2])
                 if kind == "sincos" and common is not None and entry.get("fit_mode") == "radius" \
                         and abs(common["correlation"]) < 0.3:
                     # tangential excess the tone wheel does not share: not wheel motion but angle noise

@@ -18,7 +18,10 @@ effect is eligible when
   clearly worse (Sin-Cos effects: the angle - a correction that distorts the angle is wrong).
 
 * its fitted parameters are physically plausible (``Effect.implausible``: e.g. a track width of
-  0.8-2.5 m; outside, the text says which input looks wrong and the effect is not added).
+  0.8-2.5 m; outside, the text says which input looks wrong and the effect is not added). An input is
+  blamed only from a fit that passes the tests above itself (``Effect.implausible_after`` is told the
+  result); otherwise - and when a vehicle effect's regressor barely leaves its quantisation - the text
+  says instead why the log cannot tell.
 
 The eligible effect with the largest gain is added; rounds continue until none
 is eligible. When no single effect is eligible, an analysis with ``pair_search``
@@ -109,10 +112,13 @@ def _try(analysis, sel, group, current, min_gain, min_z, log, rnd):
             ok = False
             also += f" [{ch} worse: {g3:+.4f} z {z3:.1f}]"
     problems, params = [], {}
-    for c in group:
+    for c, (w, lim) in zip(group, walds):
         p, _ = f.of(c, analysis)
         params.update(p)
-        problems += c.implausible(p, analysis)
+        # an input is blamed only from a fit that passes its own test: the effect is told how it did
+        test = {"passed": gain >= min_gain and z >= min_z and w >= lim, "wald": w, "wald_limit": lim,
+                "gain": gain, "min_gain": min_gain, "z": z, "min_z": min_z}
+        problems += c.implausible_after(p, analysis, test)
     if problems:
         ok = False
         also += " [implausible: " + "; ".join(problems) + "]"

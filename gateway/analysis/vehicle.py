@@ -20,6 +20,14 @@ an independent measurement: a common scale of all wheels against it is then the 
 ``reference_from_wheels`` finds that from the data (the reference follows a fixed multiple of an axle's or all
 wheels' mean, sharing even their measurement noise); the reference is then rescaled to the wheels and the
 factor reported as the reference's.
+
+What a fit can tell. A kinematic effect's regressor (yaw rate, longitudinal acceleration) that barely leaves
+its quantisation - a yaw rate in 0.244 deg/s steps on a straight road - gives a least-squares slope shrunk
+toward zero (errors in variables), which is no scale error of the signal. ``VehicleAnalysis.excitation`` says
+per input how it moves over the fitted time against its own steps (found from the levels it holds,
+``quantisation_step``) and its noise floor; the effects blame an input only from a regressor excited
+``MIN_EXCITATION_LSB`` steps or more, with the scale undone of that shrinkage, and the input checks judge
+nothing below it either.
 """
 from __future__ import annotations
 
@@ -195,6 +203,88 @@ def reference_from_wheels(data: "VehicleData") -> dict | None:
     return best
 
 
+MIN_EXCITATION_LSB = 4.0   # a regressor's RMS below this many LSB is mostly its quantisation: no scale from it
+MIN_SIGNAL_TO_NOISE = 3.0  # ... and below this many times its error (LSB^2/12 + noise floor) mostly its noise
+
+# how a role is said in texts: the quantity, its unit, SI -> that unit
+ROLE_UNITS = {"yaw_rate": ("yaw", "deg/s", 180 / math.pi), "accel_long": ("longitudinal acceleration", "m/s^2", 1.0),
+              "accel_lat": ("lateral acceleration", "m/s^2", 1.0), "steer_angle": ("steering angle", "deg",
+                                                                                  180 / math.pi)}
+
+
+def quantisation_step(x) -> float | None:
+    """A signal's resolution (LSB) from its own values: the common step between the distinct levels it rests on
+    (values repeated on consecutive samples: an interpolation between two frames is no level); None when the
+    levels show no common step (an unquantised signal) or there are fewer than two."""
+    x = np.asarray(x, float)
+    if len(x) < 3:
+        return None
+    held = x[1:][(x[1:] == x[:-1]) & np.isfinite(x[1:])]
+    levels = np.unique(held)
+    if len(levels) < 2:
+        return None
+    steps = np.diff(levels)
+    # the smallest step may span two LSB when a level in between was never held
+    for k in (1, 2, 3, 4):
+        q = float(steps.min()) / k
+        r = steps / q
+        if np.all(np.abs(r - np.round(r)) < 0.05):
+            return q
+    return None
+
+
+@dataclass
+class Excitation:
+    """How much a regressor signal moves in the fitted time against its resolution - what a fit can tell from it."""
+    role: str
+    signal: str
+    rms: float            # SI, about its mean, after the model's band-limiting
+    lsb: float | None     # SI, from the signal's own levels (None: no common step found)
+    noise: float          # SI, in-band RMS of its noise floor (its content above REF_NOISE_HZ, scaled to the band)
+
+    @property
+    def error_var(self) -> float:
+        """Variance of the regressor's error in band: quantisation LSB^2/12 plus the noise floor."""
+        return (self.lsb or 0.0) ** 2 / 12 + self.noise ** 2
+
+    @property
+    def reliability(self) -> float:
+        """Share of the regressor's variance that is signal: least squares shrinks its slope by this
+        (errors in variables); 0 when the error is all there is."""
+        v = self.rms ** 2
+        return max(0.0, (v - self.error_var) / v) if v > 0 else 0.0
+
+    def why_not(self) -> str | None:
+        """Why a fit on this regressor cannot judge the signal's scale (None: it can), in its own units."""
+        what, unit, k = ROLE_UNITS.get(self.role, (self.role, "SI", 1.0))
+        if self.rms == 0:
+            return f"{what} constant over the fitted time"
+        if self.lsb and self.rms < MIN_EXCITATION_LSB * self.lsb:
+            return (f"{what} RMS {self.rms * k:.2f} {unit} = {self.rms / self.lsb:.1f} LSB (steps of "
+                    f"{self.lsb * k:.3g} {unit}; a scale needs {MIN_EXCITATION_LSB:g} LSB or more)")
+        if self.rms < MIN_SIGNAL_TO_NOISE * math.sqrt(self.error_var):
+            return (f"{what} RMS {self.rms * k:.2f} {unit} against its noise of {math.sqrt(self.error_var) * k:.2f} "
+                    f"{unit} (a scale needs {MIN_SIGNAL_TO_NOISE:g} x)")
+        return None
+
+
+def _noise_in_band(x, band) -> float:
+    """In-band RMS of the white noise floor of a raw signal: its power above REF_NOISE_HZ (where a vehicle's motion
+    has none) scaled to the analysis band; 0 when the log is already at the band (nothing above it to measure)."""
+    if not band.get("applied"):
+        return 0.0
+    fs, fc = band["from_hz"], band["band_hz"]
+    x = np.asarray(x, float)
+    ok = np.isfinite(x)
+    if ok.sum() < 60 or fs / 2 <= REF_NOISE_HZ:
+        return 0.0
+    # the longest finite run: a gap would add a step to the high-passed part that is no noise
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], ok.astype(np.int8), [0]))))
+    a, b = max(zip(edges[0::2], edges[1::2]), key=lambda ab: ab[1] - ab[0])
+    hp = _highpass(x[a:b] - np.mean(x[a:b]), 1.0 / fs)
+    return float(math.sqrt(np.mean(hp ** 2) * fc / (fs / 2 - REF_NOISE_HZ)))
+
+
 def _derivative(t, v):
     if len(t) < 9:
         return np.gradient(v, t)
@@ -209,7 +299,9 @@ def _derivative(t, v):
 class VehicleAnalysis:
     kind = "wheel_speed"
     channels = ("wheels",)
-    floors = {"wheels": 0.0}
+    # m/s: a resolution below which no vehicle effect can gain; without it a residual of a clean log
+    # (0.5 mm/s RMS) made a 0.1 ms speed-signal delay "significant" (relative gain 28 %, issue 19)
+    floors = {"wheels": 0.005}
     pair_search = True       # linear fits are cheap: try effects that only pay together
 
     def __init__(self, data: VehicleData, edges, against_reference: bool = False, band: bool = True,
@@ -270,12 +362,17 @@ class VehicleAnalysis:
         self.gross_slip = {"excluded_s": float(gross.sum() * dt), "threshold": GROSS_SLIP,
                            "wheels": [w for j, w in enumerate(self.wheels) if off[:, j].any()]}
         valid &= ~gross
+        self._excitations = {}
         self.input_checks = self._input_checks(t, Vf, dV, valid)
         self.ax_source = "accel_long" if data.ax is not None else "d(speed)/dt"
         if any(c["input"] == "accel_long" and not c["ok"] for c in self.input_checks):
             # a mapped acceleration that does not follow the speed would put its own error into the slip
             ax = dV
             self.ax_source = "d(speed)/dt (the mapped accel_long fails its check)"
+        elif any(c["input"] == "accel_long" and not c["judged"] for c in self.input_checks):
+            # ... and one that barely leaves its quantisation its steps: the speed's derivative resolves finer
+            ax = dV
+            self.ax_source = "d(speed)/dt (the mapped accel_long is too coarse for this log's accelerations)"
         self.time_idx = np.flatnonzero(valid)
         nt = len(self.time_idx)
         nw = len(self.wheels)
@@ -300,6 +397,27 @@ class VehicleAnalysis:
             p.sel = np.sort(rows)
             self._pieces.append(p)
 
+    _ROLE_DATA = {"yaw_rate": "yaw", "accel_long": "ax", "accel_lat": "accel_lat", "steer_angle": "steer"}
+
+    def _excitation(self, role, mask) -> Excitation | None:
+        """The mapped input ``role`` over the instants ``mask`` of the band-limited grid (None: not mapped)."""
+        attr = self._ROLE_DATA.get(role)
+        x = getattr(self.data, attr, None) if attr else None
+        raw = getattr(self.raw_data, attr, None) if attr else None
+        if x is None or raw is None:
+            return None
+        x = np.asarray(x, float)[mask]
+        x = x[np.isfinite(x)]
+        rms_x = float(np.std(x)) if len(x) else 0.0
+        return Excitation(role, self.data.inputs.get(role, role), rms_x, quantisation_step(raw),
+                          _noise_in_band(raw, self.band))
+
+    def excitation(self, role) -> Excitation | None:
+        """How the mapped input ``role`` is excited over the fitted time (``Excitation``; None: not mapped)."""
+        if role not in self._excitations:
+            self._excitations[role] = self._excitation(role, self.time_idx)
+        return self._excitations[role]
+
     def _input_checks(self, t, V, dV, valid):
         """Signs and scales of the mapped vehicle signals against what the wheels show (point 4 of issue 11):
         a longitudinal acceleration must follow d(speed)/dt, a yaw rate the lateral acceleration / V and the
@@ -320,7 +438,16 @@ class VehicleAnalysis:
             c = float(np.corrcoef(x, ref)[0, 1])
             slope = float(np.sum((x - x.mean()) * (ref - ref.mean())) / np.sum((ref - ref.mean()) ** 2))
             name = d.inputs.get(role, role)
-            if c < -0.3 and other is not None:
+            # a signal that barely leaves its quantisation (or noise) says nothing about its sign or scale
+            unknown = []
+            for r in (role, other):
+                ex = self._excitation(r, m) if r else None
+                why = ex.why_not() if ex is not None else None
+                if why:
+                    unknown.append(why)
+            if unknown:
+                verdict = f"{role} ({name}): not identifiable in this log: " + "; ".join(unknown)
+            elif c < -0.3 and other is not None:
                 verdict = (f"{role} ({name}) runs against {what} ({d.inputs.get(other, other)}): one of the two has "
                            f"the opposite sign convention (scale = -1 on it; the cornering fit tells whether it is "
                            f"{role}: a negative track)")
@@ -336,7 +463,7 @@ class VehicleAnalysis:
             else:
                 verdict = "consistent"
             out.append({"input": role, "signal": name, "against": what, "correlation": c, "slope": slope,
-                        "ok": verdict == "consistent", "verdict": verdict})
+                        "ok": verdict == "consistent" or bool(unknown), "judged": not unknown, "verdict": verdict})
 
         if d.ax is not None:
             check("accel_long", d.ax, dV, "d(speed)/dt", unit_ok=(0.8, 1.25))
