@@ -55,8 +55,8 @@ def _schemas():
     effects = pa.schema([("vehicle", pa.string()), ("recorded_at", pa.string()), ("key", pa.string()),
                          ("path", pa.string()), ("wheel", pa.string()), ("sensor", pa.string()),
                          ("effect", pa.string()), ("param", pa.string()), ("value", pa.float64()),
-                         ("sigma", pa.float64()), ("heldout_gain", pa.float64()), ("heldout_z", pa.float64()),
-                         ("trend", pa.bool_())])
+                         ("sigma", pa.float64()), ("unit", pa.string()), ("heldout_gain", pa.float64()),
+                         ("heldout_z", pa.float64()), ("trend", pa.bool_())])
     return logs, effects
 
 
@@ -96,7 +96,7 @@ def _plot_sensor(path: Path, title: str, sers: dict, flagged: set) -> None:
         ax.grid(alpha=0.3)
         if name in flagged:
             f = ser["flag"]
-            ax.set_title(f"{name}: {f['kind']} {f['day']} ({f['change']:+.3g}, {f['z']:.0f} sigma)",
+            ax.set_title(f"{name}: {f['kind']} {f['day']} ({f['change']:+.3g} {f['unit']}, {f['z']:.0f} sigma)",
                          fontsize=8, color="tab:red")
     axes[0, 0].legend(fontsize=6, loc="best")
     fig.suptitle(title, fontsize=9)
@@ -105,6 +105,18 @@ def _plot_sensor(path: Path, title: str, sers: dict, flagged: set) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def _note(flag: dict) -> str:
+    """What a flag explains too (an eccentricity step the new tooth table's order 1 accounts for), or for an
+    eccentricity flag on the day of a new table, how far it exceeds that table's order 1."""
+    notes = [f"also {a['effect']}.{a['param']} {a['before']:.4g} -> {a['after']:.4g} {a['unit']}: the tables' "
+             f"order 1 (sigma {a['table_order1_sigma']:.2g} {a['unit']}, delta chi-square beyond it "
+             f"{a['delta_chi2_beyond_table']:.1f})" for a in flag.get("absorbed", [])]
+    if "delta_chi2_beyond_table" in flag:       # an eccentricity flag kept on the day of a new table
+        notes.append(f"beyond the new tooth table's order 1 (sigma {flag['table_order1_sigma']:.2g} {flag['unit']}) "
+                     f"by delta chi-square {flag['delta_chi2_beyond_table']:.1f}: re-mounted too")
+    return "; ".join(notes) or "-"
 
 
 def write_analysis(out: Path, summary, plots: bool = True) -> dict:
@@ -141,12 +153,14 @@ def write_analysis(out: Path, summary, plots: bool = True) -> dict:
           "per fitted parameter, sigma and held-out gain per log, wheel and sensor), partitioned by vehicle.", "",
           "## Sensors whose parameters moved beyond their uncertainty", ""]
     if flags:
-        md += ["| vehicle | wheel | sensor | parameter | kind | day | before | after | change / sigma |",
-               "|---|---|---|---|---|---|---|---|---|"]
+        md += ["| vehicle | wheel | sensor | parameter | unit | kind | day | before | after | change / sigma | "
+               "delta chi-square vs constant | note |",
+               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for f in flags:
             md.append(f"| {f['vehicle']} | {f['wheel']} | {f['sensor']} | {f['effect']}.{f['param']} | "
-                      f"{'sudden change' if f['kind'] == 'step' else 'drift'} | {f['day']} | {f['before']:.4g} | "
-                      f"{f['after']:.4g} | {f['z']:.1f} |")
+                      f"{f['unit'] or '-'} | {'sudden change' if f['kind'] == 'step' else 'drift'} | {f['day']} | "
+                      f"{f['before']:.4g} | {f['after']:.4g} | {f['z']:.1f} | {f['delta_chi2']:.1f} | "
+                      f"{_note(f)} |")
     else:
         md.append("None: every sensor's parameters stayed within their uncertainty over the logs' days.")
     md += ["", f"Method: day means weighted by each log's fitted sigma (a log that did not select an effect counts "
@@ -154,7 +168,13 @@ def write_analysis(out: Path, summary, plots: bool = True) -> dict:
            f"flagged when a drift (line) or a single step explains more than chi-square {DELTA_CHI2:.0f} over a constant; "
            "tone-wheel effects are followed by their magnitude (their phase refers to an arbitrary first tooth), the "
            "two sensors' speed ratio as the tone wheel's teeth seen per revolution; the vehicle's kinematics "
-           "(rolling radius, tyre growth, slip: `wheel_speed*` rows) are in the table but not followed.",
+           "(rolling radius, tyre growth, slip: `wheel_speed*` rows) are in the table but not followed. "
+           "Delta chi-square: how much the flag's step or line lowers chi-square against a constant (one parameter "
+           "more). One change, one finding: a new tooth table (a step of `tonewheel_tooth_pitch.amplitude`) also "
+           "brings its own once-per-revolution part, which the analysis fits as eccentricity; an eccentricity change "
+           "on that sensor and day is listed with the table (note) unless it exceeds, by more than "
+           f"chi-square {DELTA_CHI2:.0f}, what the old and new tables' order-1 parts can move it (their sigma from "
+           "the tables' other orders: independent tooth errors have a flat spectrum).",
            "", "## Logs that failed", ""]
     if failed:
         md += ["| vehicle | recorded | log | error |", "|---|---|---|---|"]

@@ -1,7 +1,8 @@
 """A simulated fleet archive for tests and the benchmark: ``ROOT/VEHICLE/YYYY-MM-DD/HHMMSS.log``.
 
 Short constant-speed logs of the simulated ECUs (``gateway.sim``); optionally one Sin-Cos sensor whose offset
-grows day by day, one tone wheel that loses a tooth from a given day on, and one corrupt file.
+grows day by day, one tone wheel that loses a tooth from a given day on, tone wheels that differ by day (a new
+wheel, a re-mount), and one corrupt file.
 """
 from __future__ import annotations
 
@@ -38,9 +39,10 @@ class FleetTruth:
 
 def make_fleet(root, vehicles=("V01", "V02", "V03"), days=5, logs_per_day=2, duration=1.5,
                start=dt.date(2026, 11, 2), drift=("V01", "FL", 0.02, 0.01), tooth=("V02", "FR", 3),
-               corrupt=("V03", 1), suffix=".log", seed=0, scenario="constant") -> FleetTruth:
+               corrupt=("V03", 1), suffix=".log", seed=0, scenario="constant", tonewheels=None) -> FleetTruth:
     """``drift``: (vehicle, wheel, offset_sin on day 0, growth per day) in V; ``tooth``: (vehicle, wheel, index
-    of the first day without it); ``corrupt``: (vehicle, day index) gets a file of garbage after a valid start."""
+    of the first day without it); ``corrupt``: (vehicle, day index) gets a file of garbage after a valid start;
+    ``tonewheels``: {(vehicle, wheel): function of the day index returning that day's ``ToneWheel``}."""
     root = Path(root)
     cfg = build_config(None, ())
     rng = np.random.default_rng(seed)
@@ -55,6 +57,9 @@ def make_fleet(root, vehicles=("V01", "V02", "V03"), days=5, logs_per_day=2, dur
                 if drift and v == drift[0]:
                     effects[f"{drift[1]}.sincos.offset_sin"] = offsets[d]
                 sensors = sensors_for(cfg, effects)
+                for (tv, tw), wheel_on in (tonewheels or {}).items():
+                    if tv == v:
+                        sensors[tw].encoder = wheel_on(d)
                 if tooth and v == tooth[0] and d >= tooth[2]:
                     sensors[tooth[1]].encoder = MissingTooth(ppr=sensors[tooth[1]].encoder.ppr)
                 t0 = dt.datetime.fromisoformat(day).replace(hour=8 + 3 * j, tzinfo=dt.timezone.utc)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
 import os
 import shutil
 import socket
@@ -91,6 +92,40 @@ def _vector_norm(params: dict, sigma: dict, names) -> tuple[float, float]:
     return norm, float(np.sqrt(np.sum((c * s) ** 2)) / norm) if norm > 0 else float(np.sqrt(np.mean(s * s)))
 
 
+# units of the rows the analysis' effect catalogue does not define
+PAIR_UNITS = {("edges_per_revolution", "teeth_seen"): "teeth/rev", ("speed_ratio", "sincos_over_tonewheel"): "1",
+              ("sensor_relative_delay", "sincos_lag_s"): "s", ("sensor_relative_delay", "bias_rad_s"): "rad/s"}
+
+
+def param_unit(effect: str, param: str) -> str:
+    """The unit of one row's value: the effect catalogue's (``gateway.analysis.effects``), rad for every
+    tone-wheel parameter and magnitude (edge-angle errors), ``PAIR_UNITS`` for the two sensors' rows; "" for an
+    effect the catalogue does not know."""
+    if (effect, param) in PAIR_UNITS:
+        return PAIR_UNITS[(effect, param)]
+    if effect.startswith("tonewheel_"):
+        return "rad"
+    from ..analysis import REGISTRY
+    e = REGISTRY.get(effect)
+    return e.units.get(param, "") if e is not None else ""
+
+
+def table_order1_sigma(tooth_params: dict) -> float:
+    """Per-component sigma of the order-1 (once-per-revolution) part of a tooth table, from its fitted orders.
+
+    ``tooth_params``: a ``tonewheel_tooth_pitch`` fit (``tp_c{m}``, ``tp_s{m}`` for m = 2 .. N/2), whose basis
+    leaves order 1 out (eccentricity fits it). Independent tooth-edge errors have a flat spectrum: each order's
+    cosine and sine carry the same variance, 2 sigma_tooth^2 / N, so order 1's is the mean square of the fitted
+    components; the Nyquist cosine (``tp_c{N/2}`` without a sine) carries half of that and is left out."""
+    components = {k: v for k, v in tooth_params.items() if k.startswith(("tp_c", "tp_s"))}
+    if not components:
+        return math.nan
+    top = max(int(k[4:]) for k in components)
+    if f"tp_s{top}" not in components:
+        components.pop(f"tp_c{top}")
+    return math.sqrt(float(np.mean(np.square(list(components.values()))))) if components else math.nan
+
+
 def effect_rows(report: dict, ppr: dict | None = None) -> list[dict]:
     """One row per fitted parameter of every wheel and sensor (report.json of ``gateway.analysis.analyze``).
 
@@ -114,25 +149,30 @@ def effect_rows(report: dict, ppr: dict | None = None) -> list[dict]:
                         "heldout_z": float(e.get("heldout_z", np.nan))}
                 for name, value in p.items():
                     rows.append({**base, "param": name, "value": float(value), "sigma": float(s.get(name, np.nan)),
-                                 "trend": own and not tone})
+                                 "unit": param_unit(e["name"], name), "trend": own and not tone})
                 if tone and p:
                     amp, sig = _vector_norm(p, s, list(p))
                     if e["name"] == "tonewheel_tooth_pitch":   # per-tooth pattern rms = |c| / sqrt(2)
                         amp, sig = amp / np.sqrt(2), sig / np.sqrt(2)
-                    rows.append({**base, "param": "amplitude", "value": amp, "sigma": sig, "trend": True})
+                    rows.append({**base, "param": "amplitude", "value": amp, "sigma": sig,
+                                 "unit": param_unit(e["name"], "amplitude"), "trend": True})
     for wheel, bs in report.get("between_sensors", {}).items():
         base = {"wheel": wheel, "sensor": "pair", "heldout_gain": np.nan, "heldout_z": np.nan}
         if "speed_ratio" in bs:
             # no formal sigma: the fleet uses the log-to-log scatter (see trends.py)
             r = float(bs["speed_ratio"])
             rows.append({**base, "effect": "speed_ratio", "param": "sincos_over_tonewheel",
-                         "value": r, "sigma": np.nan, "trend": False})
+                         "value": r, "sigma": np.nan, "unit": param_unit("speed_ratio", "sincos_over_tonewheel"),
+                         "trend": False})
             rows.append({**base, "sensor": "encoder", "effect": "edges_per_revolution", "param": "teeth_seen",
-                         "value": (ppr or {}).get(wheel, 48) / r, "sigma": np.nan, "trend": True})
+                         "value": (ppr or {}).get(wheel, 48) / r, "sigma": np.nan,
+                         "unit": param_unit("edges_per_revolution", "teeth_seen"), "trend": True})
         for e in bs.get("effects", []):
+            effect_name = e.get("name", "relative_delay")
             for name, value in (e.get("params") or {}).items():
-                rows.append({**base, "effect": e.get("name", "relative_delay"), "param": name,
+                rows.append({**base, "effect": effect_name, "param": name,
                              "value": float(value), "sigma": float((e.get("uncertainty") or {}).get(name, np.nan)),
+                             "unit": param_unit(effect_name, name),
                              "heldout_gain": float(e.get("heldout_gain", np.nan)), "trend": True})
     return rows
 
