@@ -132,6 +132,10 @@ CASES: dict[str, list[tuple[str, list[str], str]]] = {
         ("dbc garbage", ["--dbc", "{d}/garbage.dbc"], "garbage.dbc"),
         ("nan record size", ["--record", "{d}/rec", "--record-max-mb", "nan"], "--record-max-mb"),
     ],
+    "compile": [
+        ("config bad key", ["--config", "{d}/bad_key.toml"], "'colour'"),
+        ("bad wheel", ["--wheel", "RR:sensors=laser"], "sensors = 'laser'"),
+    ],
     "check-config": [
         ("missing file", ["{d}/nope.toml"], "nope.toml"),
         ("not toml", ["{d}/not_toml.toml"], "not_toml.toml"),

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-COMMANDS = [["--help"], ["run", "--help"], ["replay", "--help"], ["analyze", "--help"], ["fleet", "--help"],
+COMMANDS = [["--help"], ["compile", "--help"], ["run", "--help"], ["replay", "--help"], ["analyze", "--help"], ["fleet", "--help"],
             ["simulate", "--help"], ["demo", "--help"], ["check-config", "--help"],
             ["replay", "/nonexistent.log", "--out", "/tmp/never.log"]]
 

@@ -5,7 +5,7 @@ import logging
 
 import click
 
-from . import analyze, check_config, demo, fleet, replay, run, simulate
+from . import analyze, check_config, compile, demo, fleet, replay, run, simulate
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -16,5 +16,5 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
-for module in (run, simulate, replay, demo, check_config, analyze, fleet):
+for module in (run, simulate, replay, demo, check_config, compile, analyze, fleet):
     main.add_command(module.command)
