@@ -32,7 +32,6 @@ nothing below it either.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
