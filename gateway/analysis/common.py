@@ -138,8 +138,16 @@ def locked_teeth(ppr: int):
     return basis
 
 
-LOW_ORDERS = locked_orders(4)
-LOCKED_MIN_REVS = 4.0    # periods of angle a piece must travel for its angle-locked errors to be told from motion
+def _constant_orders(orders: int):
+    """``locked_orders`` without the drift columns: constant errors of the orders 1..``orders``."""
+    def basis(t, angle):
+        a = np.asarray(angle, float)[:, None] * np.arange(1, orders + 1)
+        return np.hstack([np.cos(a), np.sin(a)])
+    return basis
+
+
+LOW_ORDERS = _constant_orders(4)
+LOCKED_MIN_REVS = 4.0    # periods of angle a piece must travel for a drifting error to be told from motion
 
 
 def _joint_rss(ts, y, knots, B):
@@ -180,14 +188,15 @@ def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=Tr
     fast = angle_knots(t, angle, period, min_dt, FOLLOW_DT, FOLLOW_MIN_POINTS) if coarse else slow
     if len(fast) > len(slow) + 2 and n > len(fast) + 30:
         from scipy.stats import f as f_dist
-        # over a few revolutions an angle-locked error is one more smooth function of time, as free as the
-        # motion itself: no protection to give (the piece is named as what the log cannot separate)
-        revolutions = float(np.abs(np.diff(angle)).sum()) / (2 * np.pi)
-        B = locked(t, angle) if locked is not None and revolutions >= LOCKED_MIN_REVS else None
-        if B is not None and n < len(fast) + 4 + B.shape[1] + 30:
-            # a short piece (a wheel braking to a stop): too few samples for the whole angle-locked basis
-            # (a tooth table); its low orders are what finer knots could take for motion
-            B = LOW_ORDERS(t, angle)
+        B = None
+        if locked is not None:
+            revolutions = float(np.abs(np.diff(angle)).sum()) / (2 * np.pi)
+            B = locked(t, angle)
+            if revolutions < LOCKED_MIN_REVS or n < len(fast) + 4 + B.shape[1] + 30:
+                # a short piece (a wheel braking to a stop, a slow wheel's block): over a few revolutions
+                # a drifting error or a whole tooth table is one more smooth function of time, as free as
+                # the motion; a constant error of the low orders is what finer knots could still take
+                B = LOW_ORDERS(t, angle)
         rss_s, p_s = _joint_rss(t, angle, slow, B)
         rss_f, p_f = _joint_rss(t, angle, fast, B)
         if rss_f > 0 and p_f > p_s and n > p_f:
@@ -266,9 +275,13 @@ def ls_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray | None = None
         if len(G) > p + 2:
             meat = G.T @ G * len(G) / (len(G) - 1)
             rob = inv @ meat @ inv
-            scale = np.sqrt(np.maximum(np.diag(rob), 0) / np.maximum(np.diag(cov), 1e-300))
-            f = np.maximum(1.0, scale)
-            cov = cov * np.outer(f, f)
+            d = np.maximum(np.diag(cov), 1e-300)
+            # a parameter the design barely determines has a classical variance near 0 (or below, from
+            # pinv): its ratio overflows to inf - its variance unbounded, as meant - without a RuntimeWarning
+            with np.errstate(over="ignore", invalid="ignore"):
+                scale = np.sqrt(np.maximum(np.diag(rob), 0) / d)
+                f = np.maximum(1.0, np.nan_to_num(scale, nan=np.inf))
+                cov = cov * np.outer(f, f)
     return cov
 
 
