@@ -102,7 +102,6 @@ MOTION_MAX_DT = 0.25     # s: the longest knot interval of a reference (slow whe
 FOLLOW_DT = 0.05
 FOLLOW_MIN_POINTS = 3
 FOLLOW_P = 1e-6          # F-test level: a clean constant-speed log keeps its one-period knots
-FOLLOW_MIN_RATIO = 1.1   # ... and the finer knots must lower the residual power by at least 10 %
 
 
 def _drifting(t, B):
@@ -201,7 +200,9 @@ def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=Tr
         rss_f, p_f = _joint_rss(t, angle, fast, B)
         if rss_f > 0 and p_f > p_s and n > p_f:
             F = (rss_s - rss_f) / (p_f - p_s) / (rss_f / (n - p_f))
-            if f_dist.sf(F, p_f - p_s, n - p_f) < FOLLOW_P and rss_s > FOLLOW_MIN_RATIO * rss_f:
+            # no minimum share of the power: on a noisy Sin-Cos a misfit of 0.4 mrad is 4 % of it, and it
+            # was reported as a 2.44 Hz line
+            if f_dist.sf(F, p_f - p_s, n - p_f) < FOLLOW_P:
                 chosen = fast
     if cache is not None:
         cache[key] = chosen

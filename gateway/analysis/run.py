@@ -20,7 +20,7 @@ from .common import block_edges, choose_blocks, followed_motion, rms
 from .effects import ToneWheelEffect, effects_for
 from .io import gateway_inputs, read_frames
 from .mapping import load_foreign_dbc, load_map, mapped_signals, vehicle_from_map
-from .model import EncoderAnalysis, SinCosAnalysis, metric_pieces
+from .model import MOTION_RATIO, EncoderAnalysis, SinCosAnalysis, metric_pieces
 from .selection import select
 from .pair import relative_delay
 from .drift import fit_drift, remove_from_structure as remove_drift
@@ -138,9 +138,15 @@ def _entry(an, sel, log=None):
 
 
 def _tangential_excess(an, entry, inp):
-    """Angle noise beyond what the radius shows (noise is isotropic), as an equivalent sampling jitter."""
+    """Angle noise beyond what the radius shows (noise is isotropic), as an equivalent sampling jitter; None
+    when the held-out angle residual shows none (the log was judged motion-limited on its training blocks:
+    a kink of the motion there is no noise of the held-out angle)."""
     R = float(entry["error_after"].get("radius_rms", math.nan))
-    T = an.motion_ratio * R
+    res = np.asarray(inp.get("res_angle", []), float)
+    held_out = an.amplitude0 * rms(res) / R if len(res) and R > 0 else math.nan
+    if not held_out > MOTION_RATIO:
+        return None
+    T = min(an.motion_ratio, held_out) * R
     excess_rad = math.sqrt(max(T * T - R * R, 0.0)) / max(an.amplitude0, 1e-9)
     w = np.abs(np.asarray(inp.get("speed", []), float)) * an.periods
     omega_e = float(np.sqrt(np.mean(w ** 2))) if len(w) else math.nan
@@ -148,12 +154,29 @@ def _tangential_excess(an, entry, inp):
     return {"angle_excess_rad": excess_rad, "omega_e": omega_e, "jitter_us": jitter * 1e6}
 
 
+#: share of the Sin-Cos angle residual's power the tone wheel must be compared on before "not shared by the
+#: tone wheel" may call it angle noise (sparse edges at low speed are not compared)
+COMMON_COVERAGE = 0.8
 #: a tone-wheel residual beyond this share of a tooth pitch (RMS) is no tooth error (those are 1-3 % of a
 #: pitch): it is wheel motion the one-revolution reference does not follow (ABS cycling)
 MOTION_PITCH_SHARE = 0.05
 #: speed spread (interquartile / median) under which a log is at constant speed: a line at a fixed
 #: frequency in time and one at a fixed order of the angle are then the same line
 CONSTANT_SPREAD = 0.1
+
+
+def _follows_itself(enc) -> bool:
+    """Whether the tone wheel's own reference (``reference_knots``) follows the wheel: its nominal residual on the
+    training blocks is of a tooth error's size (within MOTION_PITCH_SHARE of a pitch). A Sin-Cos log judged
+    motion-limited (ABS cycling, or one kink of the motion in a training block) makes the teeth be measured
+    against the Sin-Cos motion only where the tone wheel cannot be measured against itself: that
+    reference carries the Sin-Cos noise (a dependence on acceleration was reported from it on a random drive
+    whose tone wheel was 0.05 % of a pitch from its own reference)."""
+    r = enc.residual([], None, "signal", "train")
+    follows = len(r) > 0 and rms(r) <= MOTION_PITCH_SHARE * 2 * np.pi / enc.ppr
+    if not follows:
+        enc.__dict__.pop("_knots", None)     # the knots of a reference it will not use: not reported
+    return follows
 
 
 def _alone_cannot_tell(an, entry, inp):
@@ -534,7 +557,8 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                     if d is not None and d["eligible"]:
                         built["sincos"].partner_shift = float(d["params"]["sincos_lag_s"])
             for kind, an in built.items():
-                if kind == "encoder" and "sincos" in built and built["sincos"].motion_limited:
+                if kind == "encoder" and "sincos" in built and built["sincos"].motion_limited \
+                        and not _follows_itself(an):
                     an.follow_motion = False
                     # ABS cycling swamps the one-revolution reference: measure the teeth against the
                     # calibrated Sin-Cos motion instead
@@ -569,10 +593,12 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
                 entry, spectra, _ = entries[kind]
                 if len(entries) == 1:
                     _alone_cannot_tell(an, entry, entries[kind][2])
+                jit = None
                 if kind == "sincos" and common is not None and entry.get("fit_mode") == "radius" \
-                        and abs(common["correlation"]) < 0.3:
+                        and abs(common["correlation"]) < 0.3 and common.get("coverage", 1.0) >= COMMON_COVERAGE:
                     # tangential excess the tone wheel does not share: not wheel motion but angle noise
                     jit = _tangential_excess(an, entry, entries["sincos"][2])
+                if jit is not None:
                     entry["timing_noise"] = jit
                     entry["fit_note"] = entry["fit_note"].replace(
                         "i.e. the wheel's motion changes faster than the one-period reference follows (ABS "

@@ -308,6 +308,9 @@ def common_residual(sincos_inp, encoder_inp, periods=1):
     ok = (ts >= te[0]) & (ts <= te[-1]) & (te[k] - te[k - 1] <= COMMON_MAX_GAP)
     if ok.sum() < 200:
         return None
+    # how much of the Sin-Cos residual the comparison sees: where the tone wheel's edges are sparse (a slow
+    # wheel) it is not compared, and "not shared" says nothing about the residual there
+    coverage = float(np.sum((rs[ok] - rs.mean()) ** 2) / max(np.sum((rs - rs.mean()) ** 2), 1e-300))
     x, y = np.interp(ts[ok], te, re), rs[ok]
     x, y = x - x.mean(), y - y.mean()
     sx, sy = float(np.sqrt(x @ x / len(x))), float(np.sqrt(y @ y / len(y)))
@@ -315,6 +318,7 @@ def common_residual(sincos_inp, encoder_inp, periods=1):
         return None
     r = float(x @ y / len(x) / (sx * sy))
     return {"correlation": r, "slope": float(x @ y / (x @ x)), "share": r * r, "samples": int(ok.sum()),
+            "coverage": coverage,
             "sincos_rms_mech_rad": sy, "encoder_rms_rad": sx,
             "common": bool(r > COMMON_CORRELATION and 0.5 < x @ y / (x @ x) < 2.0)}
 
