@@ -158,12 +158,17 @@ def test_a_dbc_with_an_input_outside_the_kernel_filter_is_refused(tmp_path):
 
 
 def test_wheel_diag_carries_the_icd_signals_and_the_learning_state(db, icd_text):
-    """The ICD's WHEEL_DIAG signals (its words: amplitude, offset and gain per channel, quadrature, residual, fault
-    code), plus LearnState in bits 62-63; FaultCode holds every code; the 64 bits do not overlap."""
+    """The ICD's WHEEL_DIAG signals (its words: amplitude, offset and gain per channel, quadrature, residual; and
+    by name ``FaultCode``, unsigned 4 bit, and ``LearnState``, unsigned 2 bit with its four values), LearnState in
+    bits 62-63; FaultCode holds every code; the 64 bits do not overlap."""
+    import re
     from gateway.faults import Fault
     row = next(line for line in icd_text.splitlines() if line.startswith("| `WHEEL_DIAG_<W>`"))
-    for word in ("amplitude", "offset", "gain", "quadrature", "residual", "fault code"):
+    for word in ("amplitude", "offset", "gain", "quadrature", "residual"):
         assert word in row
+    fault_bits = int(re.search(r"`FaultCode` \(unsigned (\d+) bit", row).group(1))
+    learn = re.search(r"`LearnState` \(unsigned (\d+) bit: ([^)]*)\)", row)
+    learn_bits, learn_values = int(learn.group(1)), dict(re.findall(r"(\d+) (\w+)", learn.group(2)))
     want = {"Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms",
             "FaultCode", "LearnState"}
     for w in WHEELS:
@@ -177,10 +182,12 @@ def test_wheel_diag_carries_the_icd_signals_and_the_learning_state(db, icd_text)
         assert used <= set(range(64))
         fault = msg.get_signal_by_name("FaultCode")
         assert fault.maximum >= max(int(f) for f in Fault) and (1 << fault.length) - 1 >= fault.maximum
+        assert (fault.length, fault.is_signed) == (fault_bits, False)
         ls = msg.get_signal_by_name("LearnState")
-        assert (ls.start, ls.length, ls.is_signed) == (62, 2, False)
+        assert (ls.start, ls.length, ls.is_signed) == (62, learn_bits, False)
         assert {int(k): str(v) for k, v in ls.choices.items()} == {0: "Off", 1: "Learning", 2: "Applied",
                                                                    3: "Withdrawn"}
+        assert {int(k): str(v).lower() for k, v in ls.choices.items()} == {int(k): v for k, v in learn_values.items()}
         assert "withdrawn" in ls.comment.lower() and "off" in ls.comment.lower()
 
 
