@@ -111,15 +111,15 @@ def _drifting(t, B):
     return np.hstack([B, B * tc])
 
 
-def locked_orders(orders: int):
+def locked_orders(orders: int, drifting: bool = True):
     """Angle-locked error basis of the orders 1..``orders`` of the angle (cos, sin columns, each also
-    drifting linearly in time): what any sensor error locked to the angle can look like (Sin-Cos: offsets
-    order 1, gains/quadrature 2, harmonics 2-4)."""
+    drifting linearly in time unless ``drifting`` is False): what any sensor error locked to the angle can
+    look like (Sin-Cos: offsets order 1, gains/quadrature 2, harmonics 2-4)."""
     def basis(t, angle):
-        m = np.arange(1, orders + 1)
-        a = np.asarray(angle, float)[:, None] * m
-        return _drifting(t, np.hstack([np.cos(a), np.sin(a)]))
-    basis.key = ("orders", orders)
+        a = np.asarray(angle, float)[:, None] * np.arange(1, orders + 1)
+        B = np.hstack([np.cos(a), np.sin(a)])
+        return _drifting(t, B) if drifting else B
+    basis.key = ("orders", orders, drifting)
     return basis
 
 
@@ -137,15 +137,7 @@ def locked_teeth(ppr: int):
     return basis
 
 
-def _constant_orders(orders: int):
-    """``locked_orders`` without the drift columns: constant errors of the orders 1..``orders``."""
-    def basis(t, angle):
-        a = np.asarray(angle, float)[:, None] * np.arange(1, orders + 1)
-        return np.hstack([np.cos(a), np.sin(a)])
-    return basis
-
-
-LOW_ORDERS = _constant_orders(4)
+LOW_ORDERS = locked_orders(4, drifting=False)
 LOCKED_MIN_REVS = 4.0    # periods of angle a piece must travel for a drifting error to be told from motion
 
 

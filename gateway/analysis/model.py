@@ -303,12 +303,13 @@ class SinCosAnalysis(SensorAnalysis):
         return SinCosCorrection(d["offset_sin"], d["offset_cos"], d["gain_ratio"], d["quadrature"],
                                 d["channel_delay"], d["amplitude"], d["harmonics"], clock_ppm)
 
-    def _reference(self, p: Piece, corr: SinCosCorrection, stride: int = 1):
+    def _reference(self, p: Piece, corr: SinCosCorrection, stride: int = 1, follow: bool | None = None):
         """Motion reference of one piece after the correction: spline of the corrected electrical angle.
 
         ``stride`` > 1 fits the spline to every k-th sample (long logs in the selection loop); the
-        correction and the unwrapping always see every sample."""
-        follow = self._follows_motion()
+        correction and the unwrapping always see every sample. ``follow``: finer knots allowed
+        (``reference``); by default unless the log is motion-limited."""
+        follow = self._follows_motion() if follow is None else follow
         key = (int(p.sel[0]), len(p.sel), stride, corr.offset_sin, corr.offset_cos, corr.gain_ratio,
                corr.quadrature, corr.channel_delay, corr.amplitude, tuple(corr.harmonics), follow)
         cache = self.__dict__.setdefault("_ref_cache", {})
@@ -317,7 +318,7 @@ class SinCosAnalysis(SensorAnalysis):
         s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
         phi = np.unwrap(np.arctan2(s, c))
         t = self.t_ecu[p.sel]
-        spl = self.reference(t[::stride], phi[::stride]) if stride > 1 else self.reference(t, phi)
+        spl = self.reference(t[::stride], phi[::stride], follow) if stride > 1 else self.reference(t, phi, follow)
         if len(cache) > 64:
             cache.clear()
         cache[key] = (spl, t, s, c, phi)
@@ -327,15 +328,14 @@ class SinCosAnalysis(SensorAnalysis):
         """Finer knots where the wheel moves faster than one-period knots follow, except on a motion-limited
         log (ABS cycling), which is judged against the one-period reference and has its own handling (radius
         fit, teeth against the Sin-Cos motion, the two sensors' common residual)."""
-        if self.__dict__.get("_judging_motion"):
-            return False
         return not self.motion_limited
 
-    def reference(self, t, phi):
+    def reference(self, t, phi, follow: bool | None = None):
         """The zero-phase motion reference of one piece's (corrected) electrical angle ``phi`` at ECU times
         ``t``: knots one period apart, or finer where the wheel moves faster (``reference_knots``)."""
+        follow = self._follows_motion() if follow is None else follow
         spl, _ = motion_reference(t, phi, 2 * np.pi, locked=SINCOS_LOCKED,
-                                  cache=self.__dict__.setdefault("_knots", {}), follow=self._follows_motion())
+                                  cache=self.__dict__.setdefault("_knots", {}), follow=follow)
         return spl
 
     def _spline_stride(self, k: int) -> int:
@@ -358,13 +358,13 @@ class SinCosAnalysis(SensorAnalysis):
         as much as along it). Then effects are fitted on the radius alone (``_fit_radial``), which needs no
         motion reference, and each must be confirmed by the angle change it predicts (``confirms``)."""
         if "_motion_limited" not in self.__dict__:
-            self._judging_motion = True      # the ratio is defined against the one-period reference
             corr = self.correction([], None)
             pcs = self.pieces("train")
             ks = self._spline_stride(_stride(pcs))
             ang, rad = [], []
             for p in pcs:
-                spl, t, s, c, phi = self._reference(p, corr, ks)
+                # the ratio is defined against the one-period reference
+                spl, t, s, c, phi = self._reference(p, corr, ks, follow=False)
                 a = phi - spl(t)
                 ang.append(a - a.mean())
                 r = np.hypot(s, c)
@@ -373,7 +373,6 @@ class SinCosAnalysis(SensorAnalysis):
             radial = rms(np.concatenate(rad)) if rad else 0.0
             self.motion_ratio = float(tangential / radial) if radial > 0 else 0.0
             self._motion_limited = bool(self.motion_ratio > MOTION_RATIO)
-            self._judging_motion = False
         return self._motion_limited
 
     def _corrected_radius(self, effects, values, part, stride):

@@ -78,13 +78,6 @@ def _entry(an, sel, log=None):
                                                                                "wald_limit", "implausible")})
             inp = remove_from_structure(an, sel, inp, revolution)
     findings, spectra, stats = sensor_structure(inp, an.kind, getattr(an, "periods", 1), getattr(an, "ppr", 48))
-    if findings:
-        unexplained = ("Structure remains that no catalogued effect explains: " + describe(findings) +
-                       ". It was not forced into an effect; see the spectra.")
-    else:
-        unexplained = ("Nothing left to explain: no spectral line in the angle domain (orders up to "
-                       f"{8 if an.kind == 'sincos' else min(an.ppr // 2, 24)}) or the time domain above the noise "
-                       "floor, and no significant dependence of the residual on speed, acceleration or time.")
     ambiguity = followed_motion(an.__dict__.get("_knots"), getattr(an, "periods", 1))
     if ambiguity is not None:
         ambiguity["text"] = (
@@ -96,7 +89,7 @@ def _entry(an, sel, log=None):
             f"{ambiguity['speed_min']:.3g} rad/s (fewer at higher speeds) "
             "looks exactly like true motion: those stretches add nothing to the fit of such an error (the rest of "
             "the log decides), and no line, outlier or dependence is read from what the reference took as motion.")
-        unexplained += " " + ambiguity["text"]
+    unexplained = _unexplained_text(an, findings, ambiguity)
     trials = [{"round": t.round, "effect": t.effect.name, "heldout_gain": t.gain, "z": t.z, "wald": t.wald,
                "wald_limit": t.wald_limit, "eligible": t.eligible} for t in sel.trials]
     for extra in (revolution, drift) if an.kind == "sincos" else ():
@@ -135,6 +128,24 @@ def _entry(an, sel, log=None):
     return {"effects": effects, "error_before": before, "error_after": after, "unexplained": unexplained,
             **mode, "findings": _jsonable(findings), "trials": trials, "ambiguity": ambiguity, "residual_lag1": stats,
             "samples": int(sum(len(p.sel) for p in an.pieces("all")))}, spectra, inp
+
+
+def _unexplained_text(an, findings, ambiguity, ambiguous_said=""):
+    """A sensor section's "what remains" sentence, written once: the findings (or nothing left), what one
+    sensor alone cannot tell from motion (``ambiguous_said``), and what the log cannot separate."""
+    if findings:
+        text = ("Structure remains that no catalogued effect explains: " + describe(findings) +
+                ". It was not forced into an effect; see the spectra.")
+    elif ambiguous_said:
+        text = "Nothing left to explain that one sensor can tell from wheel motion:"
+    else:
+        text = ("Nothing left to explain: no spectral line in the angle domain (orders up to "
+                f"{8 if an.kind == 'sincos' else min(an.ppr // 2, 24)}) or the time domain above the noise "
+                "floor, and no significant dependence of the residual on speed, acceleration or time.")
+    for extra in (ambiguous_said, (ambiguity or {}).get("text", "")):
+        if extra:
+            text += " " + extra
+    return text
 
 
 def _tangential_excess(an, entry, inp):
@@ -233,13 +244,7 @@ def _alone_cannot_tell(an, entry, inp):
     reasons = list(dict.fromkeys(f["why"] for f in moved))
     said = ("What one sensor cannot tell from true wheel motion (a second sensor on this wheel would): " +
             describe(moved) + " - " + "; ".join(reasons) + ". No sensor effect is read from it.")
-    if keep:
-        entry["unexplained"] = ("Structure remains that no catalogued effect explains: " + describe(keep) +
-                                ". It was not forced into an effect; see the spectra. " + said)
-    else:
-        entry["unexplained"] = ("Nothing left to explain that one sensor can tell from wheel motion: " + said)
-    if entry.get("ambiguity"):
-        entry["unexplained"] += " " + entry["ambiguity"]["text"]
+    entry["unexplained"] = _unexplained_text(an, keep, entry.get("ambiguity"), said)
 
 
 def _jsonable(x):
