@@ -176,7 +176,7 @@ def fit_drift(an, sel, log=None) -> dict | None:
 def remove_from_structure(an, sel, inp, item) -> dict:
     """The structure inputs (as ``SinCosAnalysis.structure_inputs``) of the samples corrected by the drift
     too, each held-out piece against its own zero-phase reference."""
-    from .model import TRIM
+    from .sensor import TRIM
     sc_eff = [e for e in sel.active if isinstance(e, SinCosEffect)]
     corr = an.correction(sc_eff, sel.fit_train if sc_eff else None)
     a_s, b_s, a_c, b_c, t_ref = item["line_train"]

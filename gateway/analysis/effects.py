@@ -178,10 +178,10 @@ class ElectricalHarmonic(SinCosEffect):
     def applicable(self, analysis) -> bool:
         # on the radius alone (a motion-limited log) exp(j m th) shows at order |m - 1|: orders 1 and 2 are
         # those of an offset and of gains/quadrature, which the radius cannot tell it from
-        # (unless a tone wheel on the same wheel lets the angle tell them apart: SinCosAnalysis.confirms)
+        # (unless a tone wheel on the same wheel lets the angle tell them apart: sincos.SinCosAnalysis.confirms)
         if not getattr(analysis, "motion_limited", False) or abs(self.order - 1) not in (1, 2):
             return True
-        return analysis._partner_edges() is not None
+        return analysis.has_tonewheel
 
     def calibration(self, params, analysis):
         return {"harmonic": [{"order": self.order, "re": float(params[self.params[0]]),
@@ -316,9 +316,14 @@ class VehicleEffect(Effect):
         problems = self.out_of_range(params, ctx)
         failed = _failed(test) if problems else []
         if weak or failed:
-            return [f"{self.name}: not identifiable in this log: " + "; ".join(weak + failed)
-                    + " - not added, no input judged from it"]
+            return [NotIdentifiable(f"{self.name}: not identifiable in this log: " + "; ".join(weak + failed)
+                                    + " - not added, no input judged from it")]
         return problems
+
+
+class NotIdentifiable(str):
+    """A trial's problem that says what this log cannot tell (the regressor barely excited, or the fit failed
+    its own test), as opposed to a parameter out of its physical range that blames an input."""
 
 
 def _excitations(ctx, roles):

@@ -1,4 +1,5 @@
-"""The two sensors of one wheel against each other: a relative delay between their speeds.
+"""The two sensors of one wheel against each other: a relative delay between their speeds, the reference
+each lends the other in a motion-limited log, and the checks that keep wheel motion from being corrected.
 
 Both sensors see the same wheel, so their speeds differ only by their errors. A constant difference in
 latency (acquisition, a filter, buffering or transport in one ECU that the gateway's clock mapping cannot
@@ -14,10 +15,15 @@ late is not knowable from the log: only the difference is).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from .common import rms
+from .effects import ToneWheelEffect
 from .selection import MIN_GAIN, MIN_Z    # held-out relative reduction and consistency, as for the catalogue
+from .tonewheel import MOTION_PITCH_SHARE, EncoderAnalysis
+
 MIN_T = 5.0            # the lag's own significance (estimate / sigma)
 CHUNKS = 8
 DERIVATIVE_HALF_WIDTH = 0.005   # s: acceleration from the Sin-Cos speed over +-5 ms
@@ -128,3 +134,159 @@ def describe_delay(e) -> str:
     return (f"the {who} by {abs(lag) * 1e3:.2f} +- {s * 1e3:.2f} ms (held-out disagreement "
             f"{e['heldout_rms_before']:.3g} -> {e['heldout_rms_after']:.3g} rad/s, gain {e['heldout_gain']:.0%}, "
             f"z {e['heldout_z']:.1f}): a latency one ECU has and the other has not")
+
+
+# ==================================================================== pairing the two sensors of a wheel
+CONFIG_RATIO = 0.015   # Sin-Cos / tone-wheel speed beyond 1 +- this: periods or ppr wrong (a tooth is 1/ppr)
+
+
+@dataclass
+class Applied:
+    """The effects a sensor's speed is computed with and their training fit (a ``selection.Selection`` is one)."""
+    active: list = field(default_factory=list)
+    fit_train: object = None
+
+
+NOMINAL = Applied()
+
+
+def pair_speeds(sc, sc_sel, tw, tw_sel, calibrated_tonewheel=True):
+    """Per part (``train``, ``test``): (t_tw, v_tw, t_sc, v_sc), the two sensors' gateway speeds in time
+    order, for ``relative_delay``; None when either has too few."""
+    parts = {}
+    for part in ("train", "test"):
+        ts, vs = sc.gateway_speed(sc_sel, True, part)
+        te, ve = tw.gateway_speed(tw_sel, calibrated_tonewheel, part)
+        if len(ts) < 10 or len(te) < 10:
+            return None
+        o, oe = np.argsort(ts), np.argsort(te)
+        parts[part] = (te[oe], ve[oe], ts[o], vs[o])
+    return parts
+
+
+def sensor_lag(sc, sc_sel, tw, calibrated_tonewheel=False) -> float:
+    """The Sin-Cos speed's delay behind the tone wheel's (s) from ``sc_sel``'s Sin-Cos and the nominal
+    tone-wheel speeds - before either sensor is analysed against the other, which must not carry the
+    latency; 0 unless found (``relative_delay`` eligible)."""
+    parts = pair_speeds(sc, sc_sel, tw, NOMINAL, calibrated_tonewheel)
+    d = relative_delay(parts["train"], parts["test"]) if parts else None
+    return float(d["params"]["sincos_lag_s"]) if d is not None and d["eligible"] else 0.0
+
+
+def follows_itself(tw) -> bool:
+    """Whether the tone wheel's own reference (``reference_knots``) follows the wheel: its nominal residual on
+    the training blocks is of a tooth error's size (within MOTION_PITCH_SHARE of a pitch). A Sin-Cos log
+    judged motion-limited (ABS cycling, or one kink of the motion in a training block) makes the teeth be
+    measured against the Sin-Cos motion only where the tone wheel cannot be measured against itself: that
+    reference carries the Sin-Cos noise (a dependence on acceleration was reported from it on a random drive
+    whose tone wheel was 0.05 % of a pitch from its own reference)."""
+    r = tw.residual([], None, "signal", "train")
+    return len(r) > 0 and rms(r) <= MOTION_PITCH_SHARE * 2 * np.pi / tw.ppr
+
+
+def _lag_on_angles(tw, angle, lag0, half_width=5e-4, step=5e-5) -> float:
+    """The shift of the Sin-Cos motion that best explains the tone wheel's edges (nominal model, training
+    blocks): the raw angles' latency, without the two estimators' own timing that the speed-based lag
+    carries (0.04-0.25 ms on clean data; at ABS speed changes 0.07 ms is 1 mrad of edge angle)."""
+    grid = lag0 + np.arange(-half_width, half_width + step / 2, step)
+    cost = np.array([EncoderAnalysis(tw.stream, tw.spec, tw.edges, angle.shifted(float(L)), follow_motion=False)
+                     .fit_signal([], "train").nuisance["rms"] for L in grid])
+    i = int(np.argmin(cost))
+    best = float(grid[i])
+    if 0 < i < len(grid) - 1 and cost[i - 1] - 2 * cost[i] + cost[i + 1] > 0:
+        a, b, c = cost[i - 1], cost[i], cost[i + 1]
+        best += 0.5 * step * (a - c) / (a - 2 * b + c)
+    return best
+
+
+def tonewheel_for(tw, sc, sc_sel, say=lambda *_: None):
+    """The tone-wheel analysis to select effects on: ``tw`` itself, or, where the Sin-Cos log of its wheel is
+    motion-limited and the tone wheel cannot follow itself, one built against the calibrated Sin-Cos motion
+    (``sc_sel``), shifted by the two sensors' relative delay (from the speeds, refined on the angles)."""
+    if sc is None or not sc.motion_limited or follows_itself(tw):
+        return tw
+    # ABS cycling swamps the one-revolution reference: the teeth measured against the Sin-Cos motion instead
+    lag = sensor_lag(sc, sc_sel, tw)
+    angle = sc.angle_on_bus(sc_sel.active, sc_sel.fit_train, lag)
+    if angle is None:
+        return EncoderAnalysis(tw.stream, tw.spec, tw.edges, follow_motion=False)
+    if lag:          # a latency was found: refined on the angles
+        lag = _lag_on_angles(tw, angle, lag)
+    say(f"{tw.wheel} encoder: motion-limited log, teeth measured against the Sin-Cos motion"
+        f" (shifted by the sensors' relative delay {lag * 1e3:+.2f} ms)")
+    return EncoderAnalysis(tw.stream, tw.spec, tw.edges, angle.shifted(lag), follow_motion=False)
+
+
+def _disagreement(sc, sc_sel, tw, tw_sel):
+    ts, vs = sc.gateway_speed(sc_sel, True)
+    te, ve = tw.gateway_speed(tw_sel, True)
+    if len(ts) < 10 or len(te) < 10:
+        return math.nan
+    o = np.argsort(ts)
+    return rms(ve - np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan))
+
+
+def veto_true_motion(sc, sc_sel, tw, tw_sel, say):
+    """Never correct true wheel motion: an angle-locked tone-wheel effect must make the wheel's two sensors
+    agree better (held-out). If the calibrated Sin-Cos sensor sees the same once-per-revolution motion,
+    removing it from the tone wheel makes them disagree more: then it is the wheel, and the effect is dropped
+    from ``tw_sel`` (refitted without it). Returns the vetoed effects."""
+    locked = [e for e in tw_sel.active if isinstance(e, ToneWheelEffect)]
+    if not locked:
+        return []
+    rest = [e for e in tw_sel.active if not isinstance(e, ToneWheelEffect)]
+    d_with = _disagreement(sc, sc_sel, tw, tw_sel)
+    d_without = _disagreement(sc, sc_sel, tw, Applied(rest, tw_sel.fit_train))
+    if not (math.isfinite(d_with) and math.isfinite(d_without)) or d_with <= 1.1 * d_without:
+        return []
+    say(f"  veto: {[e.name for e in locked]} would make the two sensors disagree more "
+        f"({d_without:.4g} -> {d_with:.4g} rad/s): true wheel motion, not corrected")
+    tw_sel.active = rest
+    for e in locked:
+        tw_sel.gains.pop(e.name, None)
+    tw_sel.fit_train = tw.fit(rest, "train")
+    tw_sel.fit_all = tw.fit(rest, "all")
+    return [{"name": e.name, "reason": "the Sin-Cos sensor of the same wheel sees the same motion",
+             "disagreement_with": d_with, "disagreement_without": d_without} for e in locked]
+
+
+def between_sensors(sc, sc_sel, tw, tw_sel, edges):
+    """The wheel's two calibrated sensors against each other: held-out speed difference before and after,
+    their speed ratio (a configuration error beyond CONFIG_RATIO) and their relative delay."""
+    out = {}
+    for label, cal in (("error_before", False), ("error_after", True)):
+        ts, vs = sc.gateway_speed(sc_sel, cal)
+        te, ve = tw.gateway_speed(tw_sel, cal)
+        if len(ts) < 10 or len(te) < 10:
+            return None
+        o = np.argsort(ts)
+        vi = np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan)
+        blk = np.clip(np.searchsorted(edges, te, side="right") - 1, 0, len(edges) - 2)
+        held = blk % 2 == 1
+        out[label] = {"speed_rms": rms((ve - vi)[held]), "speed_mean": float(np.nanmean((ve - vi)[held]))}
+    # a speed ratio far from 1 is a configuration error (periods or ppr), not a sensor effect
+    ts, vs = sc.gateway_speed(sc_sel, True, "all")
+    te, ve = tw.gateway_speed(tw_sel, True, "all")
+    if len(ts) > 10 and len(te) > 10:
+        o = np.argsort(ts)
+        vi = np.interp(te, ts[o], vs[o], left=np.nan, right=np.nan)
+        moving = np.isfinite(vi) & (ve > 2.0)
+        if moving.sum() > 20:
+            # ratio of the mean speeds = of the angles travelled (a median would miss a missing tooth, which
+            # shortens one interval in a revolution); both sensors see one wheel: 1 within the clocks' ppm
+            r = float(np.mean(vi[moving]) / np.mean(ve[moving]))
+            out["speed_ratio"] = r
+            if abs(r - 1.0) > CONFIG_RATIO:
+                out["configuration"] = (
+                    f"the Sin-Cos speed is {r:.3f} x the tone wheel's: a configuration error, not a sensor "
+                    f"effect - periods = {sc.periods} and ppr = {tw.ppr} cannot both be right (periods = "
+                    f"{sc.periods * r:.2f} or ppr = {tw.ppr / r:.1f} would agree; a missing or broken tooth "
+                    f"counts one edge fewer per revolution; set them with --wheel)")
+    parts = pair_speeds(sc, sc_sel, tw, tw_sel)
+    if parts is None:
+        return out
+    delay = relative_delay(parts["train"], parts["test"])
+    if delay is not None:
+        out["relative_delay"] = delay
+        out["effects"] = [delay] if delay["eligible"] else []
+    return out

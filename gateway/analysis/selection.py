@@ -124,7 +124,7 @@ def _try(analysis, sel, group, current, min_gain, min_z, log, rnd):
         also += " [implausible: " + "; ".join(problems) + "]"
     confirm = getattr(analysis, "confirms", None)
     if ok and confirm is not None and len(group) == 1:
-        # evidence outside the gain: e.g. a radius-only fit must also explain the angle (model.py)
+        # evidence outside the gain: e.g. a radius-only fit must also explain the angle (sincos.py)
         good, share, zc = confirm(sel.active, group[0], f)
         if share == share:   # not NaN: the check applied
             also += f" [angle confirms {share:+.2f} z {zc:.1f}]"

@@ -39,7 +39,7 @@ from scipy.signal import butter, savgol_filter, sosfiltfilt
 
 from .common import ls_covariance, lstsq, make_pieces, rms
 from .effects import VehicleEffect
-from .model import FitResult
+from .sensor import FitResult
 
 AXLE = {"FL": "front", "FR": "front", "RL": "rear", "RR": "rear"}
 SIDE = {"FL": -1.0, "RL": -1.0, "FR": 1.0, "RR": 1.0}
