@@ -64,7 +64,6 @@ which ECU is late.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -74,6 +73,7 @@ import numpy as np
 from .engine._jit import njit_noalloc
 from .estimators.kinds import EST_ACCEL, EST_SIZE, EST_SPEED
 from .faults import LOS_RADIUS
+from .tomlfile import read_toml
 
 WHEELS = ("FL", "FR", "RL", "RR")
 MAX_OMEGA_E = 3000.0       # rad/s electrical: clamp of the tracked speed (a gap or a glitch cannot blow it up)
@@ -660,14 +660,8 @@ def _radius_revolution(t, where) -> dict:
 
 
 def load_calibration(path: str | Path) -> dict[str, WheelCalibration]:
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise CalibrationError(f"calibration {p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationError(f"calibration {p}: not valid TOML: {exc}") from None
-    return calibration_from_dict(data, f"calibration {p}")
+    data = read_toml(path, "calibration", CalibrationError)
+    return calibration_from_dict(data, f"calibration {Path(path)}")
 
 
 # ---------------------------------------------------------------- writing (the analysis)

@@ -8,13 +8,13 @@ Every error names the key, the value and what was expected.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from .estimators import DEFAULT_ENCODER, DEFAULT_SINCOS, ESTIMATORS, sensor_of
 from .estimators.phase import MAX_DELAY   # the longest delay any estimator gives (phase-fit)
 from .lock import LockThresholds
+from .tomlfile import read_toml
 
 WHEELS = ("FL", "FR", "RL", "RR")
 SENSORS = ("sincos", "encoder", "sincos+encoder")
@@ -208,14 +208,8 @@ BUS_KEYS = {f.name for f in fields(BusSettings)}
 
 
 def load_config_file(path: str | Path) -> GatewayConfig:
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"config {p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config {p}: not valid TOML: {exc}") from None
-    return config_from_dict(data, str(p))
+    data = read_toml(path, "config", ConfigError)
+    return config_from_dict(data, str(Path(path)))
 
 
 def config_from_dict(data: dict, where: str = "config") -> GatewayConfig:

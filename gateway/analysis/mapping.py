@@ -30,13 +30,13 @@ back)::
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 from .io import decode_signal
 from .vehicle import VehicleData
+from ..tomlfile import read_toml
 
 SPEED_UNITS = {"m/s": 1.0, "km/h": 1 / 3.6, "mph": 0.44704}
 ANGULAR_UNITS = {"rad/s": 1.0, "rpm": 2 * math.pi / 60, "deg/s": math.pi / 180}
@@ -91,12 +91,7 @@ VEHICLE_ROLES = {"ref_speed": ({**SPEED_UNITS, **ANGULAR_UNITS}, ("radius", "fro
 
 def load_map(path) -> dict:
     p = Path(path)
-    try:
-        m = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise MapError(f"map {p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise MapError(f"map {p}: not valid TOML: {exc}") from None
+    m = read_toml(p, "map", MapError)
     where = f"map {p}"
     bad = set(m) - {"dbc", "min_speed", "wheels", "vehicle", "note", "bus"}
     if bad:

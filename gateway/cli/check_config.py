@@ -1,12 +1,12 @@
 """``can-gateway check-config``: validate a configuration file and nothing else, every error in one run."""
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import click
 
 from .common import UserError, check_dbc, check_interface
+from ..tomlfile import read_toml
 
 
 @click.command("check-config")
@@ -40,13 +40,9 @@ def config_errors(path) -> list[str]:
     from ..config import WHEELS, ConfigError, WheelSpec, _apply, _check, config_from_dict
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
-    except OSError as exc:
-        return [f"config {p}: cannot read: {exc.strerror}"]
-    except tomllib.TOMLDecodeError as exc:
-        return [f"config {p}: not valid TOML: {exc}"]
-    except UnicodeDecodeError:
-        return [f"config {p}: not UTF-8 text; expected a TOML file"]
+        data = read_toml(p, "config", ConfigError)
+    except ConfigError as exc:
+        return [str(exc)]
     where = f"config {p}"
     errors: list[str] = []
 
