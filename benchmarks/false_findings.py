@@ -324,6 +324,8 @@ def section_record(entry: dict) -> dict:
         text = entry["configuration"]
     return {"verdict": section_verdict(entry),
             "effects": [e["name"] for e in entry.get("effects", [])],
+            # rivals the report names beside a selected effect: this log cannot tell them apart
+            "inseparable": [r["name"] for e in entry.get("effects", []) for r in e.get("inseparable_from", [])],
             "text": (text or "")[:TEXT_CHARS]}
 
 
@@ -351,6 +353,9 @@ def analyse_case(case: Case) -> dict:
         rec["section"] = f"{WHEEL}/{inj.section}"
         rec["section_present"] = target is not None
         rec["detected"] = bool(target and case.effect in target["effects"])
+        # named as what this log cannot tell the selected effect from (``selection.INSEPARABLE``)
+        rec["named_inseparable"] = bool(target and not rec["detected"] and
+                                        case.effect in target.get("inseparable", []))
     return rec
 
 
@@ -427,14 +432,17 @@ def detection_rates(injected: list[dict]) -> dict:
     for r in injected:
         for table, key in ((per_effect, r["effect"]), (per_motion, r["motion"]),
                            (matrix.setdefault(r["effect"], {}), r["motion"])):
-            t = table.setdefault(key, {"injected": 0, "detected": 0, "errors": 0, "no_section": 0})
+            t = table.setdefault(key, {"injected": 0, "detected": 0, "inseparable": 0, "errors": 0,
+                                       "no_section": 0})
             t["injected"] += 1
             t["detected"] += r["detected"]
+            t["inseparable"] += bool(r.get("named_inseparable"))
             t["errors"] += bool(r.get("error"))
             t["no_section"] += r["section"] not in r["sections"] and not r.get("error")
     for table in [per_effect, per_motion, *matrix.values()]:
         for t in table.values():
             t["rate"] = _rate(t["detected"], t["injected"])
+            t["rate_named"] = _rate(t["detected"] + t["inseparable"], t["injected"])
     for name, t in per_effect.items():
         t["size"] = INJECTIONS[name].size
         t["section"] = INJECTIONS[name].section
@@ -445,7 +453,12 @@ def detection_rates(injected: list[dict]) -> dict:
                     if other != name:
                         also[other] = also.get(other, 0) + 1
         t["also_named"] = also
-    return {"per_effect": per_effect, "per_motion": per_motion, "per_effect_motion": matrix}
+    n = len(injected)
+    found = sum(bool(r["detected"]) for r in injected)
+    named = found + sum(bool(r.get("named_inseparable")) for r in injected)
+    overall = {"injected": n, "detected": found, "inseparable": named - found, "rate": _rate(found, n),
+               "rate_named": _rate(named, n)}
+    return {"overall": overall, "per_effect": per_effect, "per_motion": per_motion, "per_effect_motion": matrix}
 
 
 def _pct(x):
@@ -469,12 +482,19 @@ def markdown_report(summary: dict) -> str:
         lines += ["", f"| {title} | " + header, rule]
         lines += [row(k, t) for k, t in ff[key].items()]
     lines += ["", "## Detection of injected effects (found under the catalogue name in the right section)", "",
-              "| effect | size | section | detected | section absent | analyze failed | rate | also named "
-              "(logs) |", "|---|---|---|---:|---:|---:|---:|---|"]
+              "| effect | size | section | detected | named as inseparable | section absent | analyze failed | "
+              "rate | rate with inseparable | also named (logs) |", "|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
     for name, t in det["per_effect"].items():
         also = ", ".join(f"{k} ({v})" for k, v in sorted(t["also_named"].items(), key=lambda kv: -kv[1]))
         lines.append(f"| {name} | {t['size']} | {t['section']} | {t['detected']}/{t['injected']} | "
-                     f"{t['no_section']} | {t['errors']} | {_pct(t['rate'])} | {also or '-'} |")
+                     f"{t.get('inseparable', 0)} | {t['no_section']} | {t['errors']} | {_pct(t['rate'])} | "
+                     f"{_pct(t.get('rate_named', t['rate']))} | {also or '-'} |")
+    o = det.get("overall")
+    if o:
+        lines.append(f"| **all effects** | | | {o['detected']}/{o['injected']} | {o['inseparable']} | | | "
+                     f"{_pct(o['rate'])} | {_pct(o['rate_named'])} | |")
+    lines += ["", "(named as inseparable: not selected, but named in the report as what the log cannot tell the "
+              "selected effect from - a channel delay at constant speed is a quadrature error.)"]
     motions = list(det["per_motion"])
     if motions:
         lines += ["", "| effect \\ motion | " + " | ".join(motions) + " |", "|---|" + "---:|" * len(motions)]

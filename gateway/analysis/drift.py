@@ -26,6 +26,7 @@ from .effects import SinCosEffect, register
 from .selection import MIN_GAIN, MIN_Z, WALD_P
 
 CHUNK_S = 1.0          # s of samples per offset estimate
+MIN_CHUNKS_PER_PIECE = 2
 MAX_RATE = 0.2         # V/s: a faster "drift" is no thermal drift (a fault, a step)
 
 
@@ -61,7 +62,9 @@ def _chunks(an, corr, part):
     for p in an.pieces(part):
         s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
         t = an.t_ecu[p.sel]
-        n = max(1, int(round((t[-1] - t[0]) / CHUNK_S)))
+        # at least two chunks per piece: a short log's pieces (four blocks of 1-1.5 s) would give too few
+        # chunks for a line, however clearly the offsets move
+        n = max(MIN_CHUNKS_PER_PIECE, int(round((t[-1] - t[0]) / CHUNK_S)))
         for idx in np.array_split(np.arange(len(t)), n):
             if len(idx) < 200:
                 continue

@@ -47,6 +47,14 @@ def effect_item(e, an, sel) -> dict:
             "action": e.action, "summary": e.summary(p, s)}
     if e.name in sel.joint:
         item["joint_with"] = sel.joint[e.name]
+    rivals = getattr(sel, "inseparable", {}).get(e.name)
+    if rivals:
+        # what the log cannot tell it from is said, not guessed (``selection.INSEPARABLE``)
+        item["inseparable_from"] = [{"name": t.effect.name, "heldout_gain": t.gain, "heldout_z": t.z,
+                                     "params": dict(t.params)} for t in rivals]
+        item["summary"] += ("; this log cannot tell it from " + ", ".join(
+            f"{t.effect.name} ({t.effect.summary(t.params, {})}, held-out gain {t.gain:.1%} against {gain:.1%})"
+            for t in rivals) + ": either explains it as well")
     if isinstance(e, ToneWheelEffect):
         fa = sel.fit_all
         B = e.basis(np.arange(an.ppr), an.ppr)

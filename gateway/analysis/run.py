@@ -28,7 +28,7 @@ from .selection import MIN_GAIN, select
 from .sincos import SinCosAnalysis
 from .structure import common_residual, sensor_structure, vehicle_structure
 from .tonewheel import EncoderAnalysis
-from .vehicle import VehicleAnalysis, VehicleData, reference_from_wheels
+from .vehicle import GATEWAY_MIN_SPEED, VehicleAnalysis, VehicleData, reference_from_wheels
 
 def _specs(wheel_specs, present):
     specs = {}
@@ -153,7 +153,8 @@ def _vehicle_from_gateway(inp, specs, analyses, selections):
     if not speeds or (ref is None and len(speeds) < 2):
         return None
     return VehicleData(grid, speeds, radius, ref, None, None, source="gateway",
-                       ref_name="VEHICLE_REF" if ref is not None else "mean of the wheels")
+                       ref_name="VEHICLE_REF" if ref is not None else "mean of the wheels",
+                       min_speed=GATEWAY_MIN_SPEED)
 
 
 def _vehicle_entry(va, sel):

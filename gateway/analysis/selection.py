@@ -40,6 +40,10 @@ from scipy.stats import chi2
 from .common import heldout_test
 
 MIN_GAIN = 0.02
+#: a rival eligible in the round an effect was added whose held-out gain is at least this share of the
+#: effect's explains the log as well: the log cannot tell the two apart (a channel delay is a quadrature
+#: error at constant speed) and the report says so instead of guessing
+INSEPARABLE = 0.95
 MIN_Z = 3.0
 WALD_P = 1e-4
 
@@ -65,6 +69,9 @@ class Selection:
     fit_train: object = None
     fit_all: object = None
     joint: dict = field(default_factory=dict)        # effect name -> the partner it was added with
+    #: effect name -> the eligible rivals of its round that explain the held-out blocks as well (``INSEPARABLE``)
+    #: and were not added after it: what this log cannot tell the effect from
+    inseparable: dict = field(default_factory=dict)
 
 
 class Joint:
@@ -172,14 +179,24 @@ def select(analysis, candidates, min_gain=MIN_GAIN, min_z=MIN_Z, log=None) -> Se
         if best is None:
             break
         trial, group, f = best
+        rivals = [t for t in sel.trials if t.round == rnd and t is not trial and t.eligible
+                  and not isinstance(t.effect, Joint) and t.effect not in group and t.gain >= INSEPARABLE * trial.gain]
         for c in group:
             sel.active.append(c)
             sel.gains[c.name] = (trial.gain, trial.z)
+            if rivals and len(group) == 1:
+                sel.inseparable[c.name] = rivals
         if len(group) == 2:
             sel.joint[group[0].name], sel.joint[group[1].name] = group[1].name, group[0].name
         fit = f
         for ch in current:
             current[ch] = analysis.residual(sel.active, fit, ch, "test")
+    for name, rivals in list(sel.inseparable.items()):
+        rivals = [t for t in rivals if t.effect not in sel.active]      # added later: told apart after all
+        if rivals:
+            sel.inseparable[name] = rivals
+        else:
+            del sel.inseparable[name]
     sel.fit_train = fit
     sel.fit_all = analysis.fit(sel.active, "all") if sel.active else fit
     return sel

@@ -45,6 +45,11 @@ AXLE = {"FL": "front", "FR": "front", "RL": "rear", "RR": "rear"}
 SIDE = {"FL": -1.0, "RL": -1.0, "FR": 1.0, "RR": 1.0}
 
 
+#: m/s: the moving time of the gateway's own wheel speeds (``analyze`` of the gateway's inputs). Its sensors
+#: resolve 0.1 rad/s, where a production wheel-speed signal (a mapped log) means nothing below ~2 m/s
+GATEWAY_MIN_SPEED = 0.5
+
+
 @dataclass
 class VehicleData:
     t: np.ndarray                         # common grid, s
