@@ -152,6 +152,7 @@ CASES: dict[str, list[tuple[str, list[str], str]]] = {
         ("random blf", ["{d}/rand.blf", "--report", "{d}/r"], "rand.blf"),
         ("garbage asc", ["{d}/garbage.asc", "--report", "{d}/r"], "garbage.asc"),
         ("no gateway input", ["{d}/foreign.log", "--report", "{d}/r"], "foreign.log"),
+        ("empty log", ["{d}/empty.log", "--report", "{d}/r"], "empty.log: empty log"),
         ("bad map file", ["{d}/foreign.log", "--report", "{d}/r", "--map", "{d}/bad_map.toml",
                           "--dbc", "{d}/foreign.dbc"], "bad_map.toml"),
         ("map missing", ["{d}/foreign.log", "--report", "{d}/r", "--map", "{d}/nomap.toml"], "nomap.toml"),

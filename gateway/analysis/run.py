@@ -211,6 +211,8 @@ def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, bloc
     t_start = time.monotonic()
     say = log or (lambda *_: None)
     frames = read_frames(input_log)
+    if not any(len(f) for f in frames.values()):
+        raise ValueError(f"{input_log}: empty log: no CAN frames in it, nothing to analyse")
     say(f"read {sum(len(f) for f in frames.values())} frames, {len(frames)} ids "
         f"({time.monotonic() - t_start:.1f} s)")
     result = {"input": str(input_log), "wheels": {}, "between_sensors": {}, "vehicle": None}
