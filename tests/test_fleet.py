@@ -116,7 +116,7 @@ def analyzed(cluster, fleet, tmp_path_factory):
     root, truth = fleet
     out = tmp_path_factory.mktemp("out1")
     res = _run(["fleet", "analyze", str(root / "*" / "*" / "*.log"), "--out", str(out), "--scheduler", cluster])
-    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.returncode == 3, res.stderr[-3000:]          # done, one log failed (the corrupt file)
     return out, res
 
 
@@ -133,7 +133,8 @@ def test_analyze_on_a_running_cluster_finds_the_drift_the_tooth_and_the_corrupt_
     paths = [r["path"] for r in logs]
     assert sorted(paths) == sorted(truth.logs + truth.corrupt)       # every log, exactly once
     assert {r["vehicle"] for r in logs} == {"V01", "V02", "V03"}
-    assert sorted(p.name for p in (out / "logs.parquet").iterdir()) == ["vehicle=V01", "vehicle=V02", "vehicle=V03"]
+    assert sorted(p.name for p in (out / "logs.parquet").iterdir() if not p.name.startswith("_")) == \
+        ["vehicle=V01", "vehicle=V02", "vehicle=V03"]       # beside _common_metadata (the schema)
     bad = [r for r in logs if r["status"] != "ok"]
     assert [r["path"] for r in bad] == truth.corrupt and bad[0]["error"]
     assert all(r["frames"] > 1000 and r["lost"] == 0 for r in logs if r["status"] == "ok")
@@ -189,7 +190,7 @@ def test_a_worker_killed_mid_run_loses_nothing(cluster, fleet, analyzed, tmp_pat
             out, err = run.communicate(timeout=900)
     finally:
         _stop(victim)
-    assert run.returncode == 0, err[-3000:]
+    assert run.returncode == 3, err[-3000:]                 # done, V03's corrupt file failed
     assert re.search(r", 0 lost, 0 remaining", err), err[-2000:]       # the scheduler reran the victim's tasks
     assert len(_results(tmp_path / "out")) == len([p for p in truth.logs + truth.corrupt if "/V01/" not in p])
     _same_results(analyzed[0], tmp_path / "out")
@@ -215,7 +216,7 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     assert not list(out.glob("results/*/.tmp-*"))           # nothing half-written
 
     again = _run(["fleet", "analyze", pattern, "--out", str(out), "--scheduler", cluster])
-    assert again.returncode == 0, again.stderr[-2000:]
+    assert again.returncode == 3, again.stderr[-2000:]      # done, V03's corrupt file failed
     assert f"{n - len(first)} done now, {len(first)} earlier" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in first} == first          # the finished ones were not redone
     ref = {p: r for p, r in _results(analyzed[0]).items() if "/V03/" in p}
@@ -224,7 +225,7 @@ def test_interrupt_then_rerun_redoes_only_what_was_not_finished(cluster, fleet, 
     assert all(got[p]["effects"] == ref[p]["effects"] for p in ref if ref[p]["status"] == "ok")
 
     third = _run(["fleet", "analyze", pattern, "--out", str(out), "--scheduler", cluster])
-    assert third.returncode == 0 and f"0 done now, {n} earlier" in third.stdout
+    assert third.returncode == 3 and f"0 done now, {n} earlier" in third.stdout
 
 
 FORMATS = [".log", ".blf", ".asc", ".mf4"]   # .mf4 through python-can's mf4 extra, a dependency

@@ -77,9 +77,57 @@ def _state(v, kind):
     return ("locked" if v else "released") if kind == "lock" else str(int(v))
 
 
+def _comparison_schema():
+    """``comparison.parquet``: one row per log and wheel compared (a log not compared: one row, wheel null),
+    with the conventions of the analysis tables (``report._key_fields``; docs/fleet.md)."""
+    import pyarrow as pa
+
+    from .report import _field, _key_fields, _schema
+    change = pa.list_(pa.struct([("t", pa.float64()), ("baseline", pa.int8()), ("new", pa.int8())]))
+    ticks = "ticks"
+    return _schema("comparison", _key_fields() + [
+        _field("status", pa.string(), doc="ok, failed or not finished"),
+        _field("error", pa.string()), _field("note", pa.string(), doc="why a log was not compared"),
+        _field("calibrated", pa.bool_(), doc="replayed with the vehicle's --calibration-dir file"),
+        _field("wheel", pa.string(), doc="null: the log was not compared"),
+        _field("differs", pa.bool_(), doc="any difference on this wheel"),
+        _field("ticks_baseline", pa.int64(), ticks, "WHEEL_SPEED ticks in the baseline"),
+        _field("ticks_new", pa.int64(), ticks, "WHEEL_SPEED ticks in the new replay"),
+        _field("ticks_matched", pa.int64(), ticks, "ticks in both (same instant to the microsecond)"),
+        _field("speed_max_abs_diff", pa.float64(), "rad/s", "largest |new - baseline| of Speed"),
+        _field("speed_rms_diff", pa.float64(), "rad/s"), _field("speed_p99_abs_diff", pa.float64(), "rad/s"),
+        _field("validity_changed", pa.int64(), ticks, "ticks valid in one run and not available in the other"),
+        _field("quality_changed", pa.int64(), ticks, "ticks whose Quality changed"),
+        _field("n_lock_changes", pa.int64(), "count", "lock decisions changed"),
+        _field("n_fault_changes", pa.int64(), "count", "fault decisions changed"),
+        _field("lock_changes", change, "s",
+               "transitions in one run only: t (s, the log's time base), baseline/new state "
+               "(1 locked, 0 released, -1 not available; null: not in that run)"),
+        _field("fault_changes", change, "s",
+               "as lock_changes, the WHEEL_DIAG FaultCode (-1 not available)")])
+
+
+def comparison_rows(rows: list[dict]) -> list[dict]:
+    """``comparison.json``'s rows flattened: one per log and wheel."""
+    out = []
+    for r in rows:
+        base = {k: r.get(k) for k in ("vehicle", "recorded_at", "path", "key", "status", "error", "note",
+                                      "calibrated")}
+        if not r.get("wheels"):
+            out.append({**base, "wheel": None})
+            continue
+        for w, c in r["wheels"].items():
+            out.append({**base, "wheel": w, "differs": differs({w: c}), "n_lock_changes": len(c["lock_changes"]),
+                        "n_fault_changes": len(c["fault_changes"]), **c})
+    return out
+
+
 def write_summary(out, rows: list[dict], title: str, against: str) -> None:
-    """``summary.md`` (what a reviewer reads before a release) and ``comparison.json`` (every number)."""
+    """``summary.md`` (what a reviewer reads before a release), ``comparison.json`` (every number) and
+    ``comparison.parquet/`` (the same per log and wheel, partitioned by vehicle and day)."""
+    from .report import write_parquet
     (out / "comparison.json").write_text(json.dumps(rows, indent=1))
+    write_parquet(out / "comparison.parquet", comparison_rows(rows), _comparison_schema())
     ok = [r for r in rows if r["status"] == "ok" and r.get("wheels") is not None]
     changed = [r for r in ok if differs(r["wheels"])]
     failed = [r for r in rows if r["status"] != "ok"]

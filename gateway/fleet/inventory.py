@@ -2,8 +2,9 @@
 
 Either a manifest CSV (columns ``path``, ``vehicle``, ``recorded_at``, any further free columns; a relative
 ``path`` is relative to the manifest's directory) or, without one, the directory layout
-``VEHICLE/YYYY-MM-DD/*.log`` (any suffix python-can reads). Paths may be fsspec URLs (``s3://...``) that
-every worker can open.
+``VEHICLE/YYYY-MM-DD/*.log`` (any suffix python-can reads, each also ``.gz`` as ``replay`` reads them). Paths may
+be fsspec URLs (``s3://...``) that every worker can open. A log outside the layout (``VEHICLE/misc/x.log``) is
+not the end of a run: its entry carries the reason (``problem``) and becomes a failed row of the tables.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 LOG_SUFFIXES = (".log", ".blf", ".asc", ".mf4", ".csv", ".trc")
+COMPRESSED = ".gz"          # any of them gzip-compressed (x.log.gz), read as replay and analyze read it
 
 
 class FleetError(ValueError):
@@ -25,12 +27,14 @@ class FleetError(ValueError):
 class LogEntry:
     path: str                  # absolute local path or fsspec URL, as the workers open it
     vehicle: str
-    recorded_at: str           # ISO date or date-time
+    recorded_at: str | None    # ISO date or date-time (None: not known, ``problem`` says why)
     extra: dict = field(default_factory=dict, hash=False, compare=False)
+    source: str = field(default="layout", compare=False)      # "layout" or "manifest": who said vehicle and time
+    problem: str | None = field(default=None, compare=False)  # why it cannot be run (a failed row, not a task)
 
     @property
-    def day(self) -> str:
-        return self.recorded_at[:10]
+    def day(self) -> str | None:
+        return self.recorded_at[:10] if self.recorded_at else None
 
 
 def is_url(path: str) -> bool:
@@ -38,7 +42,9 @@ def is_url(path: str) -> bool:
 
 
 def _is_log(name: str) -> bool:
-    return name.lower().endswith(LOG_SUFFIXES)
+    n = name.lower()
+    n = n[: -len(COMPRESSED)] if n.endswith(COMPRESSED) else n
+    return n.endswith(LOG_SUFFIXES)
 
 
 def expand(patterns) -> list[str]:
@@ -59,7 +65,7 @@ def expand(patterns) -> list[str]:
         else:
             raise FleetError(f"{pat}: no such file or directory")
         if not found:
-            raise FleetError(f"{pat}: matches no log file ({', '.join(LOG_SUFFIXES)})")
+            raise FleetError(f"{pat}: matches no log file ({', '.join(LOG_SUFFIXES)}, each also {COMPRESSED})")
         out += found
     return list(dict.fromkeys(out))
 
@@ -72,21 +78,38 @@ def _iso(value: str, where: str) -> str:
         raise FleetError(f"{where}: recorded_at {value!r} is not an ISO date (YYYY-MM-DD[THH:MM:SS])") from None
 
 
+def _layout_problem(p: str) -> str | None:
+    parts = p.rstrip("/").split("/")
+    if len(parts) < 3:
+        return "cannot tell vehicle and day; give --manifest FILE or use the layout VEHICLE/YYYY-MM-DD/FILE"
+    try:
+        dt.date.fromisoformat(parts[-2])
+    except ValueError:
+        return (f"directory {parts[-2]!r} is not a day YYYY-MM-DD; give --manifest FILE or use the layout "
+                f"VEHICLE/YYYY-MM-DD/FILE")
+    return None
+
+
 def from_layout(paths) -> list[LogEntry]:
-    """VEHICLE/YYYY-MM-DD/FILE: the vehicle is the grandparent directory, the day the parent."""
+    """VEHICLE/YYYY-MM-DD/FILE: the vehicle is the grandparent directory, the day the parent.
+
+    A file outside the layout (``VEHICLE/misc/x.log``) is an entry with its ``problem`` (vehicle: its
+    grandparent directory as the layout would read it, no time), reported as a failed row while the others
+    run; only when no file at all is in the layout is it a user error (``FleetError``)."""
     entries = []
     for p in paths:
-        parts = p.rstrip("/").split("/")
-        if len(parts) < 3:
-            raise FleetError(f"{p}: cannot tell vehicle and day; give --manifest FILE or use the layout "
-                             f"VEHICLE/YYYY-MM-DD/FILE")
-        vehicle, day = parts[-3], parts[-2]
-        try:
-            dt.date.fromisoformat(day)
-        except ValueError:
-            raise FleetError(f"{p}: directory {day!r} is not a day YYYY-MM-DD; give --manifest FILE or use the "
-                             f"layout VEHICLE/YYYY-MM-DD/FILE") from None
-        entries.append(LogEntry(p, vehicle, day))
+        why = _layout_problem(p)
+        if why is None:
+            parts = p.rstrip("/").split("/")
+            entries.append(LogEntry(p, parts[-3], parts[-2]))
+        else:
+            parts = p.rstrip("/").split("/")
+            vehicle = parts[-3] if len(parts) >= 3 and parts[-3] else "(unknown)"
+            entries.append(LogEntry(p, vehicle, None, problem=f"not in the layout: {why}"))
+    bad = [e for e in entries if e.problem]
+    if bad and len(bad) == len(entries):
+        more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+        raise FleetError(f"{bad[0].path}: {_layout_problem(bad[0].path)}{more}")
     return entries
 
 
@@ -113,7 +136,8 @@ def from_manifest(manifest: str, patterns=()) -> list[LogEntry]:
             if not os.path.isfile(path):
                 raise FleetError(f"{where}: {row['path']}: no such file")
         extra = {k: v for k, v in row.items() if k not in need and k is not None}
-        entries.append(LogEntry(path, row["vehicle"].strip(), _iso(row["recorded_at"], where), extra))
+        entries.append(LogEntry(path, row["vehicle"].strip(), _iso(row["recorded_at"], where), extra,
+                                source="manifest"))
     if patterns:
         wanted = set(expand(patterns))
         missing = wanted - {e.path for e in entries}

@@ -12,7 +12,7 @@ import json
 import math
 import os
 import re
-import tempfile
+import secrets
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +26,34 @@ def result_key(sha: str, version: str, config_hash: str | None = None) -> str:
     return f"{sha[:16]}-{safe(version)}" + (f"-{config_hash[:8]}" if config_hash else "")
 
 
+def _create_exclusive(parent: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """A new file of a unique name in ``parent``, opened for writing, with the mode the umask gives (0666 less
+    the umask, as ``open`` does; ``tempfile.mkstemp`` would make it 0600 whatever the umask, and colleagues on a
+    shared disk could not read the results)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = str(parent / f"{prefix}{secrets.token_hex(8)}{suffix}")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+
+
+def make_unique_dir(parent: Path, prefix: str) -> Path:
+    """A new directory of a unique name in ``parent`` with the mode the umask gives (``tempfile.mkdtemp``
+    makes it 0700 whatever the umask)."""
+    while True:
+        d = parent / f"{prefix}{secrets.token_hex(8)}"
+        try:
+            d.mkdir(mode=0o777)
+            return d
+        except FileExistsError:
+            continue
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".part")   # never matches *.json
+    fd, tmp = _create_exclusive(path.parent, ".tmp-", ".part")   # never matches *.json
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)

@@ -64,7 +64,9 @@ def local_copy(path: str, tmp: str):
     if not is_url(path):
         yield path
         return
-    local = os.path.join(tmp, "input" + "".join(Path(path.split("?")[0]).suffixes[-1:]))
+    suffixes = Path(path.split("?")[0]).suffixes
+    # the format's suffix, and .gz after it: python-can chooses the reader by both
+    local = os.path.join(tmp, "input" + "".join(suffixes[-2:] if suffixes[-1:] == [".gz"] else suffixes[-1:]))
     with _open(path) as src, open(local, "wb") as dst:
         shutil.copyfileobj(src, dst, HASH_CHUNK)
     yield local
@@ -194,8 +196,28 @@ def _counters(c: dict) -> dict:
             "sent": int(sum(c.get("sent", {}).values()))}
 
 
+EMPTY_SHA256 = hashlib.sha256(b"").hexdigest()
+
+
+def empty_reason(path: str, sha: str) -> str | None:
+    """Why a log has nothing in it, said as such (the single-log functions would say it has no gateway frames,
+    as of another vehicle's log): a file of 0 bytes, or a ``.gz`` that holds 0 bytes."""
+    if sha == EMPTY_SHA256:
+        return "empty file (0 bytes): nothing to analyse"
+    if path.split("?")[0].lower().endswith(".gz"):
+        import gzip
+        try:
+            with _open(path) as fh, gzip.GzipFile(fileobj=fh) as gz:
+                if gz.read(1) == b"":
+                    return "empty file: the gzip file holds 0 bytes, nothing to analyse"
+        except (OSError, EOFError):
+            return None            # not gzip after all: the reader says what it is
+    return None
+
+
 def _identify(kind: str, path: str, version: str, skip_shas) -> tuple[dict, bool]:
-    """The log's identity and content hash, and whether there is work to do (not unreadable, not done)."""
+    """The log's identity and content hash, and whether there is work to do (not unreadable, not empty, not
+    done). An empty log is a failed result saying so (stored like any other: a rerun does not retry it)."""
     out = {"kind": kind, "path": path, "gateway_version": version, "worker": _worker_name(), "status": "failed"}
     try:
         size, mtime = identity(path)
@@ -205,6 +227,10 @@ def _identify(kind: str, path: str, version: str, skip_shas) -> tuple[dict, bool
         return out, False
     if out["sha256"] in skip_shas:
         out["status"] = "already_done"
+        return out, False
+    why = empty_reason(path, out["sha256"])
+    if why is not None:
+        out.update(error=why, elapsed_s=0.0)
         return out, False
     return out, True
 
