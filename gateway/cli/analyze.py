@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from .common import UserError, check_dbc, dbc_option, make_config, wheel_option
+from .common import UserError, check_dbc, dbc_option, make_config, need, wheel_option
 
 
 @click.command("analyze")
@@ -26,6 +26,8 @@ def command(input_log, report_dir, dbc, wheels, map_file, blocks, no_plots, quie
         make_config(None, wheels)      # a bad --wheel is an error before the log is read
     if dbc and not map_file:      # a maker's DBC (--map) is read leniently by the analysis, each drop named
         check_dbc(dbc, gateway=True)
+    if not no_plots:
+        need("report", "analyze", "give --no-plots")
     from ..analysis import analyze
     from ..analysis.mapping import MapError
     from ..config import ConfigError

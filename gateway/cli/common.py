@@ -29,6 +29,15 @@ class UserError(click.ClickException):
     exit_code = 2
 
 
+def need(extra: str, command: str, alternative: str = "") -> None:
+    """A ``UserError`` naming the extra when ``command`` needs what this install lacks (``gateway.extras``)."""
+    from ..extras import MissingExtra, require
+    try:
+        require(extra, command, alternative)
+    except MissingExtra as exc:
+        raise UserError(str(exc)) from None
+
+
 class FiniteFloatRange(click.FloatRange):
     """click's FloatRange, which lets nan (and inf without bounds) through: a number here must be finite."""
 
