@@ -87,7 +87,7 @@ def encode_loop(which, etab, es, n, row, model, faults):
             model[0] = x * 0.01
             total += E.encode_diag(etab, es, w, model, k & 15, k & 3, row)
         else:
-            total += E.encode_status(etab, es, k * 0.01, faults, k, k & 255, 3, x * 0.2, row)
+            total += E.encode_status(etab, es, k * 0.01, faults, k, k & 255, 3, x * 0.2, False, False, row)
         total += row[0]
     return total
 
@@ -116,7 +116,7 @@ D.decode_frame(tab.ids, tab.sig_i, tab.sig_f, st.st_i, st.st_f, st.counts, 0.0, 
 t2 = clock()
 E.encode_speed(et, es, 0, 1.0, 0.3, 0, row); E.encode_accel(et, es, 0, 1.0, 0, row)
 E.encode_lock(et, es, 0, False, 1.0, 0.0, row); E.encode_diag(et, es, 0, np.zeros(7), 0, 0, row)
-E.encode_status(et, es, 1.0, np.zeros(4, np.int64), 1, 1, 1, 1.0, row)
+E.encode_status(et, es, 1.0, np.zeros(4, np.int64), 1, 1, 1, 1.0, False, False, row)
 t3 = clock()
 print(*(b[k] - a[k] for a, b in ((t0, t1), (t1, t2), (t2, t3)) for k in (0, 1)))
 """

@@ -65,7 +65,12 @@ def is_link_down(exc: BaseException) -> bool:
 
 
 def acceptance_filters(db) -> list[dict]:
-    """One kernel filter for all gateway inputs (the DBC groups them in 0x080-0x08F).
+    """The kernel filters: one for all gateway inputs (the DBC groups them in 0x080-0x08F), then the
+    gateway's own output ids (``output_filters``), so that another node sending one of them is seen
+    (GATEWAY_STATUS.ForeignSender). The gateway's own frames do not come back to it: SocketCAN delivers a
+    socket's sends to the other sockets only (CAN_RAW_RECV_OWN_MSGS off, python-can's default), python-can's
+    virtual bus to the other buses on the channel only (``receive_own_messages`` off); an interface that
+    loops them back marks them ``is_rx=False``, which the engine takes as its own (``decode.FLAG_TX``).
 
     A DBC (``--dbc``) that puts an input outside that range would have the kernel drop its frames
     silently: that is refused here, naming the message."""
@@ -79,7 +84,25 @@ def acceptance_filters(db) -> list[dict]:
         if m.is_extended_frame or (m.frame_id & INPUT_ID_MASK) != INPUT_ID_BASE:
             raise ValueError(f"DBC input {name} has id 0x{m.frame_id:X}, outside the gateway's input filter "
                              f"0x{INPUT_ID_BASE:03X}/0x{INPUT_ID_MASK:03X}")
-    return [{"can_id": INPUT_ID_BASE, "can_mask": INPUT_ID_MASK, "extended": False}]
+    return [{"can_id": INPUT_ID_BASE, "can_mask": INPUT_ID_MASK, "extended": False}] + output_filters(db)
+
+
+def output_filters(db) -> list[dict]:
+    """Filters admitting the gateway's own output ids: one per block of 16 ids that holds any (the default DBC:
+    0x090/0x7F0 for the real-time outputs 0x090-0x09B, 0x0C0/0x7F0 for the diagnostics 0x0C0-0x0C8). The
+    few other ids of a block that come through are ignored by the engine's id map."""
+    from .codec import INPUT_ID_BASE, INPUT_ID_MASK
+    from .engine.decode import OWN_OUTPUTS
+    names = [f"{k}_{w}" for k in OWN_OUTPUTS for w in ("FL", "FR", "RL", "RR")] + ["GATEWAY_STATUS"]
+    blocks = set()
+    for name in names:
+        try:
+            m = db.get_message_by_name(name)
+        except KeyError:
+            continue
+        if not m.is_extended_frame and (m.frame_id & INPUT_ID_MASK) != INPUT_ID_BASE:
+            blocks.add(m.frame_id & 0x7F0)
+    return [{"can_id": b, "can_mask": 0x7F0, "extended": False} for b in sorted(blocks)]
 
 
 def open_bus(config: GatewayConfig, **kwargs) -> can.BusABC:
@@ -87,6 +110,8 @@ def open_bus(config: GatewayConfig, **kwargs) -> can.BusABC:
     opts = dict(interface=b.interface, channel=b.channel, **kwargs)
     if b.interface not in ("virtual", "socketcan"):
         opts.setdefault("bitrate", b.bitrate)
+    else:
+        opts.setdefault("receive_own_messages", False)   # a frame with our id that arrives is another node's
     return can.Bus(**opts)
 
 
@@ -244,6 +269,7 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
     send = Sender(bus, recorder)
     sd = notifier or SystemdNotifier()
     flush = getattr(recorder, "flush", None)
+    report_recording = getattr(core, "report_recording", None)
     kernel_drops = prepare(bus, rcvbuf)  # SocketCAN: receive buffer for the worst burst, kernel drops
     iface = watch(bus)                   # SocketCAN: link down (resume by itself) or gone (exit, restart)
     rx = Receiver(bus)
@@ -353,6 +379,8 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                     emit(outs)
             if flush is not None:
                 flush()
+                if report_recording is not None:
+                    report_recording(bool(getattr(recorder, "failing", False)))
             # ---- housekeeping
             mono = time.monotonic()
             if iface is not None and mono >= next_link_check:
@@ -390,6 +418,11 @@ async def serve(core: GatewayCore, bus: can.BusABC, stop: asyncio.Event, *, reco
                  "internal errors %d, link-down receive errors %d", c["received"], c["accepted"],
                  c["rejected"] or "{}", c["lost_input_frames"], send.sent, send.dropped, internal_errors,
                  link_down_errors)
+        if c.get("foreign_frames"):
+            log.warning("frames with the gateway's own output ids from other nodes: %d", c["foreign_frames"])
+        if getattr(recorder, "dropped", 0) or getattr(recorder, "failures", 0):
+            log.warning("recording: %d frames recorded, %d not recorded in %d failing episodes", recorder.frames,
+                        recorder.dropped, recorder.failures)
     return code
 
 
@@ -399,4 +432,5 @@ def status_line(core: GatewayCore, send: Sender | None = None) -> str:
     faults = ",".join(f"{w}:{p.faults.code(t).name}" for w, p in core.wheels.items() if p.faults.active(t)) or "none"
     return (f"rx {c['received']} rejected {sum(c['rejected'].values())} lost {c['lost_input_frames']} "
             f"tx {send.sent if send else sum(c['sent'].values())} faults {faults}"
-            + (f" late {c['late_frames']}" if c.get("late_frames") else ""))
+            + (f" late {c['late_frames']}" if c.get("late_frames") else "")
+            + (f" foreign {c['foreign_frames']}" if c.get("foreign_frames") else ""))

@@ -28,12 +28,16 @@ class Fault(IntEnum):
                               # only while the encoder updates within 20 ms, i.e. above ~7 rad/s at 48 ppr)
     SENSOR_CHANGED = 10       # the online Sin-Cos calibration saw its learned parameters jump beyond their
                               # uncertainty (sensor replaced, magnet moved): re-learning (gateway.engine.learn)
+    SECOND_SENDER = 11        # two ECUs on one input id (SINCOS_<W> or ENC_<W>): frames one ECU cannot have sent
+                              # (counter / FrameTime / edges going back, a repeated counter with another payload,
+                              # an odd counter), 4 within 50 ms of each other (gateway.engine.decode); nothing of
+                              # that sensor is used until 0.1 s after the last such frame
 
 
 #: faults that make the output invalid (Quality 2); every other active fault degrades it (Quality 1)
-INVALIDATING = {Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.ESTIMATOR_DIVERGENCE}
+INVALIDATING = {Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.ESTIMATOR_DIVERGENCE, Fault.SECOND_SENDER}
 #: severity order for the single FaultCode of WHEEL_DIAG (most severe first)
-SEVERITY = [Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.ESTIMATOR_DIVERGENCE, Fault.SUPPLY_FAULT,
+SEVERITY = [Fault.LOSS_OF_SIGNAL, Fault.STALE_INPUT, Fault.SECOND_SENDER, Fault.ESTIMATOR_DIVERGENCE, Fault.SUPPLY_FAULT,
             Fault.CLIPPING, Fault.IMPLAUSIBLE_ENCODER, Fault.DEGRADED_SIGNAL, Fault.SENSOR_DISAGREEMENT,
             Fault.COUNTER_GAP, Fault.SENSOR_CHANGED]
 

@@ -10,8 +10,12 @@ an engine right after it is built (before any frame):
   and edge times get before learning: the learned parameters are relative to them); a file that does not match, or that cannot
   be read, is left alone and named in the log - learning starts from nothing;
 - ``reset()`` (``run --reset-learning``) deletes the files and forgets;
-- ``save()`` writes every wheel's file atomically (a temporary file in the same directory, fsync, rename):
-  a crash leaves the old file or the new one, never half of one. The daemon saves on stop and every minute.
+- ``save()`` writes every wheel's file atomically (``gateway.statefile``: a temporary file in the same directory,
+  fsync, rename, the directory fsynced): a crash or a power cut at any instant leaves the old file or the new one,
+  never half of one (tested with SIGKILL at 200+ instants). Each save has a ``generation`` (one more than the
+  newest loaded or saved) and ``saved_at``; ``load()`` says which generation it found, and removes a save's
+  temporary left behind. The daemon saves on stop and every minute; a save that fails (full or read-only
+  directory) is logged once, retried every ``SAVE_RETRY_S``, and its recovery logged; the old files stay.
 
 The directory: ``$STATE_DIRECTORY`` (systemd's ``StateDirectory=``, /var/lib/can-gateway/<interface> for the
 unit) else ``$XDG_STATE_HOME/can-gateway/<channel>`` (``~/.local/state/...``).
@@ -23,11 +27,12 @@ import json
 import logging
 import math
 import os
-import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
+from . import statefile
 from .codec import WHEELS
 from .engine import learn as L
 from .engine import learn_pitch as P
@@ -37,6 +42,7 @@ from .engine import wheel as W
 log = logging.getLogger("gateway")
 FORMAT = 2   # 2: with the tone wheel's tooth table
 SAVE_PERIOD_S = 60.0
+SAVE_RETRY_S = 5.0     # s between attempts while saving fails
 
 
 def default_directory(channel: str) -> Path:
@@ -92,6 +98,8 @@ class LearningStore:
         self.enabled = enabled
         self.positions = [pos for pos, spec in engine.specs.items() if spec.has_sincos or spec.has_encoder]
         self._last_save = None
+        self.generation = 0          # of the newest state loaded or saved
+        self.save_failures = 0       # failed saves in a row (0: the last one went through)
         self._withdrawn = {pos: 0 for pos in self.positions}
         self._withdrawn_tables = {pos: 0 for pos in self.positions}
         self.fingerprints = {pos: self._fingerprint(pos) for pos in self.positions}
@@ -119,12 +127,15 @@ class LearningStore:
         if not self.enabled:
             return []
         loaded = []
+        for gone in statefile.discard_unfinished(self.directory, ".learning-*.tmp") if self.directory.is_dir() else []:
+            log.warning("%s: an unfinished save (the process died while writing it) discarded; the state file "
+                        "beside it is the last whole one", gone)
         for pos in self.positions:
             p = self.path(pos)
             if not p.exists():
                 continue
             try:
-                doc = json.loads(p.read_text())
+                doc = statefile.read_json(p)
                 lf_saved = np.asarray(doc["lf"], float)
                 li_saved = np.asarray(doc["li"], np.int64)
                 pf_saved, pi_saved = np.asarray(doc["pf"], float), np.asarray(doc["pi"], np.int64)
@@ -150,6 +161,11 @@ class LearningStore:
             pf, pi = pitch_arrays(self.engine, pos)
             pf[:P.PF_SAVED_END], pi[:P.PI_SAVED_END] = pf_saved, pi_saved
             loaded.append(pos)
+            gen = doc.get("generation")
+            if isinstance(gen, int):
+                self.generation = max(self.generation, gen)
+            log.info("%s learned state loaded from %s: generation %s, saved at %s", pos, p, gen,
+                     doc.get("saved_at", "?"))
             if self.engine.specs[pos].has_encoder:
                 tw = pitch_report(self.engine, pos)
                 log.info("%s learned tooth table loaded from %s: %s after %d revolutions, %s", pos, p, tw["state"],
@@ -176,51 +192,54 @@ class LearningStore:
                 pass
 
     # ------------------------------------------------------------ running
-    def save(self) -> None:
-        """Every wheel's state file, atomically. A failure is logged (the gateway keeps running)."""
+    def save(self) -> bool:
+        """Every wheel's state file, atomically; True when all went through. A failure is logged (once per
+        episode; the gateway keeps running, the old files stay whole) and retried by ``maybe_save``."""
         if not self.enabled:
-            return
+            return True
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            log.warning("learned calibration not saved: cannot create %s (%s)", self.directory, exc)
-            return
+            return self._failed(f"cannot create {self.directory} ({exc.strerror or exc})")
+        generation = self.generation + 1
+        saved_at = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        errors = []
         for pos in self.positions:
             lf, li = wheel_arrays(self.engine, pos)
             pf, pi = pitch_arrays(self.engine, pos)
-            doc = {"format": FORMAT, "fingerprint": self.fingerprints[pos],
+            doc = {"format": FORMAT, "generation": generation, "saved_at": saved_at,
+                   "fingerprint": self.fingerprints[pos],
                    "lf": lf[:L.LF_SAVED_END].tolist(), "li": li[:L.LI_SAVED_END].tolist(),
                    "pf": pf[:P.PF_SAVED_END].tolist(), "pi": pi[:P.PI_SAVED_END].tolist(),
                    "report": wheel_report(self.engine, pos) if self.engine.specs[pos].has_sincos else None,
                    "tone_wheel": pitch_report(self.engine, pos) if self.engine.specs[pos].has_encoder else None}
             text = json.dumps(doc, allow_nan=True)
             try:
-                fd, tmp = tempfile.mkstemp(prefix=f".learning-{pos}.", dir=self.directory)
-                try:
-                    with os.fdopen(fd, "w") as fh:
-                        fh.write(text)
-                        fh.flush()
-                        os.fsync(fh.fileno())
-                    os.replace(tmp, self.path(pos))
-                except BaseException:
-                    os.unlink(tmp)
-                    raise
+                statefile.write_atomic(self.path(pos), text)
             except OSError as exc:
-                log.warning("%s learned calibration not saved to %s (%s)", pos, self.path(pos), exc)
-        try:
-            dfd = os.open(self.directory, os.O_RDONLY)
-            try:
-                os.fsync(dfd)      # the renames themselves survive a power cut
-            finally:
-                os.close(dfd)
-        except OSError:
-            pass
+                errors.append(f"{pos}: {self.path(pos)} ({exc.strerror or exc})")
+        statefile.fsync_dir(self.directory)      # the renames themselves survive a power cut
+        if errors:
+            return self._failed("; ".join(errors))
+        self.generation = generation
+        if self.save_failures:
+            log.warning("learned calibration saved again (generation %d) after %d failed attempts", generation,
+                        self.save_failures)
+        self.save_failures = 0
+        return True
+
+    def _failed(self, why: str) -> bool:
+        self.save_failures += 1
+        if self.save_failures == 1 or self.save_failures % 100 == 0:
+            log.warning("learned calibration not saved: %s; the files keep the last whole save, retrying every "
+                        "%.0f s (%d failed attempts)", why, SAVE_RETRY_S, self.save_failures)
+        return False
 
     def maybe_save(self, now: float) -> bool:
         """Save when SAVE_PERIOD_S has passed since the last save (``now``: any monotonic clock, s)."""
         if self._last_save is None:
             self._last_save = now
-        if now - self._last_save < SAVE_PERIOD_S:
+        if now - self._last_save < (SAVE_RETRY_S if self.save_failures else SAVE_PERIOD_S):
             return False
         self._last_save = now
         self.save()

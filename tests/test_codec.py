@@ -107,8 +107,11 @@ def test_diag_and_status_round_trip(model, code):
     assert d["FaultCode"] == min(15, code)
     assert d["Amplitude"] == pytest.approx(min(model["Amplitude"], 10.22), abs=0.005 + 1e-9)
     s = decoded_output(enc.status(0.0, 1e9, {"FL": 2}, 70000, 300, 3, 51.3))
-    assert s["Uptime"] == 65535 and s["FramesReceived"] == 65535 and s["FramesRejected"] == 255
+    assert s["Uptime"] == 65535 and s["FramesReceived"] == 16383 and s["FramesRejected"] == 255
+    assert s["ForeignSender"] == 0 and s["RecordingFailing"] == 0
     assert s["FaultFL"] == 2 and s["FaultRR"] == 3 and s["BusLoad"] == pytest.approx(51.5)
+    s = decoded_output(enc.status(0.0, 5, {}, 100, 0, 0, 1.0, foreign=True, recording_failing=True))
+    assert s["ForeignSender"] == 1 and s["RecordingFailing"] == 1 and s["FramesReceived"] == 100
 
 
 def test_rolling_counters_wrap_at_16():

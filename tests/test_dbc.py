@@ -149,7 +149,10 @@ def test_cycle_times_match_icd_rates(db):
 def test_a_dbc_with_an_input_outside_the_kernel_filter_is_refused(tmp_path):
     from gateway.codec import default_dbc_path, load_dbc
     from gateway.daemon import acceptance_filters
-    assert acceptance_filters(load_dbc()) == [{"can_id": 0x080, "can_mask": 0x7F0, "extended": False}]
+    # the input filter, then the blocks of the gateway's own output ids (a foreign sender on them is noticed)
+    assert acceptance_filters(load_dbc()) == [{"can_id": 0x080, "can_mask": 0x7F0, "extended": False},
+                                              {"can_id": 0x090, "can_mask": 0x7F0, "extended": False},
+                                              {"can_id": 0x0C0, "can_mask": 0x7F0, "extended": False}]
     text = Path(default_dbc_path()).read_text().replace("BO_ 132 ENC_FL", "BO_ 400 ENC_FL")
     bad = tmp_path / "moved.dbc"
     bad.write_text(text)
@@ -199,3 +202,36 @@ def test_an_old_diag_payload_decodes_as_before_with_learn_state_off(db):
         d = msg.decode(raw.to_bytes(8, "little"), decode_choices=False)
         assert d["FaultCode"] == code and d["LearnState"] == 0
         assert d["Amplitude"] == pytest.approx(4.5) and d["OffsetSin"] == pytest.approx(0.010)
+
+
+def test_gateway_status_carries_foreign_sender_and_recording_failing_in_its_64_bits(db, icd_text):
+    """The ICD's GATEWAY_STATUS row (its words: uptime, per-wheel fault bits, frames received / rejected / lost,
+    bus load; and by name ``ForeignSender``, 1 bit); the DBC says in its comments where the bits came from; the
+    64 bits do not overlap; the gateway's copy of the DBC is the same file."""
+    from gateway.codec import default_dbc_path
+    row = next(line for line in icd_text.splitlines() if line.startswith("| `GATEWAY_STATUS`"))
+    for word in ("uptime", "fault bits", "received", "rejected", "lost", "bus load"):
+        assert word in row
+    fs = re.search(r"`ForeignSender` \((\d+) bit: ([^)]*)\)", row)
+    assert fs and "own output identifiers" in fs.group(2) and "another node" in fs.group(2)
+    msg = db.get_message_by_name("GATEWAY_STATUS")
+    want = {"Uptime", "FaultFL", "FaultFR", "FaultRL", "FaultRR", "FramesReceived", "FramesRejected",
+            "FramesLost", "BusLoad", "ForeignSender", "RecordingFailing"}
+    assert {s.name for s in msg.signals} == want
+    used = set()
+    for s in msg.signals:
+        bits = set(range(s.start, s.start + s.length))
+        assert not bits & used, s.name
+        used |= bits
+    assert used == set(range(64))
+    f = msg.get_signal_by_name("ForeignSender")
+    assert (f.length, f.is_signed, f.minimum, f.maximum) == (int(fs.group(1)), False, 0, 1)
+    assert "another node" in f.comment and "keeps sending" in f.comment
+    r = msg.get_signal_by_name("RecordingFailing")
+    assert (r.length, r.is_signed) == (1, False) and "--record" in r.comment
+    rx = msg.get_signal_by_name("FramesReceived")
+    # why FramesReceived gave the bits: it cannot saturate with DLC 8 frames at 1 Mbit/s (at most 9009/s)
+    assert rx.maximum == (1 << rx.length) - 1 >= 1e6 / 111 and "ForeignSender" in rx.comment
+    assert "restart" in msg.get_signal_by_name("Uptime").comment
+    assert Path(default_dbc_path()).read_bytes() == (Path(__file__).resolve().parent.parent / "gateway" / "data" /
+                                                     "wheel_gateway.dbc").read_bytes()

@@ -73,6 +73,7 @@ class Engine:
         self.enc_tables = E.build_encoder(self.db)
         self.enc_state = E.new_state(self.enc_tables)
         self._lengths = {m.frame_id: m.length for m in self.db.messages}
+        self._output_names = {m.frame_id: m.name for m in self.db.messages}
         self._length_of_id = None
         cal = calibration or {}
         self.gf, self.gi = R.new_global_state()
@@ -211,7 +212,7 @@ class Engine:
     def process_table(self, table):
         """A ``FrameTable`` (a log chunk, a socket drain) in arrival order: the outputs as (ts, arb_id, data)."""
         flags = np.empty(len(table), np.int64)
-        D.fold_flags(table.is_ext, table.is_remote, table.is_error, table.is_fd, flags)
+        D.fold_flags(table.is_ext, table.is_remote, table.is_error, table.is_fd, table.is_rx, flags)
         data = table.data if table.data.shape[1] == 8 else np.ascontiguousarray(table.data[:, :8])
         return self.feed(np.ascontiguousarray(table.ts, np.float64), np.ascontiguousarray(table.arb_id, np.int64),
                          flags, np.ascontiguousarray(table.dlc, np.int64), np.ascontiguousarray(table.dlen, np.int64),
@@ -312,6 +313,15 @@ class Engine:
                 (log.warning if new else log.info)("%s fault %s -> %s at t=%.3f", pos,
                                                       self._fault_names[pos].name, new.name, t)
                 self._fault_names[pos] = new
+            elif kind == R.EV_FOREIGN:
+                aid = int(value)
+                log.warning("foreign sender: a frame with the gateway's own output id 0x%03X (%s) from another "
+                            "node at t=%.3f (a second gateway, a replay tool, a spoofer?); GATEWAY_STATUS."
+                            "ForeignSender = 1 while it lasts; the gateway keeps sending", aid,
+                            self._output_names.get(aid, "?"), t)
+            elif kind == R.EV_FOREIGN_END:
+                log.warning("foreign sender gone: %d frames on the gateway's own output ids in that episode "
+                            "(%d since start)", int(value), int(self.dec_state.counts[D.C_FOREIGN]))
             elif kind == R.EV_LATE:
                 k = int(self.gi[R.GI_LATE_FRAMES])
                 if k <= 10 or k % 1000 == 0:
@@ -326,6 +336,10 @@ class Engine:
         """Input frames known lost outside the engine (kernel receive-queue drops): GATEWAY_STATUS.FramesLost."""
         self.kernel_drops += n
         self.gi[R.GI_KERNEL_DROPS] = self.kernel_drops
+
+    def report_recording(self, failing: bool) -> None:
+        """--record cannot write (disk full, read-only, I/O error): GATEWAY_STATUS.RecordingFailing."""
+        self.gi[R.GI_RECORDING_FAILING] = 1 if failing else 0
 
     def report_tx_dropped(self, total: int) -> None:
         """Output frames the transmit queue refused so far (the daemon's send policy drops them)."""
@@ -378,6 +392,7 @@ class Engine:
             "received": st.received, "accepted": st.accepted, "ignored": st.ignored,
             "rejected": dict(st.rejected), "flagged": dict(D.flagged_counts(counts)),
             "lost_input_frames": int(counts[D.C_LOST]) + self.kernel_drops,
+            "foreign_frames": int(counts[D.C_FOREIGN]), "out_of_sequence": int(counts[D.C_OUT_OF_SEQUENCE]),
             "kernel_drops": self.kernel_drops, "tx_dropped": self.tx_dropped,
             "sent": dict(st.sent), "skipped_ticks": st.skipped_ticks, "late_frames": st.late_frames,
             "saturated": E.saturated_total(self.enc_state),

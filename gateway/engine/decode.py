@@ -30,6 +30,7 @@ FLAG_EXTENDED = 1
 FLAG_REMOTE = 2
 FLAG_ERROR = 4
 FLAG_FD = 8
+FLAG_TX = 16     # the gateway's own frame (a record's "T" line, an interface looping its sends back): not foreign
 
 # ---------------------------------------------------------------- kind codes returned by decode_frame
 IGNORED = 0      # a foreign frame outside the gateway's input range
@@ -37,6 +38,7 @@ REJECTED = 1     # rec[REC_REASON] = reason code, rec[REC_REJECT_WHEEL] = wheel 
 SINCOS = 2
 ENC = 3
 REF = 4
+FOREIGN = 5      # a data frame with one of the gateway's own output ids, sent by another node (also counted ignored)
 
 # ---------------------------------------------------------------- reject reason codes
 REJECT_REASONS = ("error_frame", "extended_id", "remote_frame", "fd_frame", "wrong_dlc", "bad_timestamp",
@@ -53,7 +55,10 @@ C_IGNORED = C_ACCEPTED + 1
 C_LOST = C_ACCEPTED + 2            # input frames inferred lost from counter gaps
 C_FLAG_STATUS_RESERVED = C_ACCEPTED + 3
 C_FLAG_ECU_RESTART = C_ACCEPTED + 4
-N_COUNTS = C_ACCEPTED + 5
+C_FOREIGN = C_ACCEPTED + 5         # frames with the gateway's own output ids from another node
+C_OUT_OF_SEQUENCE = C_ACCEPTED + 6  # frames of an input stream one ECU cannot have sent (second-sender evidence)
+C_SECOND_SENDER = C_ACCEPTED + 7    # of those, the frames at which the detector said "two senders on this id"
+N_COUNTS = C_ACCEPTED + 8
 
 # ---------------------------------------------------------------- slots of ``rec`` (float64, REC_SIZE)
 REC_REASON, REC_REJECT_WHEEL = 0, 1                      # REJECTED
@@ -61,10 +66,13 @@ REC_WHEEL = 0                                            # SINCOS and ENC
 REC_INDEX, REC_SIN0, REC_COS0, REC_SIN1, REC_COS1, REC_STATUS, REC_GAP, REC_RESYNC = range(1, 9)   # SINCOS
 REC_EDGE_COUNT, REC_LAST_EDGE_TIME, REC_FRAME_TIME, REC_ENC_GAP, REC_ENC_RESYNC = range(1, 6)      # ENC
 REC_REF_SPEED, REC_REF_COUNTER = 0, 1                    # REF: speed m/s (NaN = not available), counter
-REC_SIZE = 9
+REC_FOREIGN_ID = 0                                       # FOREIGN: the arbitration id
+REC_SECOND = 9       # SINCOS, ENC and their rejects (wheel >= 0): 1.0 when the second-sender detector fired
+REC_SIZE = 10
 
 # ---------------------------------------------------------------- the id map: ids[arb_id, ID_KIND / ID_WHEEL]
-ID_OUTSIDE, ID_UNKNOWN, ID_SINCOS, ID_ENC, ID_REF = -1, 0, 1, 2, 3
+ID_OUTSIDE, ID_UNKNOWN, ID_SINCOS, ID_ENC, ID_REF, ID_OWN = -1, 0, 1, 2, 3, 4    # ID_OWN: a gateway output
+OWN_OUTPUTS = ("WHEEL_SPEED", "WHEEL_ACCEL", "WHEEL_LOCK", "WHEEL_DIAG")            # _<W>, and GATEWAY_STATUS
 ID_KIND, ID_WHEEL = 0, 1
 ID_SPACE = 0x800                   # the 11-bit identifier space
 
@@ -89,10 +97,21 @@ MAX_SIGNAL_BITS = 62               # raw values and their sign handling stay ins
 
 # ---------------------------------------------------------------- state (st_i int64, st_f float64, (n_wheels + 1, .))
 ST_SC_VALID, ST_SC_INDEX, ST_SC_BACK, ST_ENC_VALID, ST_ENC_FRAME_US, ST_ENC_COUNT, ST_ENC_BACK = range(7)
-ST_SC_T, ST_ENC_T = 0, 1
+ST_SC_WORD, ST_ENC_WORD, ST_ENC_LAST_US, ST_SC_ODD, ST_ENC_ODD = range(7, 12)   # second-sender detector
+ST_SC_T, ST_ENC_T, ST_SC_ODD_T, ST_ENC_ODD_T = range(4)
 ST_REF_VALID, ST_REF_COUNTER = 0, 1        # in row n_wheels
 ST_REF_T = 0                               # in row n_wheels
-ST_I_COLS, ST_F_COLS = 7, 2
+ST_I_COLS, ST_F_COLS = 12, 4
+
+# ---------------------------------------------------------------- second sender on one input id
+#: Frames one ECU cannot have sent after the last accepted one: a counter / FrameTime behind it
+#: (reordered), the same counter with another payload, an odd Sin-Cos counter, an edge count or edge
+#: time of the tone wheel going back. A lost frame (a gap) is never one: it only moves forward. One
+#: ECU's glitch or restart gives at most RESYNC_AFTER - 1 of them in a row; two ECUs interleaved on one
+#: id give one every other frame. SECOND_SENDER_RUN of them, each within SECOND_SENDER_WINDOW of the
+#: previous, say "two senders": the wheel step then holds that sensor faulted (Fault.SECOND_SENDER).
+SECOND_SENDER_RUN = 4
+SECOND_SENDER_WINDOW = 0.05   # s
 
 
 # ================================================================ bit extraction
@@ -156,7 +175,8 @@ def decode_frame(ids, sig_i, sig_f, st_i, st_f, counts, t, arb_id, flags, dlc, d
     The order of the checks is ``codec.InputDecoder.decode``'s, so a frame wrong in two ways gets its reason."""
     if flags & FLAG_ERROR:
         return _reject(counts, rec, R_ERROR_FRAME, -1)
-    in_range = ids[arb_id & (ID_SPACE - 1), ID_KIND] != ID_OUTSIDE     # the mask test looks at bits 4-10 only
+    id_kind = ids[arb_id & (ID_SPACE - 1), ID_KIND]
+    in_range = id_kind != ID_OUTSIDE and id_kind != ID_OWN     # the mask test looks at bits 4-10 only
     if flags & FLAG_EXTENDED:
         # an extended id never belongs to the gateway; count those that alias its range
         if 0 <= arb_id < ID_SPACE and in_range:
@@ -165,6 +185,11 @@ def decode_frame(ids, sig_i, sig_f, st_i, st_f, counts, t, arb_id, flags, dlc, d
         return IGNORED
     if not in_range:
         counts[C_IGNORED] += 1
+        if id_kind == ID_OWN and (flags & (FLAG_TX | FLAG_REMOTE)) == 0:
+            # one of the gateway's own output ids, and not its own frame: another node sends it
+            counts[C_FOREIGN] += 1
+            rec[REC_FOREIGN_ID] = arb_id
+            return FOREIGN
         return IGNORED
     if flags & FLAG_REMOTE:
         return _reject(counts, rec, R_REMOTE_FRAME, -1)
@@ -210,21 +235,41 @@ def _unwrap(st_i, st_f, counts, w, valid_col, value_col, back_col, t_col, raw, m
 
 
 @njit_inline
+def _out_of_sequence(st_i, st_f, counts, rec, w, run_col, t_col, t):
+    """One frame of wheel ``w``'s stream that its one ECU cannot have sent: the second-sender detector's
+    evidence (SECOND_SENDER_RUN of them close together fire it: ``rec[REC_SECOND]`` = 1)."""
+    counts[C_OUT_OF_SEQUENCE] += 1
+    if st_i[w, run_col] > 0 and t - st_f[w, t_col] <= SECOND_SENDER_WINDOW:
+        st_i[w, run_col] += 1
+    else:
+        st_i[w, run_col] = 1
+    st_f[w, t_col] = t
+    if st_i[w, run_col] >= SECOND_SENDER_RUN:
+        counts[C_SECOND_SENDER] += 1
+        rec[REC_SECOND] = 1.0
+
+
+@njit_inline
 def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
     le, be = payload_words(data_row)
     base = w * WHEEL_ROWS
+    rec[REC_SECOND] = 0.0
     raw = _raw(sig_i, base + SC_COUNTER, le, be)
     if raw & 1:
+        _out_of_sequence(st_i, st_f, counts, rec, w, ST_SC_ODD, ST_SC_ODD_T, t)
         return _reject(counts, rec, R_ODD_COUNTER, w)
     modulus = np.int64(1) << sig_i[base + SC_COUNTER, SIG_LENGTH]
     index, how = _unwrap(st_i, st_f, counts, w, ST_SC_VALID, ST_SC_INDEX, ST_SC_BACK, ST_SC_T, raw, modulus,
                          SINCOS_RATE, t)
     if how == U_DUPLICATE or how == U_REORDERED:
+        if how == U_REORDERED or le != st_i[w, ST_SC_WORD]:     # a true duplicate repeats the payload too
+            _out_of_sequence(st_i, st_f, counts, rec, w, ST_SC_ODD, ST_SC_ODD_T, t)
         return _reject(counts, rec, R_DUPLICATE if how == U_DUPLICATE else R_REORDERED, w)
     gap = index - st_i[w, ST_SC_INDEX] - SINCOS_STEP if how == U_AHEAD else 0
     st_i[w, ST_SC_VALID] = 1
     st_i[w, ST_SC_INDEX] = index
     st_i[w, ST_SC_BACK] = 0
+    st_i[w, ST_SC_WORD] = le
     st_f[w, ST_SC_T] = t
     status = _raw(sig_i, base + SC_STATUS, le, be)
     if status & ~SINCOS_STATUS_BITS:
@@ -249,6 +294,7 @@ def _decode_sincos(sig_i, sig_f, st_i, st_f, counts, w, t, data_row, rec):
 def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     le, be = payload_words(data_row)
     base = w * WHEEL_ROWS
+    rec[REC_SECOND] = 0.0
     frame_raw = _raw(sig_i, base + ENC_FRAME_TIME, le, be)
     last_raw = _raw(sig_i, base + ENC_LAST_EDGE_TIME, le, be)
     count_raw = _raw(sig_i, base + ENC_EDGE_COUNT, le, be)
@@ -257,17 +303,26 @@ def _decode_enc(sig_i, st_i, st_f, counts, w, t, data_row, rec):
     frame_us, how = _unwrap(st_i, st_f, counts, w, ST_ENC_VALID, ST_ENC_FRAME_US, ST_ENC_BACK, ST_ENC_T, frame_raw,
                             time_modulus, ENC_CLOCK_HZ, t)
     if how == U_DUPLICATE or how == U_REORDERED:
+        if how == U_REORDERED or le != st_i[w, ST_ENC_WORD]:    # a true duplicate repeats the payload too
+            _out_of_sequence(st_i, st_f, counts, rec, w, ST_ENC_ODD, ST_ENC_ODD_T, t)
         return _reject(counts, rec, R_DUPLICATE if how == U_DUPLICATE else R_REORDERED, w)
     count = count_raw
     gap = 0
-    if how == U_AHEAD:
-        count = st_i[w, ST_ENC_COUNT] + (count_raw - st_i[w, ST_ENC_COUNT]) % count_modulus   # edges never go back
-        gap = max(0, np.int64(np.rint((frame_us - st_i[w, ST_ENC_FRAME_US]) / ENC_PERIOD_US)) - 1)
     last_us = frame_us - (frame_raw - last_raw) % time_modulus
+    if how == U_AHEAD:
+        step = (count_raw - st_i[w, ST_ENC_COUNT]) % count_modulus
+        count = st_i[w, ST_ENC_COUNT] + step   # edges never go back
+        gap = max(0, np.int64(np.rint((frame_us - st_i[w, ST_ENC_FRAME_US]) / ENC_PERIOD_US)) - 1)
+        if step >= count_modulus // 2 or last_us < st_i[w, ST_ENC_LAST_US]:
+            # the edge count or the newest edge's time went back: not one tone wheel's ECU (the wheel step
+            # judges the frame itself: IMPLAUSIBLE_ENCODER)
+            _out_of_sequence(st_i, st_f, counts, rec, w, ST_ENC_ODD, ST_ENC_ODD_T, t)
     st_i[w, ST_ENC_VALID] = 1
     st_i[w, ST_ENC_FRAME_US] = frame_us
     st_i[w, ST_ENC_COUNT] = count
     st_i[w, ST_ENC_BACK] = 0
+    st_i[w, ST_ENC_WORD] = le
+    st_i[w, ST_ENC_LAST_US] = last_us
     st_f[w, ST_ENC_T] = t
     if gap:
         counts[C_LOST] += gap
@@ -413,6 +468,13 @@ def build_decoder(db=None, wheels: tuple = WHEELS, id_base: int = INPUT_ID_BASE,
     place(m, ID_REF, -1)
     fill(nw * WHEEL_ROWS + REF_SPEED, _signal(m, "RefSpeed"), m.name)
     fill(nw * WHEEL_ROWS + REF_COUNTER, _tick_count(m, "Counter"), m.name)
+    for name in [f"{base}_{w}" for base in OWN_OUTPUTS for w in WHEELS] + ["GATEWAY_STATUS"]:
+        try:
+            out = db.get_message_by_name(name)
+        except KeyError:
+            continue
+        if 0 <= out.frame_id < ID_SPACE and not out.is_extended_frame and ids[out.frame_id, ID_KIND] == ID_OUTSIDE:
+            ids[out.frame_id] = (ID_OWN, -1)      # a frame with it from another node: FOREIGN
     return DecoderTables(ids, np.array(rows_i, np.int64), np.array(rows_f, np.float64), tuple(wheels))
 
 
@@ -429,7 +491,8 @@ def new_state(n_wheels: int) -> DecoderState:
 
 def message_flags(msg) -> int:
     return (FLAG_EXTENDED * bool(msg.is_extended_id) | FLAG_REMOTE * bool(msg.is_remote_frame)
-            | FLAG_ERROR * bool(msg.is_error_frame) | FLAG_FD * bool(getattr(msg, "is_fd", False)))
+            | FLAG_ERROR * bool(msg.is_error_frame) | FLAG_FD * bool(getattr(msg, "is_fd", False))
+            | FLAG_TX * (getattr(msg, "is_rx", True) is False))
 
 
 def rejected_counts(counts, decoder_view: bool = False) -> Counter:
@@ -485,7 +548,7 @@ class Decoder:
 
 def record_to_frame(kind: int, rec, t: float, wheels: tuple):
     """The typed object of ``codec`` for one decoded record."""
-    if kind == IGNORED:
+    if kind == IGNORED or kind == FOREIGN:
         return None
     if kind == REJECTED:
         w = int(rec[REC_REJECT_WHEEL])
@@ -561,11 +624,13 @@ def dissect_records(rec, can_id, size, msg_flags, ctl_len, ctl_level, ctl_type, 
 
 
 @njit
-def fold_flags(is_ext, is_remote, is_error, is_fd, out):
+def fold_flags(is_ext, is_remote, is_error, is_fd, is_rx, out):
     """A frame table's boolean columns as the engine's per-frame flag word (``FLAG_*``, as ``message_flags``):
     one pass, where numpy takes eleven array operations."""
     for k in range(len(out)):
         f = 0
+        if not is_rx[k]:
+            f |= FLAG_TX
         if is_ext[k]:
             f |= FLAG_EXTENDED
         if is_remote[k]:

@@ -38,11 +38,13 @@ L_LOCKED, L_SLIP, L_LOCKED_TIME, L_COUNTER = range(4)
 DIAG_FIELDS = ("Amplitude", "OffsetSin", "OffsetCos", "GainSin", "GainCos", "QuadratureError", "ResidualRms")
 D_FAULT_CODE = len(DIAG_FIELDS)                 # slots 0..6 are the model fields, in DIAG_FIELDS order
 D_LEARN_STATE = D_FAULT_CODE + 1                # optional: a DBC without it (before issue 13) sends without it
-OPTIONAL_SIGNALS = {"WHEEL_DIAG": ("LearnState",)}
-ST_UPTIME, ST_RECEIVED, ST_REJECTED, ST_LOST, ST_BUS_LOAD, ST_FAULT = range(6)   # ST_FAULT + wheel: Fault<W>
+OPTIONAL_SIGNALS = {"WHEEL_DIAG": ("LearnState",),                       # a DBC from before them sends without
+                    "GATEWAY_STATUS": ("ForeignSender", "RecordingFailing")}
+ST_UPTIME, ST_RECEIVED, ST_REJECTED, ST_LOST, ST_BUS_LOAD, ST_FOREIGN, ST_RECORDING, ST_FAULT = range(8)  # + wheel
 SLOT_NAMES = (("Speed", "LinearSpeed", "Quality", "Counter"), ("Accel", "Quality", "Counter"),
               ("Locked", "Slip", "LockedTime", "Counter"), DIAG_FIELDS + ("FaultCode", "LearnState"),
-              ("Uptime", "FramesReceived", "FramesRejected", "FramesLost", "BusLoad"))   # + Fault<W> per wheel
+              ("Uptime", "FramesReceived", "FramesRejected", "FramesLost", "BusLoad", "ForeignSender",
+               "RecordingFailing"))   # + Fault<W> per wheel
 
 # ---------------------------------------------------------------- columns of the tables
 E_START, E_LENGTH, E_BIG, E_SIGNED, E_HAS_NA, E_NA_RAW = range(6)      # sig_i (as decode.signal_row)
@@ -216,9 +218,14 @@ def encode_diag(etab, es, w, model, fault_code, learn_state, data_row):
 
 
 @njit
-def encode_status(etab, es, uptime_s, faults, received, rejected, lost, bus_load_percent, data_row):
-    """GATEWAY_STATUS (``faults``: fault class per wheel, 3 for an unconfigured one); returns the arbitration id."""
+def encode_status(etab, es, uptime_s, faults, received, rejected, lost, bus_load_percent, foreign, recording_failing,
+                  data_row):
+    """GATEWAY_STATUS (``faults``: fault class per wheel, 3 for an unconfigured one; ``foreign``: a frame with one
+    of the gateway's output ids came from another node in the period; ``recording_failing``: --record cannot
+    write); returns the arbitration id."""
     r = es.raws
+    r[ST_FOREIGN] = _clamped_raw(etab, MSG_STATUS, 0, ST_FOREIGN, 1.0 if foreign else 0.0)
+    r[ST_RECORDING] = _clamped_raw(etab, MSG_STATUS, 0, ST_RECORDING, 1.0 if recording_failing else 0.0)
     r[ST_UPTIME] = _clamped_raw(etab, MSG_STATUS, 0, ST_UPTIME, float(uptime_s))
     r[ST_RECEIVED] = _clamped_raw(etab, MSG_STATUS, 0, ST_RECEIVED, float(received))
     r[ST_REJECTED] = _clamped_raw(etab, MSG_STATUS, 0, ST_REJECTED, float(rejected))
@@ -338,8 +345,9 @@ class Encoder:
         aid = encode_diag(self.tables, self.state, w, values, float(fault_code), int(learn_state), self._row)
         return self._message(MSG_DIAG, w, aid, t)
 
-    def status(self, t, uptime_s, faults: dict, received, rejected, lost, bus_load_percent):
+    def status(self, t, uptime_s, faults: dict, received, rejected, lost, bus_load_percent, foreign=False,
+               recording_failing=False):
         f = np.array([faults.get(w, 3) for w in self.wheels], np.int64)
         aid = encode_status(self.tables, self.state, float(uptime_s), f, float(received), float(rejected),
-                            float(lost), float(bus_load_percent), self._row)
+                            float(lost), float(bus_load_percent), bool(foreign), bool(recording_failing), self._row)
         return self._message(MSG_STATUS, 0, aid, t)

@@ -74,10 +74,13 @@ GI_CONFIGURED = GI_NEXT_DIAG + N_WHEELS
 GI_LAST_FAULT = GI_CONFIGURED + N_WHEELS
 GI_NEVENTS = GI_LAST_FAULT + N_WHEELS   # events in the log buffer
 GI_FAULTS = GI_NEVENTS + 1              # N_WHEELS slots: scratch for GATEWAY_STATUS's fault classes
-GI_SIZE = GI_FAULTS + N_WHEELS
+GI_PERIOD_FOREIGN = GI_FAULTS + N_WHEELS   # frames with our output ids from another node in this status period
+GI_FOREIGN_EPISODE = GI_PERIOD_FOREIGN + 1  # frames of the foreign-sender episode under way (0 = none)
+GI_RECORDING_FAILING = GI_FOREIGN_EPISODE + 1   # set by the shell (--record cannot write): GATEWAY_STATUS
+GI_SIZE = GI_RECORDING_FAILING + 1
 
 # log events the Python layer turns into log lines: (time, kind, wheel, value)
-EV_LOCK, EV_FAULT, EV_LATE = 0, 1, 2
+EV_LOCK, EV_FAULT, EV_LATE, EV_FOREIGN, EV_FOREIGN_END = 0, 1, 2, 3, 4
 EVENTS_CAP = 4096
 
 
@@ -264,14 +267,21 @@ def learned_sensor_model(calf, wf, wi, model) -> bool:
 
 
 @njit
-def _status_frame(gf, gi, wf, counts, etab, es, faults, T, stamp, out_ts, out_id, out_data, n):
+def _status_frame(gf, gi, wf, counts, etab, es, events, faults, T, stamp, out_ts, out_id, out_data, n):
     for w in range(N_WHEELS):
         faults[w] = W.fault_class(wf[w], T) if gi[GI_CONFIGURED + w] == 1 else 3
     lost = counts[D.C_LOST] + gi[GI_KERNEL_DROPS]
     lost_period = lost - gi[GI_LOST_MARK]
     gi[GI_LOST_MARK] = lost
+    foreign = gi[GI_PERIOD_FOREIGN] > 0
+    if not foreign and gi[GI_FOREIGN_EPISODE] > 0:
+        # a whole status period without a foreign frame on our ids: the episode is over (one log line each way)
+        _event(gi, events, T, EV_FOREIGN_END, -1, gi[GI_FOREIGN_EPISODE])
+        gi[GI_FOREIGN_EPISODE] = 0
     aid = E.encode_status(etab, es, T - gf[GF_START], faults, gi[GI_PERIOD_RECEIVED], gi[GI_PERIOD_REJECTED],
-                          lost_period, 100.0 * gf[GF_PERIOD_BITS] / STATUS_PERIOD / 1e6, out_data[n])
+                          lost_period, 100.0 * gf[GF_PERIOD_BITS] / STATUS_PERIOD / 1e6, foreign,
+                          gi[GI_RECORDING_FAILING] != 0, out_data[n])
+    gi[GI_PERIOD_FOREIGN] = 0
     gi[GI_PERIOD_RECEIVED] = 0
     gi[GI_PERIOD_REJECTED] = 0
     gf[GF_PERIOD_BITS] = 0.0
@@ -364,7 +374,7 @@ def due(gf, gi, wf, wi, last_out, rates, counts, etab, es, events, scratch, est_
             n = _diag_frame(gi, wf, wi, calf, etab, es, events, model, work, best_w, T, stamp, out_ts, out_id,
                             out_data, n)
         else:
-            n = _status_frame(gf, gi, wf, counts, etab, es, faults, T, stamp, out_ts, out_id, out_data, n)
+            n = _status_frame(gf, gi, wf, counts, etab, es, events, faults, T, stamp, out_ts, out_id, out_data, n)
     _set_due_at(gf, gi, rates)
     return n
 
@@ -444,8 +454,20 @@ def on_frame(gf, gi, wf, wi, last_out, rates, est_f, est_i, est_off,
     gi[GI_PERIOD_RECEIVED] += 1
     gf[GF_PERIOD_BITS] += frame_bits(min(dl, 8))
     kind = D.decode_frame(ids, sig_i, sig_f, st_i, st_f, counts, t, aid, flg, dl, dln, row, rec)
+    if (kind == D.SINCOS or kind == D.ENC or (kind == D.REJECTED and rec[D.REC_REJECT_WHEEL] >= 0.0)) and \
+            rec[D.REC_SECOND] != 0.0:
+        # two senders on one input id: that sensor of that wheel is faulted before its frame is stepped
+        w2 = int(rec[D.REC_WHEEL] if kind != D.REJECTED else rec[D.REC_REJECT_WHEEL])
+        if gi[GI_CONFIGURED + w2] == 1:
+            W.second_sender(wf[w2], wi[w2], ids[aid, D.ID_KIND] == D.ID_SINCOS, t)
     if kind == D.IGNORED:
         gi[GI_IGNORED] += 1
+    elif kind == D.FOREIGN:
+        gi[GI_IGNORED] += 1             # not an input; counted (counts[C_FOREIGN]) and said in GATEWAY_STATUS
+        gi[GI_PERIOD_FOREIGN] += 1
+        if gi[GI_FOREIGN_EPISODE] == 0:
+            _event(gi, events, t, EV_FOREIGN, -1, rec[D.REC_FOREIGN_ID])
+        gi[GI_FOREIGN_EPISODE] += 1
     elif kind == D.REJECTED:
         gi[GI_PERIOD_REJECTED] += 1     # the decoder counted it by reason
     elif kind == D.REF:

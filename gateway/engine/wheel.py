@@ -45,10 +45,10 @@ QUALITY_VALID, QUALITY_DEGRADED, QUALITY_INVALID, QUALITY_INITIALISING = 0, 1, 2
 MODE_SINCOS, MODE_ENCODER, MODE_FUSED = 0, 1, 2
 
 # fault codes (gateway.faults.Fault) as plain ints for the compiled code
-F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE, F_SENSOR_CHANGED = \
-    range(1, 11)
-N_FAULTS = 11
-SEVERITY = np.array([F_LOS, F_STALE, F_DIVERGENCE, F_SUPPLY, F_CLIPPING, F_IMPLAUSIBLE, F_DEGRADED,
+F_LOS, F_DEGRADED, F_CLIPPING, F_STALE, F_GAP, F_SUPPLY, F_IMPLAUSIBLE, F_DIVERGENCE, F_DISAGREE, F_SENSOR_CHANGED, \
+    F_SECOND = range(1, 12)
+N_FAULTS = 12
+SEVERITY = np.array([F_LOS, F_STALE, F_SECOND, F_DIVERGENCE, F_SUPPLY, F_CLIPPING, F_IMPLAUSIBLE, F_DEGRADED,
                      F_DISAGREE, F_GAP, F_SENSOR_CHANGED], np.int64)
 
 # ---------------------------------------------------------------- float slots of a wheel
@@ -79,7 +79,9 @@ WF_LOCK_SINCE = WF_PREV_FRAME + 1
 WF_SLIP = WF_LOCK_SINCE + 1
 WF_EDGE_AGE = WF_SLIP + 1             # frame time - last edge time of the newest ENC frame (ECU s)
 WF_EN_OMEGA = WF_EDGE_AGE + 1         # previous encoder speed, for the tooth-pitch correction (NaN = none)
-WF_FAULT_LAST = WF_EN_OMEGA + 1       # N_FAULTS slots: last time each fault's condition was seen (NaN never)
+WF_SC_SECOND = WF_EN_OMEGA + 1        # last time the decoder saw a second sender on SINCOS_<W> / ENC_<W> (NaN never)
+WF_EN_SECOND = WF_SC_SECOND + 1
+WF_FAULT_LAST = WF_EN_SECOND + 1      # N_FAULTS slots: last time each fault's condition was seen (NaN never)
 WF_FAULT_NEWEST = WF_FAULT_LAST + N_FAULTS
 WF_DIAG_SIN = WF_FAULT_NEWEST + 1
 WF_DIAG_COS = WF_DIAG_SIN + DIAG_WINDOW
@@ -179,7 +181,8 @@ def fault_class(wf, t) -> int:
     """GATEWAY_STATUS.Fault<W>: 0 ok, 1 degraded, 2 an invalidating fault."""
     if not any_fault(wf, t):
         return 0
-    if fault_active(wf, F_LOS, t) or fault_active(wf, F_STALE, t) or fault_active(wf, F_DIVERGENCE, t):
+    if fault_active(wf, F_LOS, t) or fault_active(wf, F_STALE, t) or fault_active(wf, F_DIVERGENCE, t) or \
+            fault_active(wf, F_SECOND, t):
         return 2
     for k in range(1, N_FAULTS):
         if fault_active(wf, k, t):
@@ -205,6 +208,20 @@ def _to_bus(wf, slot, ecu_time):
     return ecu_time + (off if off == off else 0.0)
 
 
+# ---------------------------------------------------------------- a second sender on one of the wheel's input ids
+@njit
+def second_sender(wf, wi, sincos, t):
+    """The decoder's second-sender detector fired on this wheel's SINCOS (``sincos``) or ENC id at ``t``."""
+    wf[WF_SC_SECOND if sincos else WF_EN_SECOND] = t
+    raise_fault(wf, wi, F_SECOND, t)
+
+
+@njit
+def _second_active(wf, slot, t) -> bool:
+    last = wf[slot]
+    return last == last and t - last <= HOLD_S
+
+
 # ---------------------------------------------------------------- inputs
 @njit
 def _diverged(wf, wi, base, t) -> bool:
@@ -226,6 +243,19 @@ def _fused_on_sincos(wf, wi):
 def on_sincos(wf, wi, scf, sci, calf, cali, est, t, index, s0, c0, s1, c1, status, gap, resync):
     """One SINCOS frame (two samples) of this wheel, arrived at bus time ``t``."""
     wi[WI_CNT + C_SINCOS_FRAMES] += 1
+    if _second_active(wf, WF_SC_SECOND, t):
+        # two senders on this id: nothing of it is believed (never an estimate from two sources) until HOLD_S
+        # after their last contradiction; the stream is not stale, it is faulted
+        sincos_reset(wi[WI_SC_KIND], scf, sci)
+        wi[WI_SC_VALID] = 0
+        wi[WI_SC_OK] = 0
+        wi[WI_DIAG_N] = 0
+        wi[WI_DIAG_POS] = 0
+        wf[WF_SC_ARRIVAL] = t
+        if wi[WI_MODE] == MODE_FUSED:
+            _fused_on_sincos(wf, wi)
+        _check_agreement(wf, wi, t)
+        return
     if resync:
         wf[WF_SC_OFF] = np.nan     # a restarted ECU has a new time base
     if gap != 0 or resync:
@@ -294,6 +324,15 @@ def on_encoder(wf, wi, enf, eni, calf, cali, est, t, edge_count, last_edge_time,
     """One ENC frame of this wheel (unwrapped count, ECU times in s), arrived at bus time ``t``."""
     wi[WI_CNT + C_ENCODER_FRAMES] += 1
     kind = wi[WI_EN_KIND]
+    if _second_active(wf, WF_EN_SECOND, t):
+        # two senders on this id (see on_sincos): the tone wheel's history is void until it ends
+        encoder_reset(kind, enf, eni)
+        wi[WI_EN_VALID] = 0
+        wi[WI_PREV_VALID] = 0
+        wf[WF_EN_OMEGA] = np.nan
+        wf[WF_EN_ARRIVAL] = t
+        _check_agreement(wf, wi, t)
+        return
     if resync:
         # a restarted ECU: new time base, and its edge count says nothing about the old one
         wf[WF_EN_OFF] = np.nan
@@ -415,7 +454,9 @@ def output(wf, wi, now, out):
             (has_en and not en_fresh and (en_arr == en_arr or now - started > STARTUP_ALLOWANCE)):
         raise_fault(wf, wi, F_STALE, now)
     active = any_fault(wf, now)
-    sincos_bad = active and (fault_active(wf, F_LOS, now) or fault_active(wf, F_DIVERGENCE, now))
+    sincos_bad = active and (fault_active(wf, F_LOS, now) or fault_active(wf, F_DIVERGENCE, now)
+                             or _second_active(wf, WF_SC_SECOND, now))
+    encoder_bad = _second_active(wf, WF_EN_SECOND, now)
     mode = wi[WI_MODE]
     for rank in range(3):
         if mode == MODE_SINCOS:
@@ -429,15 +470,15 @@ def output(wf, wi, now, out):
         base, fresh, clock, src = _candidate(wf, wi, name, sc_fresh, en_fresh)
         if base < 0 or not fresh or not math.isfinite(wf[base + EST_SPEED]):
             continue
-        if sincos_bad and src == SRC_SINCOS:
-            continue  # the Sin-Cos signal is not believable: fall back to the other sensor
+        if (sincos_bad and src == SRC_SINCOS) or (encoder_bad and src == SRC_ENCODER):
+            continue  # that sensor's signal is not believable: fall back to the other sensor
         held = wf[base + EST_STALE] != 0.0
         q = QUALITY_VALID if rank == 0 and not active and not held else QUALITY_DEGRADED
         out[O_SPEED], out[O_ACCEL], out[O_QUALITY] = wf[base + EST_SPEED], wf[base + EST_ACCEL], q
         out[O_SOURCE], out[O_T], out[O_HELD] = src, _to_bus(wf, clock, wf[base + EST_T]), 1.0 if held else 0.0
         return
     warming = (has_sc and sc_fresh and wi[WI_SC_VALID] == 0) or (has_en and en_fresh and wi[WI_EN_VALID] == 0)
-    if sincos_bad or fault_active(wf, F_STALE, now):
+    if sincos_bad or encoder_bad or fault_active(wf, F_STALE, now):
         q = QUALITY_INVALID
     elif warming or now - started <= STARTUP_ALLOWANCE:
         q = QUALITY_INITIALISING   # first samples, or re-filling the window after a restart
