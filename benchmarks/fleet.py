@@ -17,7 +17,10 @@ overhead          ``SUBMIT_N`` empty tasks through ``Client.submit`` / ``as_comp
                   wall clock per task (what the scheduler and the round trip add to every log).
 memory            resident set (psutil) of each worker after the logs, and its peak (the worker's own
                   memory monitor sample maximum is not kept by Dask, so: the RSS after the run, and the
-                  process's ``ru_maxrss``).
+                  process's ``ru_maxrss``, and ``peak_rss_mb``: VmHWM since it was reset just before the logs -
+                  ``ru_maxrss`` of a forked worker carries its parent's peak); for ``bare`` the same of this
+                  process, and its CPU seconds per log.
+                  A worker's memory on a 10-minute log: ``--logs 2 --duration 600``.
 """
 from __future__ import annotations
 
@@ -39,12 +42,31 @@ def _noop(i):
     return i
 
 
+def _reset_peak():
+    """Start this process's peak RSS (VmHWM) afresh (Linux: ``/proc/self/clear_refs``): a worker forked from a
+    parent that had just simulated the fleet would otherwise report the parent's peak."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def _memory():
     import resource
 
     import psutil
-    return {"rss_mb": psutil.Process().memory_info().rss / 2**20,
-            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    out = {"rss_mb": psutil.Process().memory_info().rss / 2**20,
+           "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):       # the peak since _reset_peak
+                    out["peak_rss_mb"] = int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return out
 
 
 def _frames(logs) -> int:
@@ -55,16 +77,20 @@ def _frames(logs) -> int:
 def _bare(logs, frames) -> dict:
     from gateway.fleet.tasks import analyze_task, gateway_version
     analyze_task(logs[0], set(), gateway_version())          # imports and numba's cache, as the workers
-    t0 = time.perf_counter()
+    _reset_peak()
+    t0, c0 = time.perf_counter(), time.process_time()
     notes = set()
+    per_log = []
     for p in logs:
+        c1 = time.process_time()
         r = analyze_task(p, set(), gateway_version())
+        per_log.append(time.process_time() - c1)
         assert r["status"] == "ok", r.get("error")
         if r.get("counters_error"):
             notes.add(r["counters_error"].splitlines()[0])
-    el = time.perf_counter() - t0
-    return {"seconds": el, "logs_per_s": len(logs) / el, "frames_per_s": frames / el, "frames": frames,
-            "counters_errors": sorted(notes)}
+    el, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"seconds": el, "cpu_s": cpu, "cpu_s_per_log": per_log, "logs_per_s": len(logs) / el,
+            "frames_per_s": frames / el, "frames": frames, "counters_errors": sorted(notes), "memory": _memory()}
 
 
 def _cluster_run(n, entries, warm, tmp, frames) -> dict:
@@ -80,6 +106,7 @@ def _cluster_run(n, entries, warm, tmp, frames) -> dict:
         # every worker analyses the warm-up log once (imports, numba cache) before the clock starts
         for w in client.scheduler_info()["workers"]:
             client.submit(analyze_task, warm, set(), gateway_version(), workers=[w], pure=False).result()
+        client.run(_reset_peak)
         t1 = time.perf_counter()
         summary, _ = fleet_analyze(entries, Path(tmp) / f"out{n}", scheduler=cluster.scheduler_address,
                                    plots=False, echo=lambda m: None)
@@ -130,11 +157,14 @@ def main(argv=None) -> int:
         res["load_average_end"] = os.getloadavg()
     Path(a.json).write_text(json.dumps(res, indent=1))
     w1, w2 = res["workers_1"], res["workers_2"]
-    print(f"{res['logs']} logs x {a.duration:g} s; bare {res['bare']['logs_per_s']:.3f} logs/s; "
+    print(f"{res['logs']} logs x {a.duration:g} s; bare {res['bare']['logs_per_s']:.3f} logs/s "
+          f"({res['bare']['cpu_s'] / res['logs']:.1f} CPU s per log, peak RSS "
+          f"{res['bare']['memory'].get('peak_rss_mb', res['bare']['memory']['max_rss_mb']):.0f} MB); "
           f"1 worker {w1['logs_per_s']:.3f} logs/s ({w1['frames_per_s']:.0f} frames/s); 2 workers "
           f"{w2['logs_per_s']:.3f} logs/s ({w2['frames_per_s']:.0f} frames/s), efficiency {res['efficiency_2']:.2f}; "
           f"scheduler {w2['overhead_ms_per_task']:.2f} ms/task; worker RSS "
-          f"{max(m['rss_mb'] for m in w2['memory']):.0f} MB (peak {max(m['max_rss_mb'] for m in w2['memory']):.0f})")
+          f"{max(m['rss_mb'] for m in w2['memory']):.0f} MB (peak during the logs "
+          f"{max(m.get('peak_rss_mb', m['max_rss_mb']) for m in w1['memory'] + w2['memory']):.0f} MB)")
     return 0
 
 

@@ -20,7 +20,13 @@ baseline          the same engine fed as the daemon feeds it, one 10 ms drain (2
 linearity         fast replay at each length: seconds per million frames; a least-squares
                   fit time = fixed + per_frame * frames.
 analyze           ``can-gateway analyze LOG --report DIR`` as a subprocess (default options, plots
-                  included), wall clock; a failure is recorded as such (exit code, last lines).
+                  included), wall clock and CPU (user + sys of the subprocess, ``os.wait4``); a failure is
+                  recorded as such (exit code, last lines).
+analyze_vs_baseline  ``--analyze-baseline DIR``: the same command run with the code of DIR (a checkout of
+                  an earlier commit, e.g. ``git worktree add /tmp/base HEAD``, first on PYTHONPATH) and with
+                  this tree's, alternately in the same run, with plots and with ``--no-plots`` (what ``fleet
+                  analyze`` runs); CPU seconds of each and the ratio, and whether the two reports found the same
+                  (effects per section). ``--analyze-only`` skips the replay measurements.
 """
 from __future__ import annotations
 
@@ -68,22 +74,103 @@ def fps(r):
     return r["frames"] / r["wall_s"]
 
 
-def run_analyze(log: Path, timeout: float, log_fn=print) -> dict:
-    cli = Path(sys.executable).parent / "can-gateway"
+def run_analyze(log: Path, timeout: float, log_fn=print, code: Path | None = None, plots: bool = True,
+                keep: Path | None = None) -> dict:
+    """``can-gateway analyze LOG`` in a subprocess with the code of ``code`` (a checkout; default this tree) first
+    on PYTHONPATH: wall clock, CPU (user + sys of the subprocess and its children, from ``os.wait4``), peak RSS.
+    ``keep``: copy report.json there."""
+    code = Path(code or HERE.parent).resolve()
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code)] + [x for x in
+                                                                      os.environ.get("PYTHONPATH", "").split(os.pathsep) if x])}
     with tempfile.TemporaryDirectory() as tmp:
         report = Path(tmp) / "report"
+        out, err = Path(tmp) / "out.txt", Path(tmp) / "err.txt"
+        cmd = [sys.executable, "-c", "from gateway.cli import main; main()", "analyze", str(log), "--report",
+               str(report), "-q"] + ([] if plots else ["--no-plots"])
         t0 = time.perf_counter()
-        try:
-            p = subprocess.run([str(cli), "analyze", str(log), "--report", str(report), "-q"], capture_output=True,
-                               text=True, timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return {"ok": False, "error": f"timed out after {timeout:.0f} s", "analyze_s": None}
+        with open(out, "w") as fo, open(err, "w") as fe:
+            p = subprocess.Popen(cmd, stdout=fo, stderr=fe, env=env, cwd=str(code))
+            deadline = time.monotonic() + timeout
+            while True:
+                pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+                if pid:
+                    break
+                if time.monotonic() > deadline:
+                    p.kill()
+                    os.wait4(p.pid, 0)
+                    return {"ok": False, "error": f"timed out after {timeout:.0f} s", "analyze_s": None}
+                time.sleep(0.05)
         wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        cpu = ru.ru_utime + ru.ru_stime
+        base = {"code": str(code), "plots": plots, "wall_s": wall, "cpu_s": cpu, "user_s": ru.ru_utime,
+                "sys_s": ru.ru_stime, "max_rss_mb": ru.ru_maxrss / 1024, "command": " ".join(cmd[3:])}
         if p.returncode:
-            return {"ok": False, "exit_code": p.returncode, "analyze_s": None, "wall_s": wall,
-                    "error": (p.stderr or p.stdout).strip().splitlines()[-5:]}
-        return {"ok": True, "analyze_s": wall, "files": sorted(x.name for x in report.iterdir()),
-                "summary": p.stdout.strip().splitlines()[-1:]}
+            text = (err.read_text() or out.read_text()).strip().splitlines()
+            return {**base, "ok": False, "exit_code": p.returncode, "analyze_s": None, "error": text[-5:]}
+        if keep is not None and (report / "report.json").exists():
+            keep.parent.mkdir(parents=True, exist_ok=True)
+            keep.write_bytes((report / "report.json").read_bytes())
+        return {**base, "ok": True, "analyze_s": wall, "files": sorted(x.name for x in report.iterdir()),
+                "summary": out.read_text().strip().splitlines()[-1:],
+                "effects": _effects_found(report / "report.json")}
+
+
+def _effects_found(path: Path) -> dict | None:
+    """Per section of report.json: the effects selected and the kinds of what remains (the 'same findings' check)."""
+    if not path.exists():
+        return None
+    rep = json.loads(path.read_text())
+    out = {}
+    for w, secs in (rep.get("wheels") or {}).items():
+        for kind, e in secs.items():
+            out[f"{w} {kind}"] = {"effects": sorted(x["name"] for x in e.get("effects", [])),
+                                  "findings": sorted({f.get("kind", "") + ":" + str(f.get("channel", ""))
+                                                      for f in e.get("findings", [])}),
+                                  "verdict": " ".join(str(e.get("unexplained", "")).split()[:3])}
+    for w, bs in (rep.get("between_sensors") or {}).items():
+        out[f"{w} between_sensors"] = {"effects": sorted(x["name"] for x in bs.get("effects", []) or [])}
+    for kind, v in (rep.get("vehicle") or {}).items():
+        out[f"vehicle {kind}"] = {"effects": sorted(x["name"] for x in v.get("effects", []))}
+    return out
+
+
+def analyze_vs_baseline(log: Path, baseline: Path, repeat: int = 1, say=print, timeout: float = 3600,
+                        new: Path | None = None, keep: Path | None = None) -> dict:
+    """``analyze`` of ``log`` with the baseline checkout's code and with this tree's, alternately, with and without
+    plots: CPU seconds and the ratio per variant; the same findings in both (``_effects_found``)."""
+    # the baseline checkout compiles its engine once into numba's cache (not timed)
+    say(f"compiling the baseline's engine into numba's cache ({baseline}) ...")
+    env = {**os.environ, "PYTHONPATH": str(Path(baseline).resolve())}
+    subprocess.run([sys.executable, "-c", "from gateway.cli import main; main()", "compile"], env=env,
+                   cwd=str(baseline), capture_output=True, text=True, timeout=timeout)
+    res = {"baseline_code": str(Path(baseline).resolve()), "new_code": str(Path(new or HERE.parent).resolve()),
+           "log": str(log), "repeat": repeat, "variants": {}}
+    for plots in (True, False):
+        label = "plots" if plots else "no_plots"
+        runs = {"baseline": [], "new": []}
+        for i in range(repeat):
+            for side, code in (("baseline", baseline), ("new", new)):
+                say(f"analyze ({label}) with the {side} code, run {i + 1}/{repeat} ...")
+                r = run_analyze(log, timeout, code=code, plots=plots,
+                                keep=None if keep is None else Path(keep) / f"{side}_{label}_{i + 1}.json")
+                say(f"  {'%.1f s CPU, %.1f s wall, %.0f MB' % (r['cpu_s'], r['wall_s'], r['max_rss_mb']) if r.get('ok') else 'FAILED: ' + str(r.get('error'))}")
+                runs[side].append(r)
+        ok = all(r.get("ok") for rs in runs.values() for r in rs)
+        entry = {"runs": runs, "ok": ok}
+        if ok:
+            b = min(r["cpu_s"] for r in runs["baseline"])
+            n = min(r["cpu_s"] for r in runs["new"])
+            entry.update(baseline_cpu_s=b, new_cpu_s=n, ratio=b / n,
+                         same_effects=runs["baseline"][0]["effects"] == runs["new"][0]["effects"])
+            if not entry["same_effects"]:
+                be, ne = runs["baseline"][0]["effects"], runs["new"][0]["effects"]
+                entry["differences"] = {k: {"baseline": be.get(k), "new": ne.get(k)}
+                                        for k in sorted(set(be) | set(ne)) if be.get(k) != ne.get(k)}
+            say(f"  {label}: baseline {b:.1f} s CPU, new {n:.1f} s CPU: {b / n:.1f}x; same effects and findings: "
+                f"{entry['same_effects']}")
+        res["variants"][label] = entry
+    return res
 
 
 def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
@@ -147,7 +234,7 @@ def run(quick=False, analyze=True, baseline=True, log=print) -> dict:
         log(f"can-gateway analyze of the {main_minutes:g}-minute log ...")
         res["analyze"] = run_analyze(main_log, timeout=1800)
         a = res["analyze"]
-        log(f"  {'%.1f s' % a['analyze_s'] if a.get('ok') else 'FAILED: ' + str(a.get('error'))}")
+        log(f"  {'%.1f s wall, %.1f s CPU' % (a['analyze_s'], a['cpu_s']) if a.get('ok') else 'FAILED: ' + str(a.get('error'))}")
     m["loadavg_end"] = os.getloadavg()
     out = {
         "replay_frames_per_s": res["replay"]["frames_per_s"],
@@ -185,8 +272,30 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-analyze", action="store_true")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--analyze-baseline", type=Path, metavar="DIR",
+                    help="a checkout of the code to compare analyze with (e.g. git worktree add /tmp/base HEAD)")
+    ap.add_argument("--analyze-new", type=Path, metavar="DIR",
+                    help="with --analyze-baseline: the checkout of the new side (default: this tree)")
+    ap.add_argument("--analyze-only", action="store_true", help="with --analyze-baseline: only the analyze runs")
+    ap.add_argument("--analyze-repeat", type=int, default=1, help="runs per side and variant (the least CPU counts)")
+    ap.add_argument("--analyze-keep", type=Path, metavar="DIR", help="keep each run's report.json there")
     a = ap.parse_args(argv)
-    out = run(quick=a.quick, analyze=not a.no_analyze, baseline=not a.no_baseline)
+    if a.analyze_only:
+        if not a.analyze_baseline:
+            ap.error("--analyze-only needs --analyze-baseline")
+        main_log = benchlogs.cached_log(1.0 if a.quick else 10.0)
+        m = machine()
+        m["loadavg_start"] = os.getloadavg()
+        out = {"analyze_vs_baseline": analyze_vs_baseline(main_log, a.analyze_baseline, a.analyze_repeat,
+                                                      new=a.analyze_new, keep=a.analyze_keep),
+               "machine": m}
+        m["loadavg_end"] = os.getloadavg()
+    else:
+        out = run(quick=a.quick, analyze=not a.no_analyze, baseline=not a.no_baseline)
+        if a.analyze_baseline:
+            out["analyze_vs_baseline"] = analyze_vs_baseline(benchlogs.cached_log(1.0 if a.quick else 10.0),
+                                                             a.analyze_baseline, a.analyze_repeat, new=a.analyze_new,
+                                                             keep=a.analyze_keep)
     a.json.parent.mkdir(parents=True, exist_ok=True)
     a.json.write_text(json.dumps(out, indent=2, default=float))
     print(f"-> {a.json}")

@@ -16,7 +16,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_lsq_spline
+from scipy import sparse
+from scipy.interpolate import BSpline, make_lsq_spline
+from scipy.linalg import cho_solve_banded, cholesky_banded
 
 
 @dataclass
@@ -64,17 +66,18 @@ def angle_knots(t: np.ndarray, angle: np.ndarray, period: float, min_dt: float, 
     cand = []
     if n_per >= 1:
         targets = period * np.arange(1, n_per + 1)
-        cand = list(np.interp(targets, travel, t))
+        cand = np.interp(targets, travel, t).tolist()    # Python floats: the loop runs 10x faster on them
     knots = []
-    last = t[0]
-    for k in cand + [t[-1]]:
+    t_first, t_last = float(t[0]), float(t[-1])
+    last = t_first
+    for k in cand + [t_last]:
         while k - last > max_dt:          # fill long stretches (slow wheel)
             last = last + max_dt
             knots.append(last)
-        if k - last >= min_dt and t[-1] - k >= min_dt:
+        if k - last >= min_dt and t_last - k >= min_dt:
             knots.append(k)
             last = k
-    knots = np.array([k for k in knots if t[0] < k < t[-1]])
+    knots = np.array([k for k in knots if t_first < k < t_last])
     if len(knots) == 0:
         return knots
     # every knot interval must hold enough data points for the LSQ spline (Schoenberg-Whitney)
@@ -88,10 +91,96 @@ def angle_knots(t: np.ndarray, angle: np.ndarray, period: float, min_dt: float, 
 
 def fit_spline(t: np.ndarray, y: np.ndarray, interior: np.ndarray, w: np.ndarray | None = None, k: int = 3):
     tt = np.concatenate(([t[0]] * (k + 1), interior, [t[-1]] * (k + 1)))
+    if w is None and k == 3 and np.ndim(y) == 1:
+        try:    # the same banded normal equations, assembled with numpy (a third of make_lsq_spline's time)
+            return _cubic_lsq(np.asarray(t, float), np.asarray(y, float), tt)
+        except np.linalg.LinAlgError:
+            pass
     try:   # banded normal equations: an order of magnitude faster than QR on long records
         return make_lsq_spline(t, y, tt, k=k, w=w, method="norm-eq")
     except (TypeError, np.linalg.LinAlgError, ValueError):
         return make_lsq_spline(t, y, tt, k=k, w=w)
+
+
+def _cubic_basis(t, tt):
+    """Per sample: the index of the first of its four non-zero cubic B-splines on the knot vector ``tt`` and
+    their values (de Boor's triangular scheme, vectorised over the samples)."""
+    k = 3
+    m = len(tt) - k - 1
+    i = np.clip(np.searchsorted(tt, t, side="right") - 1, k, m - 1)
+    N = [np.ones(len(t))]
+    left = [None] + [t - tt[i + 1 - j] for j in range(1, k + 1)]
+    right = [None] + [tt[i + j] - t for j in range(1, k + 1)]
+    for d in range(1, k + 1):
+        saved = np.zeros(len(t))
+        new = []
+        for r in range(d):
+            den = right[r + 1] + left[d - r]
+            temp = N[r] / np.where(den != 0, den, 1.0)
+            new.append(saved + right[r + 1] * temp)
+            saved = left[d - r] * temp
+        new.append(saved)
+        N = new
+    return i - k, N
+
+
+def _cubic_lsq(t, y, tt):
+    """``make_lsq_spline(t, y, tt, k=3, method="norm-eq")``: the banded normal equations of the design matrix
+    (four B-splines per sample) by bincount, their Cholesky factor, the coefficients. LinAlgError where they
+    are singular (the caller falls back to scipy's QR)."""
+    k = 3
+    m = len(tt) - k - 1
+    i0, N = _cubic_basis(t, tt)
+    ab = np.zeros((k + 1, m))
+    rhs = np.zeros(m)
+    for a in range(k + 1):
+        rhs += np.bincount(i0 + a, N[a] * y, minlength=m)
+        for b in range(a, k + 1):
+            ab[k - (b - a)] += np.bincount(i0 + b, N[a] * N[b], minlength=m)
+    c = cho_solve_banded((cholesky_banded(ab), False), rhs)
+    return BSpline.construct_fast(tt, c, k)
+
+
+class SplineLS:
+    """The least-squares cubic spline on ``interior`` knots at the sample times ``t``, as a projection: the
+    design matrix (4 B-splines per sample, sparse) and the banded Cholesky factor of its normal equations -
+    what ``fit_spline`` (norm-eq) solves, for any number of right-hand sides without evaluating a spline per
+    column. Raises ``np.linalg.LinAlgError`` where the normal equations are singular (the caller falls back
+    to ``fit_spline``)."""
+
+    def __init__(self, t, interior, k: int = 3):
+        t = np.asarray(t, float)
+        tt = np.concatenate(([t[0]] * (k + 1), interior, [t[-1]] * (k + 1)))
+        if k != 3:
+            raise ValueError("cubic splines only")
+        i0, N = _cubic_basis(t, tt)
+        n, m = len(t), len(tt) - k - 1
+        S = sparse.csr_array((np.column_stack(N).ravel(), (i0[:, None] + np.arange(k + 1)).ravel(),
+                              np.arange(0, (k + 1) * n + 1, k + 1)), shape=(n, m))
+        self.S, self.ST = S, S.T.tocsr()
+        G = self.ST @ S
+        m = G.shape[0]
+        ab = np.zeros((k + 1, m))
+        for d in range(k + 1):
+            ab[k - d, d:] = G.diagonal(d)
+        self.factor = cholesky_banded(ab)      # LinAlgError when not positive definite
+
+    def solve(self, rhs):
+        """(S'S)^-1 rhs."""
+        return cho_solve_banded((self.factor, False), rhs)
+
+    def residual(self, Y):
+        """Y minus its least-squares spline, column by column."""
+        return Y - self.S @ self.solve(self.ST @ Y)
+
+
+def spline_residual(t, Y, interior):
+    """Y (columns) minus its least-squares cubic spline on ``interior`` knots at ``t`` (``SplineLS``; the
+    QR path of ``fit_spline`` where the banded normal equations are singular)."""
+    try:
+        return SplineLS(t, interior).residual(Y)
+    except np.linalg.LinAlgError:
+        return Y - fit_spline(t, Y, interior)(t)
 
 
 MOTION_MAX_DT = 0.25     # s: the longest knot interval of a reference (slow wheels, stops)
@@ -142,15 +231,81 @@ LOCKED_MIN_REVS = 4.0    # periods of angle a piece must travel for a drifting e
 
 
 def _joint_rss(ts, y, knots, B):
-    """Residual power and parameter count of the joint LS of a spline on ``knots`` and the columns B."""
+    """Residual power and parameter count of the joint LS of a spline on ``knots`` and the columns B: the
+    spline's residual of y and of B, then the LS of one on the other. A sparse B (a tooth table: two
+    non-zeros per row of 94 columns) is projected through its normal equations instead (``SplineLS``),
+    ``R_B'R_B = B'B - (S'B)' (S'S)^-1 (S'B)``, without a dense residual per column: teeth are never smooth,
+    so nothing cancels there (a smooth column, an order of the angle at a crawl, keeps the dense path)."""
+    p = len(knots) + 4
+    if B is not None and B.shape[1] and np.count_nonzero(B) < 0.1 * B.size:
+        try:
+            proj = SplineLS(ts, knots)
+        except np.linalg.LinAlgError:      # singular banded normal equations: the dense path below
+            proj = None
+        if proj is not None:
+            r = proj.residual(y)
+            Bs = sparse.csr_array(B)
+            SB = (proj.ST @ Bs).toarray()
+            X = proj.solve(SB)
+            M = (Bs.T @ Bs).toarray() - SB.T @ X
+            g = Bs.T @ r - X.T @ (proj.ST @ r)
+            coef = _solve_normal(M, g)
+            return float(r @ r - 2 * g @ coef + coef @ M @ coef), p + B.shape[1]
     Y = y[:, None] if B is None else np.column_stack([y, B])
     R = Y - fit_spline(ts, Y, knots)(ts)
     r = R[:, 0]
-    p = len(knots) + 4
     if B is not None and B.shape[1]:
         r = r - R[:, 1:] @ lstsq(R[:, 1:], r)
         p += B.shape[1]
     return float(r @ r), p
+
+
+FOLLOW_MAX_SAMPLES = 20_000   # samples of a piece the F-test is decided on: every k-th beyond (as MAX_LS)
+
+
+def _follow_test(t, angle, period, min_dt, locked) -> bool:
+    """The F-test of ``reference_knots`` on one piece (``t`` from 0): do knots FOLLOW_DT apart explain
+    significantly more than one-period knots, both fitted jointly with every angle-locked error
+    (``locked``)? Decided on at most FOLLOW_MAX_SAMPLES samples (every k-th of a longer piece: the noise of a
+    sample is unchanged, the test keeps its level; knots FOLLOW_DT apart still hold >= 3 samples each at the
+    strides this leaves, 1 kHz / 75 s pieces -> every 4th)."""
+    k = -(-len(t) // FOLLOW_MAX_SAMPLES)
+    if k > 1:
+        t, angle = t[::k], angle[::k]
+    slow = angle_knots(t, angle, period, min_dt, MOTION_MAX_DT)
+    n = len(t)
+    coarse = np.diff(np.concatenate(([0.0], slow, [t[-1]]))).max() > 2 * FOLLOW_DT
+    fast = angle_knots(t, angle, period, min_dt, FOLLOW_DT, FOLLOW_MIN_POINTS) if coarse else slow
+    if not (len(fast) > len(slow) + 2 and n > len(fast) + 30):
+        return False
+    from scipy.stats import f as f_dist
+    B = None
+    if locked is not None:
+        revolutions = float(np.abs(np.diff(angle)).sum()) / (2 * np.pi)
+        B = locked(t, angle)
+        if revolutions < LOCKED_MIN_REVS or n < len(fast) + 4 + B.shape[1] + 30:
+            # a short piece (a wheel braking to a stop, a slow wheel's block): over a few revolutions
+            # a drifting error or a whole tooth table is one more smooth function of time, as free as
+            # the motion; a constant error of the low orders is what finer knots could still take
+            B = LOW_ORDERS(t, angle)
+    rss_s, p_s = _joint_rss(t, angle, slow, B)
+    rss_f, p_f = _joint_rss(t, angle, fast, B)
+    if rss_f > 0 and p_f > p_s and n > p_f:
+        F = (rss_s - rss_f) / (p_f - p_s) / (rss_f / (n - p_f))
+        # no minimum share of the power: on a noisy Sin-Cos a misfit of 0.4 mrad is 4 % of it, and it
+        # was reported as a 2.44 Hz line
+        return bool(f_dist.sf(F, p_f - p_s, n - p_f) < FOLLOW_P)
+    return False
+
+
+def _decision(cache, span):
+    """The F-test's verdict for a piece already decided: the same samples, every k-th of them (the selection's
+    stride) or its central part (``sensor.metric_pieces``) - a span within a decided one, to a few samples."""
+    t0, t1, rest = span[0], span[1], span[2:]
+    for (d0, d1, *drest), (verdict, slack) in (cache or {}).get("decided", {}).items():
+        if tuple(drest) == rest and d0 - slack <= t0 and t1 <= d1 + slack:
+            return verdict
+    return None
 
 
 def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=True):
@@ -158,11 +313,13 @@ def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=Tr
     (at most MOTION_MAX_DT), so that errors locked to the angle stay in the residual; or, where the wheel
     demonstrably moves faster than those follow, at most FOLLOW_DT apart. "Demonstrably" is judged with
     every angle-locked error the sensor could have fitted alongside (``locked(angle)`` -> columns), so that
-    such an error is never taken for motion: an F-test of the finer against the coarser knots. Where the
-    finer knots are chosen, errors at the low orders are left to the faster parts of the log (the joint
-    fits see there is nothing to tell them from motion here). With ``cache`` (a dict of the sensor's
-    analysis) the choice is kept per piece, so that every model compared on a piece is measured against a
-    reference on the same knots. ``follow=False``: the one-period knots only."""
+    such an error is never taken for motion: an F-test of the finer against the coarser knots
+    (``_follow_test``). Where the finer knots are chosen, errors at the low orders are left to the faster
+    parts of the log (the joint fits see there is nothing to tell them from motion here). With ``cache`` (a
+    dict of the sensor's analysis) the choice is kept per piece, so that every model compared on a piece is
+    measured against a reference on the same knots, and the test is made once per piece whatever the
+    sampling it is asked at (every k-th sample in the selection, all of them for the metrics) or the part of
+    it (the metrics' central part of a long held-out piece). ``follow=False``: the one-period knots only."""
     t = np.asarray(t, float)
     if not follow:
         return angle_knots(t - t[0], angle, period, min_dt, MOTION_MAX_DT)
@@ -178,24 +335,15 @@ def reference_knots(t, angle, period, min_dt, locked=None, cache=None, follow=Tr
     coarse = np.diff(np.concatenate(([0.0], slow, [t[-1]]))).max() > 2 * FOLLOW_DT
     fast = angle_knots(t, angle, period, min_dt, FOLLOW_DT, FOLLOW_MIN_POINTS) if coarse else slow
     if len(fast) > len(slow) + 2 and n > len(fast) + 30:
-        from scipy.stats import f as f_dist
-        B = None
-        if locked is not None:
-            revolutions = float(np.abs(np.diff(angle)).sum()) / (2 * np.pi)
-            B = locked(t, angle)
-            if revolutions < LOCKED_MIN_REVS or n < len(fast) + 4 + B.shape[1] + 30:
-                # a short piece (a wheel braking to a stop, a slow wheel's block): over a few revolutions
-                # a drifting error or a whole tooth table is one more smooth function of time, as free as
-                # the motion; a constant error of the low orders is what finer knots could still take
-                B = LOW_ORDERS(t, angle)
-        rss_s, p_s = _joint_rss(t, angle, slow, B)
-        rss_f, p_f = _joint_rss(t, angle, fast, B)
-        if rss_f > 0 and p_f > p_s and n > p_f:
-            F = (rss_s - rss_f) / (p_f - p_s) / (rss_f / (n - p_f))
-            # no minimum share of the power: on a noisy Sin-Cos a misfit of 0.4 mrad is 4 % of it, and it
-            # was reported as a 2.44 Hz line
-            if f_dist.sf(F, p_f - p_s, n - p_f) < FOLLOW_P:
-                chosen = fast
+        span = key[1:3] + key[3:]
+        verdict = _decision(cache, span)
+        if verdict is None:
+            verdict = _follow_test(t, angle, period, min_dt, locked)
+            if cache is not None:   # a strided sampling of the piece ends up to k samples earlier
+                cache.setdefault("decided", {})[span] = (verdict, 2.0 * float(t[-1]) / max(n - 1, 1) *
+                                                         max(1, -(-n // FOLLOW_MAX_SAMPLES)))
+        if verdict:
+            chosen = fast
     if cache is not None:
         cache[key] = chosen
         if chosen is not slow:     # what the report says the data cannot separate (``followed_motion``)
@@ -262,8 +410,11 @@ def ls_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray | None = None
     s2 = float(r @ r) / dof
     cov = inv * s2
     if groups is not None and n > 4 * p:
-        G = np.zeros((int(groups.max()) + 1, p))
-        np.add.at(G, groups, J * r[:, None])
+        groups = np.asarray(groups, np.int64)
+        ng = int(groups.max()) + 1
+        Jr = J * r[:, None]          # per group and parameter the score sum (np.add.at is 20x slower)
+        G = np.column_stack([np.bincount(groups, Jr[:, j], minlength=ng) for j in range(p)]) if p else \
+            np.zeros((ng, 0))
         G = G[np.any(G != 0, axis=1)]
         if len(G) > p + 2:
             meat = G.T @ G * len(G) / (len(G) - 1)
@@ -321,6 +472,24 @@ def lstsq(B: np.ndarray, y: np.ndarray) -> np.ndarray:
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
         x = np.linalg.pinv(A) @ (Bs.T @ y)
+    return x / sc
+
+
+def _solve_normal(A, b):
+    """``lstsq`` from its normal equations A = B'B, b = B'y: scaled to a unit diagonal, solved, and by the
+    pseudo-inverse when singular or worse conditioned than 1e10."""
+    if len(b) == 0:
+        return np.zeros(0)
+    sc = np.sqrt(np.maximum(np.diag(A), 0.0))
+    sc[sc == 0] = 1.0
+    As = A / np.outer(sc, sc)
+    bs = b / sc
+    try:
+        x = np.linalg.solve(As, bs)
+        if np.linalg.cond(As) > 1e10:
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        x = np.linalg.pinv(As) @ bs
     return x / sc
 
 

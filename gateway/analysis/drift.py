@@ -57,22 +57,54 @@ OFFSET_DRIFT = register(OffsetDrift())
 
 
 def _chunks(an, corr, part):
-    """(ECU time, offset_sin, offset_cos, sigma) of every ~1 s chunk of ``part`` after ``corr``."""
+    """(ECU time, offset_sin, offset_cos, sigma) of every ~1 s chunk of ``part`` after ``corr``: per chunk the
+    LS circle ``s^2 + c^2 = 2 a s + 2 b c + d``, all chunks of a piece at once (the 2 x 2 normal equations
+    of the centred columns, equal to the 3-column LS; a chunk whose arc is too short for them, a crawling
+    wheel, is solved by ``np.linalg.lstsq`` as a whole)."""
     out = []
     for p in an.pieces(part):
-        s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+        s, c = an.corrected(p, corr)
         t = an.t_ecu[p.sel]
         # at least two chunks per piece: a short log's pieces (four blocks of 1-1.5 s) would give too few
         # chunks for a line, however clearly the offsets move
         n = max(MIN_CHUNKS_PER_PIECE, int(round((t[-1] - t[0]) / CHUNK_S)))
-        for idx in np.array_split(np.arange(len(t)), n):
-            if len(idx) < 200:
+        split = np.array_split(np.arange(len(t)), n)
+        starts = np.array([idx[0] if len(idx) else len(t) for idx in split])
+        lens = np.array([len(idx) for idx in split])
+        use = lens >= 200
+        if not use.any():
+            continue
+        y = s * s + c * c
+        nz = lens > 0
+        st, ln = starts[nz], lens[nz]
+        mean = lambda v: np.add.reduceat(v, st) / ln
+        ms, mc, my, mt = mean(s), mean(c), mean(y), mean(t)
+        ds, dc, dy = s - np.repeat(ms, ln), c - np.repeat(mc, ln), y - np.repeat(my, ln)
+        sss, ssc, scc = (np.add.reduceat(u, st) for u in (ds * ds, ds * dc, dc * dc))
+        ssy, scy = np.add.reduceat(ds * dy, st), np.add.reduceat(dc * dy, st)
+        det = sss * scc - ssc * ssc
+        a = (scc * ssy - ssc * scy) / (2 * np.where(det > 0, det, 1.0))
+        b = (sss * scy - ssc * ssy) / (2 * np.where(det > 0, det, 1.0))
+        res = dy - 2 * np.repeat(a, ln) * ds - 2 * np.repeat(b, ln) * dc
+        sse = np.add.reduceat(res * res, st)
+        # (X'X)^-1 of X = [2s, 2c, 1]: its upper 2 x 2 block is the inverse of the centred 4 [[sss, ssc], [ssc, scc]]
+        v_a, v_b = scc / (4 * np.where(det > 0, det, 1.0)), sss / (4 * np.where(det > 0, det, 1.0))
+        trace = sss + scc
+        good = (det > 1e-8 * trace * trace) & (trace > 0)
+        for j, k in enumerate(np.flatnonzero(nz)):
+            if not use[k]:
                 continue
+            if good[j]:
+                scale = float(sse[j]) / max(lens[k] - 3, 1)
+                out.append((float(mt[j]), float(a[j]), float(b[j]), math.sqrt(max(v_a[j] * scale, 1e-18)),
+                            math.sqrt(max(v_b[j] * scale, 1e-18))))
+                continue
+            idx = split[k]
             X = np.column_stack([2 * s[idx], 2 * c[idx], np.ones(len(idx))])
-            y = s[idx] ** 2 + c[idx] ** 2
-            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-            res = y - X @ coef
-            cov = np.linalg.pinv(X.T @ X) * float(res @ res) / max(len(idx) - 3, 1)
+            yy = y[idx]
+            coef, *_ = np.linalg.lstsq(X, yy, rcond=None)
+            r = yy - X @ coef
+            cov = np.linalg.pinv(X.T @ X) * float(r @ r) / max(len(idx) - 3, 1)
             out.append((float(np.mean(t[idx])), coef[0], coef[1], math.sqrt(max(cov[0, 0], 1e-18)),
                         math.sqrt(max(cov[1, 1], 1e-18))))
     return np.array(out) if out else np.zeros((0, 5))
@@ -92,7 +124,7 @@ def _line(t, y, sig, t_ref):
 
 
 def _drift_corrected(an, corr, p, line):
-    s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+    s, c = an.corrected(p, corr)
     t = an.t_ecu[p.sel]
     (a_s, b_s), (a_c, b_c), t_ref = line
     return s - (a_s + b_s * (t - t_ref)), c - (a_c + b_c * (t - t_ref)), t
@@ -102,7 +134,7 @@ def _radius(an, corr, part, line):
     out = []
     for p in an.pieces(part):
         if line is None:
-            s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+            s, c = an.corrected(p, corr)
         else:
             s, c, _ = _drift_corrected(an, corr, p, line)
         r = np.hypot(s, c)
@@ -118,7 +150,7 @@ def _speed_rms(an, corr, line, part="test"):
         s_ref, c_ref, t = _drift_corrected(an, corr, p, line[1])
         spl = an.reference(t, np.unwrap(np.arctan2(s_ref, c_ref)))
         if line[0] is None:
-            s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+            s, c = an.corrected(p, corr)
         else:
             s, c = s_ref, c_ref
         b = ESTIMATORS[an.estimator].batch(t, s, c, sample_rate=SINCOS_RATE, periods=an.periods)
@@ -179,25 +211,14 @@ def fit_drift(an, sel, log=None) -> dict | None:
 def remove_from_structure(an, sel, inp, item) -> dict:
     """The structure inputs (as ``SinCosAnalysis.structure_inputs``) of the samples corrected by the drift
     too, each held-out piece against its own zero-phase reference."""
-    from .sensor import TRIM
+    from .sincos import STRUCTURE_KEYS
     sc_eff = [e for e in sel.active if isinstance(e, SinCosEffect)]
     corr = an.correction(sc_eff, sel.fit_train if sc_eff else None)
     a_s, b_s, a_c, b_c, t_ref = item["line_train"]
     line = ((a_s, b_s), (a_c, b_c), t_ref)
-    rows = {k: [] for k in ("angle", "t", "t_ecu", "speed", "accel", "res_radius", "res_angle", "index")}
+    rows = []
     for p in an.pieces("test"):
         s, c, t = _drift_corrected(an, corr, p, line)
         phi = np.unwrap(np.arctan2(s, c))
-        spl = an.reference(t, phi)
-        keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
-        th = spl(t)
-        ar, r = phi - th, np.hypot(s, c)
-        rows["index"].append(p.sel[keep])
-        rows["t_ecu"].append(t[keep])
-        rows["angle"].append(th[keep])
-        rows["t"].append(an.t_bus[p.sel][keep])
-        rows["speed"].append(spl(t, 1)[keep] / an.periods)
-        rows["accel"].append(spl(t, 2)[keep] / an.periods)
-        rows["res_radius"].append((r - np.mean(r))[keep])
-        rows["res_angle"].append((ar - np.mean(ar))[keep])
-    return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in rows.items()}
+        rows.append(an.structure_rows(p, t, s, c, phi, an.reference(t, phi)))
+    return {k: np.concatenate([r[k] for r in rows]) if rows else np.zeros(0) for k in STRUCTURE_KEYS}

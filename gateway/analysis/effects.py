@@ -248,7 +248,10 @@ class ToothPitch(ToneWheelEffect):
         return analysis.ppr >= 4
 
     def basis(self, tooth, ppr):
-        a = 2 * np.pi * np.asarray(tooth) / ppr
+        tooth = np.asarray(tooth)
+        if tooth.dtype.kind in "iu" and len(tooth) > ppr and tooth.min() >= 0 and tooth.max() < ppr:
+            return self.basis(np.arange(ppr), ppr)[tooth]     # one row per tooth, gathered (same values)
+        a = 2 * np.pi * tooth / ppr
         cols = []
         for m in range(2, ppr // 2 + 1):
             cols.append(np.cos(m * a))

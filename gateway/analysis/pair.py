@@ -72,8 +72,11 @@ def _sse(te, ve, ts, vs, lag):
 def _best_lag(te, ve, ts, vs):
     """The shift of the Sin-Cos speed that best matches the tone wheel's: grid search over +-MAX_LAG (the
     exact shift, not a first-order ``lag x acceleration``: ABS changes the acceleration within a few ms)."""
-    grid = np.arange(-MAX_LAG, MAX_LAG + LAG_STEP / 2, LAG_STEP)
-    sse = np.array([_sse(te, ve, ts, vs, L)[0] for L in grid])
+    return _lags(te, ve, ts, vs, 1)[0]
+
+
+def _lag_of(grid, sse):
+    """The grid point of least SSE, refined by a parabola through it and its neighbours."""
     i = int(np.argmin(sse))
     if 0 < i < len(grid) - 1:
         a, b, c = sse[i - 1], sse[i], sse[i + 1]
@@ -81,6 +84,41 @@ def _best_lag(te, ve, ts, vs):
         if den > 0:
             return float(grid[i] + 0.5 * LAG_STEP * (a - c) / den)
     return float(grid[i])
+
+
+def _lags(te, ve, ts, vs, chunks):
+    """``_best_lag`` on all samples and on each leave-one-chunk-out subset (``chunks`` contiguous chunks of
+    ``te``, as ``np.array_split``) from one pass over the lag grid: per chunk and lag the count, mean and
+    centred sum of squares of the difference, combined exactly for every subset (the SSE of a subset about
+    its own mean, as ``_sse``). Returns (lag of all, [lag without chunk k for each k])."""
+    grid = np.arange(-MAX_LAG, MAX_LAG + LAG_STEP / 2, LAG_STEP)
+    n = len(te)
+    starts = np.array([c[0] for c in np.array_split(np.arange(n), chunks)])
+    cnt = np.diff(np.append(starts, n)).astype(float)
+    mean = np.empty((len(grid), chunks))
+    css = np.empty((len(grid), chunks))
+    step = max(1, 2_000_000 // max(n, 1))          # lags per vectorised block (bounded memory)
+    for j0 in range(0, len(grid), step):
+        g = grid[j0:j0 + step]
+        d = ve[None, :] - np.interp(te[None, :] + g[:, None], ts, vs)
+        m = np.add.reduceat(d, starts, axis=1) / cnt
+        mean[j0:j0 + step] = m
+        dc = d - np.repeat(m, cnt.astype(int), axis=1)
+        css[j0:j0 + step] = np.add.reduceat(dc * dc, starts, axis=1)
+
+    def subset_sse(keep):
+        c, mu, q = cnt[keep], mean[:, keep], css[:, keep]
+        m_all = (mu * c).sum(axis=1) / c.sum()
+        return q.sum(axis=1) + ((mu - m_all[:, None]) ** 2 * c).sum(axis=1)
+
+    every = np.ones(chunks, bool)
+    lag = _lag_of(grid, subset_sse(every))
+    loo = []
+    for k in range(chunks):
+        keep = every.copy()
+        keep[k] = False
+        loo.append(_lag_of(grid, subset_sse(keep)) if chunks > 1 else lag)
+    return lag, loo
 
 
 def relative_delay(train, test):
@@ -101,11 +139,11 @@ def relative_delay(train, test):
             return None
         parts.append((te, ve, ts, vs))
     (te, ve, ts, vs), (tt, vt, tst, vst) = parts
-    lag = _best_lag(te, ve, ts, vs)
     # sigma: jackknife over contiguous chunks (the residual is correlated in time, and a chunk where the
-    # wheel hardly accelerates says nothing about the lag - leaving one out keeps every estimate informed)
-    idx = np.array_split(np.arange(len(te)), CHUNKS)
-    loo = np.array([_best_lag(np.delete(te, k), np.delete(ve, k), ts, vs) for k in idx])
+    # wheel hardly accelerates says nothing about the lag - leaving one out keeps every estimate informed);
+    # every chunk's SSE curve over the lag grid is computed once and the subsets' curves combined from them
+    lag, loo = _lags(te, ve, ts, vs, CHUNKS)
+    loo = np.array(loo)
     sigma = float(math.sqrt((CHUNKS - 1) / CHUNKS * np.sum((loo - loo.mean()) ** 2) + LAG_FLOOR ** 2))
     # held-out: only the bias is re-estimated (a nuisance), the lag stays as fitted
     sse_b, before = _sse(tt, vt, tst, vst, 0.0)

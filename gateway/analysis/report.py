@@ -160,6 +160,19 @@ def _binned(x, y, nb=72, lo=0.0, hi=2 * np.pi):
         return c, s / cnt
 
 
+def _margins(fig, left=1.0, right=0.15, bottom=0.6, top=0.55, **space):
+    """Fixed margins in inches (room for tick labels, axis labels and the title) instead of matplotlib's
+    constrained layout, which measured every text of a figure twice and cost as much as drawing it."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, **space)
+
+
+def _save(fig, path):
+    """PNG at 90 dpi, zlib level 1 (the default level 6 cost 40-50 ms more per figure here, a fifth of the
+    figure's save, for files 15 % smaller)."""
+    fig.savefig(path, dpi=90, pil_kwargs={"compress_level": 1})
+
+
 def _plain(axx):
     """No offset on a linear axis (a '+6e1' corner label reads as a misprint); log axes keep theirs."""
     for which in ("x", "y"):
@@ -191,13 +204,15 @@ def plot_sensor(out: Path, w, kind, an, sel):
     files = []
     name = f"{w}_{kind}_residuals.png"
     if kind == "sincos":
-        fig, ax = plt.subplot_mosaic([["radius", "angle"], ["time", "speed"]], figsize=(11, 7), layout="constrained")
+        fig, ax = plt.subplot_mosaic([["radius", "angle"], ["time", "speed"]], figsize=(11, 7))
+        _margins(fig, wspace=0.25, hspace=0.32)
         panels = [("radius_res", "radius residual [V]", ax["radius"]),
                   ("angle_res", "angle residual [rad el.]", ax["angle"])]
         xlab = "electrical angle [rad]"
     else:
         # one residual only: it takes the whole top row instead of leaving an empty panel
-        fig, ax = plt.subplot_mosaic([["angle", "angle"], ["time", "speed"]], figsize=(11, 7), layout="constrained")
+        fig, ax = plt.subplot_mosaic([["angle", "angle"], ["time", "speed"]], figsize=(11, 7))
+        _margins(fig, wspace=0.25, hspace=0.32)
         panels = [("angle_res", "edge-angle residual [rad]", ax["angle"])]
         xlab = "tooth (edge count mod N)"
     for key, lab, axx in panels:
@@ -242,14 +257,15 @@ def plot_sensor(out: Path, w, kind, an, sel):
     for axx in fig.axes:
         _plain(axx)
     fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residuals on held-out time")
-    fig.savefig(out / name, dpi=90)
+    _save(fig, out / name)
     plt.close(fig)
     files.append(name)
 
     name = f"{w}_{kind}_spectrum.png"
     max_o = 8.0 if kind == "sincos" else float(min(an.ppr // 2, 24))
     orders = np.arange(0.25, max_o + 1e-9, 0.25)
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    _margins(fig, wspace=0.25)
     keys = ["radius_res", "angle_res"] if kind == "sincos" else ["angle_res"]
     for key, axx in zip(keys, ax):
         for ser, col, lbl in _series_to_draw(sel, b, a, "nominal", "calibrated"):
@@ -278,7 +294,7 @@ def plot_sensor(out: Path, w, kind, an, sel):
     for axx in fig.axes:
         _plain(axx)
     fig.suptitle(f"{w} {SENSOR_TITLE[kind]}: residual spectrum in the angle domain (held-out)")
-    fig.savefig(out / name, dpi=90)
+    _save(fig, out / name)
     plt.close(fig)
     files.append(name)
     return files
@@ -291,7 +307,8 @@ def plot_vehicle(out: Path, va, vsel):
     files = []
     name = f"{va.kind}_residuals.png"
     n = len(va.wheels)
-    fig, ax = plt.subplots(n, 1, figsize=(11, 2.0 * n + 1), sharex=True, squeeze=False, layout="constrained")
+    fig, ax = plt.subplots(n, 1, figsize=(11, 2.0 * n + 1), sharex=True, squeeze=False)
+    _margins(fig, left=1.05, hspace=0.15)
     t0 = va.data.t[0]
     for j, w in enumerate(va.wheels):
         axx = ax[j, 0]
@@ -306,11 +323,12 @@ def plot_vehicle(out: Path, va, vsel):
     fig.suptitle(f"wheel speed minus {va.ref_name}")
     for axx in fig.axes:
         _plain(axx)
-    fig.savefig(out / name, dpi=90)
+    _save(fig, out / name)
     plt.close(fig)
     files.append(name)
     name = f"{va.kind}_dependence.png"
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), layout="constrained")
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    _margins(fig, wspace=0.3)
     regs = [("V", "speed [m/s]"), ("ax", "longitudinal accel [m/s^2]")]
     if sb["yaw"] is not None:
         regs.append(("yaw", "yaw rate [rad/s]"))
@@ -345,7 +363,7 @@ def plot_vehicle(out: Path, va, vsel):
     fig.suptitle(f"wheel speed minus {va.ref_name} against speed, acceleration and yaw rate (held-out)")
     for axx in fig.axes:
         _plain(axx)
-    fig.savefig(out / name, dpi=90)
+    _save(fig, out / name)
     plt.close(fig)
     files.append(name)
     return files

@@ -66,7 +66,7 @@ def _rows(an, corr, part, th_m, stride):
     ys, X, idx = [], [], []
     for p in an.pieces(part):
         sel = p.sel[::stride]
-        s, c = corr.apply_arrays(an.s[p.sel], an.c[p.sel], an.stream.segment[p.sel])
+        s, c = an.corrected(p, corr)
         r = np.hypot(s, c)[::stride]
         ys.append(r / np.mean(r) - 1.0)          # the piece's own amplitude: a slow amplitude drift is no line
         X.append(np.column_stack([np.cos(th_m[sel]), np.sin(th_m[sel])]))

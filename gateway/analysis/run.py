@@ -16,6 +16,7 @@ import numpy as np
 from ..codec import WHEELS, load_dbc
 from ..config import WheelSpec, parse_wheel_spec
 from . import findings
+from .blas import single_blas_thread
 from .common import block_edges, choose_blocks
 from .drift import fit_drift, remove_from_structure as remove_drift
 from .effects import NotIdentifiable, effects_for
@@ -207,7 +208,13 @@ def _vehicle_entry(va, sel):
 def analyze(input_log, report_dir, dbc=None, wheel_specs=(), map_file=None, blocks=None, plots=True,
             log=None, detail=None) -> dict:
     """Analyse ``input_log``; write the report into ``report_dir``; return the report dict. ``log`` gets the
-    progress lines, ``detail`` every candidate of every selection round (``analyze -v``)."""
+    progress lines, ``detail`` every candidate of every selection round (``analyze -v``). BLAS runs on one
+    thread meanwhile (``blas.single_blas_thread``: its threads cost more than they gain on these sizes)."""
+    with single_blas_thread():
+        return _analyze(input_log, report_dir, dbc, wheel_specs, map_file, blocks, plots, log, detail)
+
+
+def _analyze(input_log, report_dir, dbc, wheel_specs, map_file, blocks, plots, log, detail) -> dict:
     t_start = time.monotonic()
     say = log or (lambda *_: None)
     frames = read_frames(input_log)

@@ -176,6 +176,13 @@ class SensorAnalysis:
         # the log's timestamp resolution is a floor no model can go below (1 us candump)
         return r
 
+    def clock_residual(self, effects, fit, part):
+        """The held-out timebase residual with the fitted ECU clock rate undone (none without ``ClockRate``)."""
+        beta = 0.0
+        if clock_effect(effects, self.kind) is not None and fit is not None and "clock_ppm" in fit.params:
+            beta = 1.0 / (1.0 + fit.params["clock_ppm"] * 1e-6) - 1.0
+        return self.timebase_residual(beta, part)
+
     def clock_fit(self, effects, part):
         ce = clock_effect(effects, self.kind)
         if ce is None:

@@ -31,6 +31,8 @@ MOTION_RATIO = 1.5     # measured: 0.1-1.05 on smooth scenarios with or without 
 SINCOS_LOCKED = locked_orders(6)
 CONFIRM_MIN = 0.5      # radial mode with a tone wheel: share of its predicted angle change a correction must find
 CONFIRM_Z = 3.0        # ... at this z; without one, only a share opposite at this z refuses
+#: the series ``structure_inputs`` gives the structure search
+STRUCTURE_KEYS = ("angle", "t", "t_ecu", "speed", "accel", "res_radius", "res_angle", "index")
 
 
 class PiecewiseAngle:
@@ -88,7 +90,7 @@ class SinCosAnalysis(SensorAnalysis):
         self.top_speed = float(np.nanpercentile(np.abs(d), 99)) * SINCOS_RATE if len(d) else 0.0
         # memo of the two costly steps, keyed by the piece and the correction: every model compared on a
         # piece is measured against the reference it gives (and the knots it chose, kept per piece)
-        self._references, self._estimates, self._knots = {}, {}, {}
+        self._references, self._estimates, self._knots, self._corrected = {}, {}, {}, {}
         self.motion_ratio = self._motion_ratio()
         self.motion_limited = bool(self.motion_ratio > MOTION_RATIO)
         self.tonewheel = tonewheel
@@ -156,6 +158,23 @@ class SinCosAnalysis(SensorAnalysis):
         return SinCosCorrection(d["offset_sin"], d["offset_cos"], d["gain_ratio"], d["quadrature"],
                                 d["channel_delay"], d["amplitude"], d["harmonics"], clock_ppm)
 
+    def corrected(self, p: Piece, corr: SinCosCorrection):
+        """The piece's samples after the correction (``apply_arrays``), memoised: the metrics, the estimator's
+        speeds, the radius residual, the drift and the revolution fits ask for the same (piece, correction)
+        again and again (callers must not write into them)."""
+        key = (int(p.sel[0]), len(p.sel), int(p.sel[-1]), corr.offset_sin, corr.offset_cos, corr.gain_ratio,
+               corr.quadrature, corr.channel_delay, corr.amplitude, tuple(corr.harmonics), corr.sample_dt,
+               corr.rate_sin, corr.rate_cos, corr.t_ref, corr.revolution_cos, corr.revolution_sin,
+               corr.revolution_periods)
+        cache = self._corrected
+        got = cache.pop(key, None)
+        if got is None:
+            got = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            if len(cache) >= 8:
+                cache.pop(next(iter(cache)))     # the least recently used
+        cache[key] = got
+        return got
+
     def _reference(self, p: Piece, corr: SinCosCorrection, stride: int = 1, follow: bool | None = None):
         """Motion reference of one piece after the correction: spline of the corrected electrical angle.
 
@@ -167,13 +186,14 @@ class SinCosAnalysis(SensorAnalysis):
                corr.quadrature, corr.channel_delay, corr.amplitude, tuple(corr.harmonics), follow)
         cache = self._references
         if key in cache:
+            cache[key] = cache.pop(key)         # least recently used last
             return cache[key]
-        s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+        s, c = self.corrected(p, corr)
         phi = np.unwrap(np.arctan2(s, c))
         t = self.t_ecu[p.sel]
         spl = self.reference(t[::stride], phi[::stride], follow) if stride > 1 else self.reference(t, phi, follow)
-        if len(cache) > 64:
-            cache.clear()
+        if len(cache) > 24:      # the least recently used goes (the nominal and the current model's stay)
+            cache.pop(next(iter(cache)))
         cache[key] = (spl, t, s, c, phi)
         return cache[key]
 
@@ -324,7 +344,7 @@ class SinCosAnalysis(SensorAnalysis):
         num, den = [], []
         for p in self.pieces(part):
             spl, t, s0, c0, phi0 = self._reference(p, prev, ks)
-            s1, c1 = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            s1, c1 = self.corrected(p, corr)
             dphi = np.angle(np.exp(1j * (np.arctan2(s1, c1) - np.arctan2(s0, c0)))) / self.periods
             if partner:
                 res, ok = self._angle_error_vs_tonewheel(phi0, t)
@@ -401,11 +421,7 @@ class SinCosAnalysis(SensorAnalysis):
     # -------------------------------------------------------- held-out residual
     def residual(self, effects, fit, channel="signal", part="test"):
         if channel == "timebase":
-            ce = clock_effect(effects, self.kind)
-            beta = 0.0
-            if ce is not None and fit is not None and "clock_ppm" in fit.params:
-                beta = 1.0 / (1.0 + fit.params["clock_ppm"] * 1e-6) - 1.0
-            return self.timebase_residual(beta, part)
+            return self.clock_residual(effects, fit, part)
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
         out = []
@@ -415,7 +431,7 @@ class SinCosAnalysis(SensorAnalysis):
             ks = self._spline_stride(k)
             for p in self.pieces(part):
                 spl, t, _, _, phi = self._reference(p, corr, ks)
-                a = (phi - spl(t))[::k]
+                a = phi[::k] - spl(t[::k])           # the spline at the samples used only (same values)
                 out.append(a - a.mean())
             return np.concatenate(out) if out else np.zeros(0)
         if channel == "radius" or (channel == "signal" and self.motion_limited):
@@ -423,7 +439,7 @@ class SinCosAnalysis(SensorAnalysis):
             # channel too: its tangential part is the wheel's motion, not the sensor's)
             k = ls_stride(self.pieces(part))
             for p in self.pieces(part):
-                s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+                s, c = self.corrected(p, corr)
                 r = np.hypot(s[::k], c[::k])
                 out.append(r - r.mean())
             return np.concatenate(out) if out else np.zeros(0)
@@ -473,7 +489,7 @@ class SinCosAnalysis(SensorAnalysis):
                                           "speed_err": [], "speed": []}
         for p in metric_pieces(self.pieces(part), SINCOS_RATE):
             spl, t, _, _, _ = self._reference(p, ref_corr)
-            s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            s, c = self.corrected(p, corr)
             r = np.hypot(s, c)
             phi = np.unwrap(np.arctan2(s, c))
             th = spl(t)
@@ -529,9 +545,11 @@ class SinCosAnalysis(SensorAnalysis):
         key = (int(p.sel[0]), len(p.sel), corr.offset_sin, corr.offset_cos, corr.gain_ratio, corr.quadrature,
                corr.channel_delay, corr.amplitude, tuple(corr.harmonics))
         cache = self._estimates
-        if key not in cache:
-            if len(cache) > 64:
-                cache.clear()
+        if key in cache:
+            cache[key] = cache.pop(key)
+        else:
+            if len(cache) > 24:
+                cache.pop(next(iter(cache)))
             cache[key] = ESTIMATORS[self.estimator].batch(t, s, c, sample_rate=SINCOS_RATE, periods=self.periods)
         return cache[key]
 
@@ -544,7 +562,7 @@ class SinCosAnalysis(SensorAnalysis):
         ts, vs = [], []
         for p in metric_pieces(self.pieces(part), SINCOS_RATE):   # the estimator's runs cached with the metrics
             t_p = self.t_ecu[p.sel]
-            s, c = corr.apply_arrays(self.s[p.sel], self.c[p.sel], self.stream.segment[p.sel])
+            s, c = self.corrected(p, corr)
             b = self.speed_batch(p, corr, t_p, s, c)
             ok = np.isfinite(b["speed"])
             ts.append(b["t"][ok])
@@ -558,23 +576,22 @@ class SinCosAnalysis(SensorAnalysis):
         with speed, acceleration and time per sample."""
         sc_eff = [e for e in effects if isinstance(e, SinCosEffect)]
         corr = self.correction(sc_eff, fit if sc_eff else None)
-        rows = {"angle": [], "t": [], "t_ecu": [], "speed": [], "accel": [], "res_radius": [], "res_angle": [],
-                "index": []}
+        rows = []
         for p in self.pieces(part):
             spl, t, s, c, phi = self._reference(p, corr)
-            keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
-            th = spl(t)
-            rows["index"].append(p.sel[keep])        # sample indices (the mechanical angle is a stream property)
-            rows["t_ecu"].append(t[keep])
-            ar = phi - th
-            r = np.hypot(s, c)
-            rows["angle"].append(th[keep])
-            rows["t"].append(self.t_bus[p.sel][keep])
-            rows["speed"].append(spl(t, 1)[keep] / self.periods)
-            rows["accel"].append(spl(t, 2)[keep] / self.periods)
-            rows["res_radius"].append((r - np.mean(r))[keep])
-            rows["res_angle"].append((ar - np.mean(ar))[keep])
-        return {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in rows.items()}
+            rows.append(self.structure_rows(p, t, s, c, phi, spl))
+        return {k: np.concatenate([r[k] for r in rows]) if rows else np.zeros(0) for k in STRUCTURE_KEYS}
+
+    def structure_rows(self, p, t, s, c, phi, spl) -> dict:
+        """One piece's structure inputs from its corrected samples ``s, c`` (angle ``phi``) at ECU times ``t``
+        against its reference ``spl``, the ends trimmed."""
+        keep = (t > t[0] + TRIM) & (t < t[-1] - TRIM)
+        th = spl(t)
+        ar, r = phi - th, np.hypot(s, c)
+        return {"index": p.sel[keep],        # sample indices (the mechanical angle is a stream property)
+                "t_ecu": t[keep], "angle": th[keep], "t": self.t_bus[p.sel][keep],
+                "speed": spl(t, 1)[keep] / self.periods, "accel": spl(t, 2)[keep] / self.periods,
+                "res_radius": (r - np.mean(r))[keep], "res_angle": (ar - np.mean(ar))[keep]}
 
 
 def _scale(name):

@@ -13,8 +13,8 @@ import numpy as np
 
 from ..calibration import EncoderCorrection
 from ..estimators import ESTIMATORS, DEFAULT_ENCODER, sensor_of
-from .common import angle_knots, batch_ids, fit_spline, locked_teeth, ls_covariance, lstsq, make_pieces, \
-    motion_reference, reference_knots, rms
+from .common import angle_knots, batch_ids, locked_teeth, ls_covariance, lstsq, make_pieces, motion_reference, \
+    reference_knots, rms, spline_residual
 from .common import followed_motion as _followed
 from .effects import ToneWheelEffect
 from .sensor import TRIM, FitResult, SensorAnalysis, clock_effect
@@ -137,9 +137,7 @@ class EncoderAnalysis(SensorAnalysis):
             else:
                 knots = reference_knots(t, y, 2 * np.pi, 0.02, locked_teeth(self.ppr),
                                         self._knots, self.follow_motion)
-            Y = np.column_stack([y, B])
-            spl = fit_spline(t - t[0], Y, knots)
-            R = Y - spl(t - t[0])
+            R = spline_residual(t - t[0], np.column_stack([y, B]), knots)
             ry.append(R[:, 0])
             rB.append(R[:, 1:])
         ry, rB = np.concatenate(ry), np.vstack(rB)
@@ -153,11 +151,7 @@ class EncoderAnalysis(SensorAnalysis):
 
     def residual(self, effects, fit, channel="signal", part="test"):
         if channel == "timebase":
-            ce = clock_effect(effects, self.kind)
-            beta = 0.0
-            if ce is not None and fit is not None and "clock_ppm" in fit.params:
-                beta = 1.0 / (1.0 + fit.params["clock_ppm"] * 1e-6) - 1.0
-            return self.timebase_residual(beta, part)
+            return self.clock_residual(effects, fit, part)
         out = []
         for p in self.pieces(part):
             y = self.ang_nom[p.sel] + self.error_of(effects, fit, self.tooth[p.sel])
