@@ -17,6 +17,8 @@ import click
 import pytest
 
 CLI = str(Path(sys.executable).parent / "can-gateway")
+#: slower machines (tools/fresh-machine-check --arch arm64 runs under qemu-user: 10-20x) give the CLI longer
+TIME_SCALE = float(os.environ.get("GATEWAY_TEST_TIME_SCALE", "1"))
 
 # ------------------------------------------------------------------ the inputs (tiny files, made once)
 GOOD_LINES = "".join(f"({1.0 + i * 0.0005:.6f}) can0 080#{i % 256:02X}00000000000000\n" for i in range(4))
@@ -203,7 +205,7 @@ def results(inputs):
     def run(item):
         cmd, case, args, _ = item
         argv = [CLI, *cmd.split(), *(a.replace("{d}", str(inputs)) for a in args)]
-        return (cmd, case), subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=inputs,
+        return (cmd, case), subprocess.run(argv, capture_output=True, text=True, timeout=120 * TIME_SCALE, cwd=inputs,
                                            stdin=subprocess.DEVNULL)
     todo = [it for it in ALL if it[0] in present]
     with ThreadPoolExecutor(max_workers=max(2, min(8, (os.cpu_count() or 2) * 2))) as pool:
@@ -229,7 +231,7 @@ def test_bad_input_is_one_clear_line_and_exit_2(results, cmd, case, args, named)
 
 def test_check_config_reports_every_error_in_one_run(inputs):
     p = subprocess.run([CLI, "check-config", str(inputs / "many_errors.toml")], capture_output=True, text=True,
-                       timeout=60)
+                       timeout=60 * TIME_SCALE)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     errors = [line for line in p.stderr.splitlines() if line.startswith("Error:")]
     for named in ("'colour'", "bitrate = 5", "ppr = 'zero'", "radius = 9", "lock-speed = 0.9", "[wheels.XX]"):
