@@ -91,10 +91,7 @@ def test_duplicated_and_reordered_frames():
     frames = inject.duplicate(CLEAN, "SINCOS_FL", 0.2, 0.3)
     frames = inject.duplicate(frames, "ENC_FL", 0.2, 0.3)
     # swap two SINCOS_FL frames
-    idx = [i for i, f in enumerate(frames) if f.arbitration_id == 0x080 and 0.4 < f.timestamp < 0.41]
-    a, b = idx[0], idx[1]
-    frames[a], frames[b] = frames[b], frames[a]
-    frames[a].timestamp, frames[b].timestamp = frames[b].timestamp, frames[a].timestamp
+    frames = inject.swap_pair(frames, "SINCOS_FL", 0.4, 0.41)
     core, dec = run(frames)
     rej = core.counters()["rejected"]
     assert rej["duplicate"] == 50 + 20 and rej["reordered"] == 1

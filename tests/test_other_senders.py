@@ -225,9 +225,6 @@ def test_a_single_ecus_glitches_are_not_a_second_sender():
     cfg, frames = clean(2.2)
     frames = inject.duplicate(frames, "SINCOS_FL", 0.5, 0.6)
     frames = inject.duplicate(frames, "ENC_FL", 0.5, 0.6)
-    idx = [i for i, f in enumerate(frames) if f.arbitration_id == 0x080 and 0.8 < f.timestamp < 0.81]
-    a, b = idx[0], idx[1]
-    frames[a], frames[b] = frames[b], frames[a]
-    frames[a].timestamp, frames[b].timestamp = frames[b].timestamp, frames[a].timestamp
+    frames = inject.swap_pair(frames, "SINCOS_FL", 0.8, 0.81)
     core, out = run(frames, cfg)
     assert core.counters()["wheels"]["FL"]["faults_raised"].get("SECOND_SENDER", 0) == 0

@@ -98,6 +98,16 @@ def duplicate(frames, name, t0, t1):
     return out
 
 
+def swap_pair(frames, name, t0, t1):
+    """The first two ``name`` frames in [t0, t1) arrive in each other's place (order and time stamps swapped)."""
+    fid = _id(name)
+    frames = list(frames)
+    a, b = [i for i, f in enumerate(frames) if f.arbitration_id == fid and t0 < f.timestamp < t1][:2]
+    frames[a], frames[b] = frames[b], frames[a]
+    frames[a].timestamp, frames[b].timestamp = frames[b].timestamp, frames[a].timestamp
+    return frames
+
+
 def babble(frames, t0, t1, rate, arbitration_id=0x08F, seed=0):
     """A babbling node flooding an id inside the input range at ``rate`` frames/s."""
     rng = np.random.default_rng(seed)
